@@ -1,1 +1,47 @@
-fn main() {}
+//! `vln-client`: the command-line client of the VLN navigation service.
+//!
+//! Each subcommand lives in its own module; add a variant to [`Command`] and a match arm in
+//! [`main`] to add one.
+
+use clap::{Parser, Subcommand};
+
+mod benchmark_cmd;
+mod score;
+
+/// Command-line client for the Vision-and-Language Navigation service.
+#[derive(Debug, Parser)]
+#[command(name = "vln-client", version, about)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Score an R2R submission offline, the way the R2R leaderboard does.
+    Score(score::ScoreArgs),
+    /// Replay an R2R-format episode set against a server and score the trajectories.
+    Replay(vln_client::replay::ReplayArgs),
+    /// Run one instruction against a server, printing each step's top candidates.
+    Episode(vln_client::episode::EpisodeArgs),
+    /// Load-test a server with realistic episodes; prints a ghz-like summary.
+    Load(vln_client::load::LoadArgs),
+    /// Generate the learnable benchmark world, or score the reference agents on it.
+    Benchmark(benchmark_cmd::BenchmarkArgs),
+}
+
+/// Runs an async subcommand on a tokio runtime.
+fn block_on<F: std::future::Future<Output = vln_client::Result<()>>>(f: F) -> anyhow::Result<()> {
+    Ok(tokio::runtime::Runtime::new()?.block_on(f)?)
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.command {
+        Command::Score(args) => score::run(&args),
+        Command::Replay(args) => block_on(vln_client::replay::run(&args)),
+        Command::Episode(args) => block_on(vln_client::episode::run(&args)),
+        Command::Load(args) => block_on(vln_client::load::run(&args)),
+        Command::Benchmark(args) => benchmark_cmd::run(args),
+    }
+}

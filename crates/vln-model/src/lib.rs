@@ -1,1 +1,34 @@
-//! placeholder
+//! GRVLN-BERT (gated recurrent VLN-BERT) for Vision-and-Language Navigation, on candle.
+//!
+//! * The instruction is encoded once per episode ([`Navigator::encode_instruction`]); every
+//!   layer's key/value projections of its language rows are cached with the episode
+//!   ([`InstructionCache`]), so a step only computes the state and candidate rows.
+//! * [`Navigator::step`] runs one batched step over many episodes with different instruction
+//!   lengths and candidate counts (padding and masks inside the batch).
+//! * The state update is `gru` (GRVLN-BERT), `direct` (Recurrent VLN-BERT) or `none`
+//!   ([`StateUpdate`]).
+//!
+//! The tensor-level network ([`GrvlnBert`], [`LanguageBatch`], [`StepBatch`]) is public and
+//! differentiable: build it over a `VarMap`-backed `VarBuilder` and run it with [`Mode::TRAIN`]
+//! to train; [`Navigator`] wraps the same code with [`Mode::INFERENCE`].
+
+pub mod bert;
+pub mod config;
+pub mod error;
+pub mod hf;
+pub mod import;
+pub mod kernels;
+pub mod model;
+pub mod navigator;
+pub mod nn;
+pub mod state;
+pub mod tokenizer;
+pub mod weights;
+
+pub use config::{ModelConfig, StateUpdate};
+pub use error::{ModelError, Result};
+pub use model::{GrvlnBert, LanguageBatch, StepBatch, StepBatchOutput};
+pub use navigator::{CandidateInput, InstructionCache, Navigator, StepInput, StepOutput};
+pub use nn::{angle_feature, Mode};
+pub use tokenizer::{InstructionTokenizer, Tokenized};
+pub use weights::{ModelMetadata, StoragePrecision};

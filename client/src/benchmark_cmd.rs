@@ -1,0 +1,222 @@
+//! `vln-client benchmark`: generate the learnable benchmark world and score the reference agents
+//! on it.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Subcommand};
+use vln_env::benchmark::{
+    default_dir, ensure_at, generate, run_baseline, split_file, Baseline, BenchmarkConfig,
+    BenchmarkSummary, Split, SUMMARY_FILE,
+};
+use vln_env::{load_r2r, Connectivity, Summary};
+
+/// Generate the benchmark world or score the reference agents on it.
+#[derive(Debug, Args)]
+pub struct BenchmarkArgs {
+    #[command(subcommand)]
+    command: BenchmarkCommand,
+}
+
+#[derive(Debug, Subcommand)]
+enum BenchmarkCommand {
+    /// Generate the world: R2R_{train,val_seen,val_unseen}.json, features.f16.store, benchmark.json.
+    Generate(GenerateArgs),
+    /// Score the random-walk, always-forward and shortest-path-oracle agents.
+    Baselines(BaselinesArgs),
+}
+
+/// Which world: the full one or the small one used by tests and CI, with overrides.
+#[derive(Debug, Args)]
+struct WorldArgs {
+    /// Use the small world (6 scans, D = 64) instead of the full one.
+    #[arg(long, env = "VLN_BENCHMARK_SMALL")]
+    small: bool,
+    /// Seed of every random choice.
+    #[arg(long, env = "VLN_BENCHMARK_SEED")]
+    seed: Option<u64>,
+    /// Feature dimension of one view.
+    #[arg(long, env = "VLN_BENCHMARK_DIM")]
+    dim: Option<usize>,
+    /// Restrict to these scans (comma-separated; they need R2R training scans and unseen ones).
+    #[arg(long, value_delimiter = ',')]
+    scans: Vec<String>,
+    /// Output folder (default: `<repo>/.cache/<world name>`, or $VLN_BENCHMARK_DIR/<name>).
+    #[arg(long, env = "VLN_BENCHMARK_OUT")]
+    out: Option<PathBuf>,
+}
+
+impl WorldArgs {
+    fn config(&self) -> BenchmarkConfig {
+        let mut c = if self.small {
+            BenchmarkConfig::small()
+        } else {
+            BenchmarkConfig::default()
+        };
+        if let Some(seed) = self.seed {
+            c.seed = seed;
+        }
+        if let Some(dim) = self.dim {
+            c.dim = dim;
+        }
+        if !self.scans.is_empty() {
+            c.scans = self.scans.clone();
+        }
+        c
+    }
+
+    fn dir(&self, config: &BenchmarkConfig) -> PathBuf {
+        self.out.clone().unwrap_or_else(|| default_dir(config))
+    }
+}
+
+#[derive(Debug, Args)]
+struct GenerateArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+#[derive(Debug, Args)]
+struct BaselinesArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Only this split (train, val_seen, val_unseen); default: all three.
+    #[arg(long)]
+    split: Option<String>,
+    /// Seed of the random walk.
+    #[arg(long, default_value_t = 0)]
+    walk_seed: u64,
+    /// Print one JSON object: {split: {baseline: {tl, ne, osr, sr, spl, ndtw, sdtw, episodes}}}.
+    #[arg(long)]
+    json: bool,
+}
+
+/// Runs `vln-client benchmark ...`.
+pub fn run(args: BenchmarkArgs) -> Result<()> {
+    match args.command {
+        BenchmarkCommand::Generate(a) => run_generate(a),
+        BenchmarkCommand::Baselines(a) => run_baselines(a),
+    }
+}
+
+fn run_generate(args: GenerateArgs) -> Result<()> {
+    let config = args.world.config();
+    let dir = args.world.dir(&config);
+    let started = Instant::now();
+    let summary = generate(&config, &dir).with_context(|| {
+        format!(
+            "generating benchmark '{}' into {}",
+            config.name,
+            dir.display()
+        )
+    })?;
+    let seconds = started.elapsed().as_secs_f64();
+    if args.json {
+        println!("{}", serde_json::to_string_pretty(&summary)?);
+    } else {
+        print_summary(&summary, &dir, seconds);
+    }
+    Ok(())
+}
+
+fn print_summary(s: &BenchmarkSummary, dir: &Path, seconds: f64) {
+    println!(
+        "benchmark '{}' (seed {}, D = {}) in {} ({seconds:.1} s)",
+        s.config.name,
+        s.config.seed,
+        s.config.dim,
+        dir.display()
+    );
+    println!(
+        "{} scans, {} viewpoints, {} rooms, {} objects, {} doors; vocabulary {} words",
+        s.scans, s.viewpoints, s.rooms, s.objects, s.doors, s.vocabulary_size
+    );
+    println!(
+        "{:<11} {:>6} {:>6} {:>6} {:>7} {:>8} {:>10} {:>12} {:>7}",
+        "split", "scans", "paths", "r2r", "instr", "memory", "hops", "metres", "words"
+    );
+    for st in &s.splits {
+        println!(
+            "{:<11} {:>6} {:>6} {:>6} {:>7} {:>7.1}% {:>4.2} {}-{} {:>5.1} {:>4.1}-{:<4.1} {:>7.1}",
+            st.split,
+            st.scans,
+            st.paths,
+            st.r2r_paths,
+            st.instructions,
+            100.0 * st.memory_share,
+            st.hops_mean,
+            st.hops_min,
+            st.hops_max,
+            st.length_mean,
+            st.length_min,
+            st.length_max,
+            st.words_mean
+        );
+    }
+}
+
+fn run_baselines(args: BaselinesArgs) -> Result<()> {
+    let config = args.world.config();
+    let dir = ensure_at(&args.world.dir(&config), &config)
+        .with_context(|| format!("preparing benchmark '{}'", config.name))?;
+    let splits: Vec<Split> = match &args.split {
+        None => Split::ALL.to_vec(),
+        Some(name) => match Split::from_name(name) {
+            Some(s) => vec![s],
+            None => {
+                bail!("--split: unknown split '{name}' (expected train, val_seen or val_unseen)")
+            }
+        },
+    };
+    let conn = Connectivity::load_bundled().context("loading the bundled connectivity graphs")?;
+    let mut table: Vec<(Split, Baseline, Summary)> = Vec::new();
+    for split in splits {
+        let file = split_file(&dir, split);
+        let episodes = load_r2r(&file, &conn)?;
+        for b in Baseline::ALL {
+            table.push((split, b, run_baseline(b, &episodes, &conn, args.walk_seed)?));
+        }
+    }
+    if args.json {
+        let mut root = serde_json::Map::new();
+        for (split, b, s) in &table {
+            let entry = root
+                .entry(split.name().to_string())
+                .or_insert_with(|| serde_json::Value::Object(Default::default()));
+            if let serde_json::Value::Object(m) = entry {
+                m.insert(b.name().to_string(), serde_json::to_value(s)?);
+            }
+        }
+        println!("{}", serde_json::to_string_pretty(&root)?);
+    } else {
+        println!(
+            "benchmark in {} (summary: {})",
+            dir.display(),
+            dir.join(SUMMARY_FILE).display()
+        );
+        println!(
+            "{:<11} {:<8} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6} {:>6}",
+            "split", "agent", "TL", "NE", "OSR", "SR", "SPL", "nDTW", "SDTW", "n"
+        );
+        for (split, b, s) in &table {
+            println!(
+                "{:<11} {:<8} {:>6.2} {:>6.2} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6.3} {:>6}",
+                split.name(),
+                b.name(),
+                s.tl,
+                s.ne,
+                s.osr,
+                s.sr,
+                s.spl,
+                s.ndtw,
+                s.sdtw,
+                s.episodes
+            );
+        }
+    }
+    Ok(())
+}

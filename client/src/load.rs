@@ -1,0 +1,266 @@
+//! `vln-client load`: a load generator running realistic episodes (the client walks the
+//! graph with the server's actions) at a given concurrency, for a given number of steps or a
+//! given duration, printing a ghz-like summary: requests/s, latency distribution, errors by
+//! code. Bounded and on loopback by default.
+
+use std::collections::BTreeMap;
+use std::io::Write;
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::time::{Duration, Instant};
+
+use clap::Args;
+use serde::Serialize;
+use tokio::sync::Mutex;
+
+use crate::error::{ClientError, Result};
+use crate::rpc::{self, percentile, Transport};
+use crate::sim::World;
+use crate::source::SourceArgs;
+
+/// Arguments of `vln-client load`.
+#[derive(Debug, Clone, Args)]
+pub struct LoadArgs {
+    /// Server URL.
+    #[arg(long, env = "VLN_SERVER", default_value = rpc::DEFAULT_SERVER)]
+    pub server: String,
+
+    #[command(flatten)]
+    pub source: SourceArgs,
+
+    /// Episodes in flight at the same time.
+    #[arg(long, default_value_t = 1)]
+    pub concurrency: usize,
+
+    /// Stop after this many Step requests (whichever of --requests/--duration comes first).
+    #[arg(long)]
+    pub requests: Option<usize>,
+
+    /// Stop after this many seconds [default: 10 when --requests is not given].
+    #[arg(long)]
+    pub duration: Option<f64>,
+
+    /// Steps not measured at the start (warm-up), over all workers.
+    #[arg(long, default_value_t = 0)]
+    pub warmup: usize,
+
+    /// Most steps per episode.
+    #[arg(long, default_value_t = 15)]
+    pub max_steps: usize,
+
+    /// Unary calls or one Episode stream per episode.
+    #[arg(long, value_enum, default_value_t = Transport::Unary)]
+    pub transport: Transport,
+
+    /// Print the summary as one JSON object.
+    #[arg(long)]
+    pub json: bool,
+}
+
+/// The load test's result.
+#[derive(Debug, Clone, Serialize)]
+pub struct LoadSummary {
+    /// Episodes in flight.
+    pub concurrency: usize,
+    /// Measured Step requests answered OK.
+    pub count: usize,
+    /// Episodes completed.
+    pub episodes: usize,
+    /// Measured wall time, seconds.
+    pub total_s: f64,
+    /// OK steps per second.
+    pub requests_per_s: f64,
+    /// Latency percentiles (10, 25, 50, 75, 90, 95, 99), milliseconds.
+    pub latency_ms: BTreeMap<String, f64>,
+    /// Mean latency, ms.
+    pub average_ms: f64,
+    /// Fastest, ms.
+    pub fastest_ms: f64,
+    /// Slowest, ms.
+    pub slowest_ms: f64,
+    /// Calls by status code name (`OK` for the steps answered).
+    pub status: BTreeMap<String, usize>,
+}
+
+#[derive(Default)]
+struct Tally {
+    latencies: Vec<Duration>,
+    episodes: usize,
+    errors: BTreeMap<String, usize>,
+    measure_start: Option<Instant>,
+}
+
+/// Runs the load test.
+pub async fn load(
+    args: &LoadArgs,
+    world: &World,
+    episodes: &[vln_env::Episode],
+) -> Result<LoadSummary> {
+    if episodes.is_empty() {
+        return Err(ClientError::Invalid("no episodes to run".into()));
+    }
+    let client = rpc::connect(&args.server).await?;
+    let duration = match (args.requests, args.duration) {
+        (_, Some(d)) => Some(Duration::try_from_secs_f64(d).map_err(|_| {
+            ClientError::Invalid(format!(
+                "--duration: expected non-negative seconds, got {d}"
+            ))
+        })?),
+        (None, None) => Some(Duration::from_secs(10)),
+        (Some(_), None) => None,
+    };
+    let limit = args.requests.map(|n| n + args.warmup);
+    let next_episode = Arc::new(AtomicUsize::new(0));
+    let steps_started = Arc::new(AtomicUsize::new(0));
+    let tally = Arc::new(Mutex::new(Tally::default()));
+    let started = Instant::now();
+    let deadline = duration.map(|d| started + d);
+    let mut workers = Vec::new();
+    for _ in 0..args.concurrency.max(1) {
+        let mut client = client.clone();
+        let world = world.clone();
+        let episodes: Vec<vln_env::Episode> = episodes.to_vec();
+        let (next_episode, steps_started, tally) =
+            (next_episode.clone(), steps_started.clone(), tally.clone());
+        let (max_steps, transport, warmup) = (args.max_steps, args.transport, args.warmup);
+        workers.push(tokio::spawn(async move {
+            loop {
+                if deadline.is_some_and(|d| Instant::now() >= d)
+                    || limit.is_some_and(|n| steps_started.load(Ordering::SeqCst) >= n)
+                {
+                    break;
+                }
+                let k = next_episode.fetch_add(1, Ordering::SeqCst);
+                let episode = &episodes[k % episodes.len()];
+                let budget = limit.map_or(max_steps, |n| {
+                    max_steps.min(
+                        n.saturating_sub(steps_started.load(Ordering::SeqCst))
+                            .max(1),
+                    )
+                });
+                let before = steps_started.fetch_add(budget, Ordering::SeqCst);
+                let result =
+                    rpc::run_episode(&mut client, &world, episode, "", budget, transport, false)
+                        .await;
+                let mut t = tally.lock().await;
+                match result {
+                    Ok(run) => {
+                        // Give back the unused budget (the episode stopped early).
+                        steps_started.fetch_sub(budget - run.steps.len(), Ordering::SeqCst);
+                        t.episodes += 1;
+                        for (i, l) in run.step_latencies.into_iter().enumerate() {
+                            if before + i >= warmup {
+                                t.measure_start.get_or_insert_with(Instant::now);
+                                t.latencies.push(l);
+                            }
+                        }
+                    }
+                    Err(e) => {
+                        let code = e
+                            .code()
+                            .map_or_else(|| "client error".to_string(), |c| format!("{c:?}"));
+                        *t.errors.entry(code).or_default() += 1;
+                    }
+                }
+            }
+        }));
+    }
+    for w in workers {
+        w.await
+            .map_err(|e| ClientError::Invalid(format!("load worker: {e}")))?;
+    }
+    let end = Instant::now();
+    let t = tally.lock().await;
+    let measured_from = if args.warmup == 0 {
+        started
+    } else {
+        t.measure_start.unwrap_or(started)
+    };
+    let total = end.saturating_duration_since(measured_from);
+    let mut sorted = t.latencies.clone();
+    sorted.sort();
+    let ms = |d: Duration| d.as_secs_f64() * 1e3;
+    let latency_ms = [10.0, 25.0, 50.0, 75.0, 90.0, 95.0, 99.0]
+        .iter()
+        .map(|&q| (format!("p{q}"), ms(percentile(&sorted, q))))
+        .collect();
+    let mut status = t.errors.clone();
+    status.insert("OK".into(), sorted.len());
+    let average_ms = if sorted.is_empty() {
+        0.0
+    } else {
+        sorted.iter().map(|&d| ms(d)).sum::<f64>() / sorted.len() as f64
+    };
+    Ok(LoadSummary {
+        concurrency: args.concurrency.max(1),
+        count: sorted.len(),
+        episodes: t.episodes,
+        total_s: total.as_secs_f64(),
+        requests_per_s: if total.is_zero() {
+            0.0
+        } else {
+            sorted.len() as f64 / total.as_secs_f64()
+        },
+        latency_ms,
+        average_ms,
+        fastest_ms: sorted.first().map_or(0.0, |&d| ms(d)),
+        slowest_ms: sorted.last().map_or(0.0, |&d| ms(d)),
+        status,
+    })
+}
+
+/// The ghz-like text form.
+pub fn format_summary(s: &LoadSummary) -> String {
+    let mut out = String::new();
+    out += "Summary:\n";
+    out += &format!("  Concurrency:  {} episodes\n", s.concurrency);
+    out += &format!(
+        "  Count:        {} steps ({} episodes)\n",
+        s.count, s.episodes
+    );
+    out += &format!("  Total:        {:.2} s\n", s.total_s);
+    out += &format!("  Slowest:      {:.3} ms\n", s.slowest_ms);
+    out += &format!("  Fastest:      {:.3} ms\n", s.fastest_ms);
+    out += &format!("  Average:      {:.3} ms\n", s.average_ms);
+    out += &format!("  Requests/sec: {:.1}\n\n", s.requests_per_s);
+    out += "Latency distribution:\n";
+    for q in ["p10", "p25", "p50", "p75", "p90", "p95", "p99"] {
+        if let Some(v) = s.latency_ms.get(q) {
+            out += &format!("  {}% in {:.3} ms\n", &q[1..], v);
+        }
+    }
+    out += "\nStatus code distribution:\n";
+    for (code, n) in &s.status {
+        out += &format!(
+            "  [{code}]  {n} {}\n",
+            if code == "OK" {
+                "steps"
+            } else {
+                "episodes failed"
+            }
+        );
+    }
+    out
+}
+
+/// Runs `vln-client load`.
+pub async fn run(args: &LoadArgs) -> Result<()> {
+    let loaded = args.source.load()?;
+    let summary = load(args, &loaded.world, &loaded.episodes).await?;
+    let mut out = std::io::stdout().lock();
+    let io = |e| ClientError::Io {
+        path: "stdout".into(),
+        source: e,
+    };
+    if args.json {
+        writeln!(
+            out,
+            "{}",
+            serde_json::to_string(&summary).map_err(|e| ClientError::Invalid(e.to_string()))?
+        )
+        .map_err(io)?;
+    } else {
+        write!(out, "{}", format_summary(&summary)).map_err(io)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,195 @@
+//! A learnable benchmark world on the real Matterport3D graphs.
+//!
+//! Real panorama features are multi-gigabyte downloads, and random features would make every
+//! trained number meaningless, so the benchmark lays semantics on each real scan graph
+//! ([`layout`]: floors, rooms with types, objects, doors, steps), renders the 36 views of every
+//! viewpoint from what lies in each direction ([`render`]), writes instructions grounded in that
+//! layout over R2R-like paths ([`language`]), splits it like R2R ([`splits`]) and writes it all
+//! in the real formats: `R2R_{train,val_seen,val_unseen}.json`, one feature store
+//! `features.f16.store`, and `benchmark.json` with the statistics and the ids of the
+//! instructions that need memory. [`baselines`] scores the classic reference agents on it.
+//!
+//! Everything is a deterministic function of [`BenchmarkConfig`]; [`ensure_bundled`] rebuilds
+//! the cached copy when it is missing or was made by another configuration or generator version.
+
+pub mod baselines;
+pub mod concepts;
+pub mod language;
+pub mod layout;
+pub mod render;
+pub mod rng;
+pub mod splits;
+pub mod stats;
+mod write;
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub use baselines::{run_baseline, Baseline};
+pub use render::RenderParams;
+pub use splits::Split;
+pub use stats::{BenchmarkSummary, SplitStats};
+pub use write::generate;
+
+use crate::error::{EnvError, Result};
+
+/// Bumped whenever the generator's output for a given configuration changes.
+pub const GENERATOR_VERSION: u32 = 2;
+
+/// Name of the feature store inside a benchmark folder.
+pub const FEATURES_FILE: &str = "features.f16.store";
+/// Name of the summary inside a benchmark folder.
+pub const SUMMARY_FILE: &str = "benchmark.json";
+
+/// The environment variable that overrides [`cache_dir`].
+pub const CACHE_DIR_ENV: &str = "VLN_BENCHMARK_DIR";
+
+/// The R2R file of a split inside a benchmark folder.
+pub fn split_file(dir: &Path, split: Split) -> PathBuf {
+    dir.join(format!("R2R_{}.json", split.name()))
+}
+
+/// Everything the generated world depends on.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct BenchmarkConfig {
+    /// Name of the world (also the folder name under the cache).
+    pub name: String,
+    /// Seed of every random choice.
+    pub seed: u64,
+    /// Feature dimension D of one view.
+    pub dim: usize,
+    /// The scans to use (empty: all bundled scans).
+    pub scans: Vec<String>,
+    /// Paths of the training split.
+    pub train_paths: usize,
+    /// Paths of `val_seen`.
+    pub val_seen_paths: usize,
+    /// Paths of `val_unseen`.
+    pub val_unseen_paths: usize,
+    /// Instructions (phrasings) per path.
+    pub instructions_per_path: usize,
+    /// Share of each split's paths drawn so that they admit a counting clause.
+    pub counting_share: f64,
+    /// Standard deviation of the feature noise.
+    pub noise: f32,
+    /// Weight of the per-scan decor vector.
+    pub style: f32,
+}
+
+impl Default for BenchmarkConfig {
+    /// The full benchmark: all 90 scans, D = 2048.
+    fn default() -> Self {
+        let render = RenderParams::default();
+        Self {
+            name: "benchmark".into(),
+            seed: 2021,
+            dim: 2048,
+            scans: Vec::new(),
+            train_paths: 3400,
+            val_seen_paths: 300,
+            val_unseen_paths: 300,
+            instructions_per_path: 3,
+            counting_share: 0.25,
+            noise: render.noise,
+            style: render.style,
+        }
+    }
+}
+
+impl BenchmarkConfig {
+    /// A small world for tests and CI: 4 training scans, 2 unseen ones, D = 64.
+    pub fn small() -> Self {
+        Self {
+            name: "benchmark-small".into(),
+            dim: 64,
+            scans: [
+                "17DRP5sb8fy",
+                "jh4fc5c5qoQ",
+                "JF19kD82Mey",
+                "i5noydFURQK",
+                "pLe4wQe7qrG",
+                "x8F5xyUWy9e",
+            ]
+            .map(String::from)
+            .to_vec(),
+            train_paths: 150,
+            val_seen_paths: 40,
+            val_unseen_paths: 40,
+            ..Self::default()
+        }
+    }
+
+    /// Checks the settings, naming the one at fault.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(EnvError::Invalid(format!("benchmark config: {m}")));
+        if self.dim == 0 {
+            return bad("dim must be positive".into());
+        }
+        if self.instructions_per_path == 0 {
+            return bad("instructions_per_path must be positive".into());
+        }
+        if !(0.0..=1.0).contains(&self.counting_share) {
+            return bad(format!(
+                "counting_share must be in [0, 1], got {}",
+                self.counting_share
+            ));
+        }
+        if !(self.noise >= 0.0 && self.style >= 0.0) {
+            return bad("noise and style must be non-negative".into());
+        }
+        if self.name.is_empty() || self.name.contains(['/', '\\']) || self.name.starts_with('.') {
+            return bad(format!("name '{}' must be a plain folder name", self.name));
+        }
+        Ok(())
+    }
+
+    /// The render parameters of this configuration.
+    pub fn render_params(&self) -> RenderParams {
+        RenderParams {
+            noise: self.noise,
+            style: self.style,
+        }
+    }
+}
+
+/// Where generated worlds are cached: `$VLN_BENCHMARK_DIR` if set, else `<repo>/.cache`.
+pub fn cache_dir() -> PathBuf {
+    if let Some(dir) = std::env::var_os(CACHE_DIR_ENV) {
+        if !dir.is_empty() {
+            return PathBuf::from(dir);
+        }
+    }
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .parent()
+        .and_then(Path::parent)
+        .map(|root| root.join(".cache"))
+        .unwrap_or_else(|| PathBuf::from(".cache"))
+}
+
+/// The default folder of a configuration: `<cache>/<name>`.
+pub fn default_dir(config: &BenchmarkConfig) -> PathBuf {
+    cache_dir().join(&config.name)
+}
+
+/// Whether `dir` holds a complete world generated from `config` by this generator version.
+pub fn is_current(dir: &Path, config: &BenchmarkConfig) -> bool {
+    let complete = Split::ALL.iter().all(|s| split_file(dir, *s).is_file())
+        && dir.join(FEATURES_FILE).is_file();
+    complete
+        && BenchmarkSummary::read(&dir.join(SUMMARY_FILE))
+            .is_ok_and(|s| s.version == GENERATOR_VERSION && s.config == *config)
+}
+
+/// The folder of `config`'s world under the cache, generated first if it is missing or stale.
+pub fn ensure_bundled(config: &BenchmarkConfig) -> Result<PathBuf> {
+    ensure_at(&default_dir(config), config)
+}
+
+/// `dir`, holding `config`'s world: generated first if missing or stale.
+pub fn ensure_at(dir: &Path, config: &BenchmarkConfig) -> Result<PathBuf> {
+    if !is_current(dir, config) {
+        generate(config, dir)?;
+    }
+    Ok(dir.to_path_buf())
+}

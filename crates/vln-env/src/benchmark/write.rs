@@ -1,0 +1,419 @@
+//! Generating a benchmark world and writing it in the real formats.
+
+use std::collections::{BTreeMap, BTreeSet, HashSet};
+use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{mpsc, Mutex};
+use std::time::Instant;
+
+use super::concepts::ConceptEmbeddings;
+use super::language::PathFacts;
+use super::layout::SceneLayout;
+use super::render::SceneRenderer;
+use super::rng::SplitMix64;
+use super::splits::{
+    path_length, plan_split, PathOrigin, PlanSizes, PlannedPath, ScanContext, SourcePath, Split,
+};
+use super::stats::{words, BenchmarkSummary, SplitStats};
+use super::{split_file, BenchmarkConfig, FEATURES_FILE, GENERATOR_VERSION, SUMMARY_FILE};
+use crate::data::{bundled_connectivity_dir, bundled_r2r_dir, read_maybe_gz, resolve_maybe_gz};
+use crate::episodes::{parse_r2r_paths, write_r2r, R2rPath};
+use crate::error::{EnvError, Result};
+use crate::features::{FeatureStoreWriter, StorePrecision};
+use crate::graph::Connectivity;
+use crate::panorama::VIEWS;
+
+/// Runs `f` over `items` on all cores (std threads), keeping the order of the results.
+fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+    let workers = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(items.len().max(1));
+    let next = AtomicUsize::new(0);
+    let slots: Mutex<Vec<Option<R>>> = Mutex::new((0..items.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..workers {
+            s.spawn(|| loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(item) = items.get(i) else { break };
+                let r = f(item);
+                if let Ok(mut slots) = slots.lock() {
+                    slots[i] = Some(r);
+                }
+            });
+        }
+    });
+    slots
+        .into_inner()
+        .unwrap_or_default()
+        .into_iter()
+        .flatten()
+        .collect()
+}
+
+/// The R2R paths of a bundled file that lie on loaded graphs, and every scan the file names.
+fn read_source(path: &Path, conn: &Connectivity) -> Result<(Vec<SourcePath>, BTreeSet<String>)> {
+    let name = resolve_maybe_gz(path).display().to_string();
+    let entries = parse_r2r_paths(&name, &read_maybe_gz(path)?)?;
+    let mut seen = HashSet::new();
+    let mut scans = BTreeSet::new();
+    let mut out = Vec::new();
+    for e in entries {
+        scans.insert(e.scan.clone());
+        if !seen.insert(e.path_id) {
+            continue;
+        }
+        let Ok(graph) = conn.get(&e.scan) else {
+            continue;
+        };
+        let Some(path) = e
+            .path
+            .iter()
+            .map(|id| graph.index_of(id))
+            .collect::<Option<Vec<_>>>()
+        else {
+            continue;
+        };
+        out.push(SourcePath {
+            path_id: e.path_id,
+            scan: e.scan,
+            path,
+            heading: e.heading,
+        });
+    }
+    Ok((out, scans))
+}
+
+struct SplitOutput {
+    split: Split,
+    entries: Vec<R2rPath>,
+    stats: SplitStats,
+    memory_ids: Vec<String>,
+}
+
+fn write_split(
+    split: Split,
+    planned: &[PlannedPath],
+    contexts: &BTreeMap<&str, ScanContext<'_>>,
+    config: &BenchmarkConfig,
+) -> SplitOutput {
+    let mut entries = Vec::with_capacity(planned.len());
+    let mut memory_ids = Vec::new();
+    let (mut hops, mut lengths, mut word_counts) = (Vec::new(), Vec::new(), Vec::new());
+    let mut scans = BTreeSet::new();
+    for p in planned {
+        let Some(ctx) = contexts.get(p.scan.as_str()) else {
+            continue;
+        };
+        scans.insert(p.scan.as_str());
+        let facts = PathFacts::new(ctx.graph, ctx.layout, &p.path, p.heading);
+        let mut instructions = Vec::with_capacity(config.instructions_per_path);
+        for k in 0..config.instructions_per_path {
+            let mut rng =
+                SplitMix64::for_tag(config.seed, &format!("instr/{}/{}/{k}", p.scan, p.path_id));
+            let ins = facts.describe(&mut rng);
+            if ins.needs_memory {
+                memory_ids.push(format!("{}_{k}", p.path_id));
+            }
+            word_counts.push(words(&ins.text).count());
+            instructions.push(ins.text);
+        }
+        let length = path_length(ctx.graph, &p.path);
+        hops.push(p.path.len() - 1);
+        lengths.push(length);
+        entries.push(R2rPath {
+            distance: Some((length * 100.0).round() / 100.0),
+            scan: p.scan.clone(),
+            path_id: p.path_id,
+            path: p
+                .path
+                .iter()
+                .map(|&i| ctx.graph.viewpoint(i).id.clone())
+                .collect(),
+            heading: p.heading,
+            instructions,
+        });
+    }
+    let mean = |v: &[f64]| {
+        if v.is_empty() {
+            0.0
+        } else {
+            v.iter().sum::<f64>() / v.len() as f64
+        }
+    };
+    let instructions = word_counts.len();
+    let stats = SplitStats {
+        split: split.name().to_string(),
+        scans: scans.len(),
+        paths: entries.len(),
+        r2r_paths: planned
+            .iter()
+            .filter(|p| p.origin == PathOrigin::R2r)
+            .count(),
+        counting_paths: planned
+            .iter()
+            .filter(|p| p.origin == PathOrigin::Counting)
+            .count(),
+        instructions,
+        memory_instructions: memory_ids.len(),
+        memory_share: if instructions == 0 {
+            0.0
+        } else {
+            memory_ids.len() as f64 / instructions as f64
+        },
+        hops_mean: mean(&hops.iter().map(|h| *h as f64).collect::<Vec<_>>()),
+        hops_min: hops.iter().copied().min().unwrap_or(0),
+        hops_max: hops.iter().copied().max().unwrap_or(0),
+        length_mean: mean(&lengths),
+        length_min: lengths
+            .iter()
+            .copied()
+            .fold(f64::INFINITY, f64::min)
+            .min(f64::MAX),
+        length_max: lengths.iter().copied().fold(0.0, f64::max),
+        words_mean: mean(&word_counts.iter().map(|w| *w as f64).collect::<Vec<_>>()),
+    };
+    SplitOutput {
+        split,
+        entries,
+        stats,
+        memory_ids,
+    }
+}
+
+/// Renders every viewpoint of every scan (in parallel) into one f16 feature store, in scan order.
+fn write_features(
+    path: &Path,
+    contexts: &[ScanContext<'_>],
+    config: &BenchmarkConfig,
+) -> Result<usize> {
+    let embeddings = ConceptEmbeddings::new(config.seed, config.dim);
+    let mut writer = FeatureStoreWriter::create(path, config.dim, StorePrecision::F16)?;
+    let workers = std::thread::available_parallelism()
+        .map(|n| n.get())
+        .unwrap_or(1)
+        .min(contexts.len().max(1));
+    let next = AtomicUsize::new(0);
+    let panorama = VIEWS * config.dim;
+    let mut written = 0;
+    std::thread::scope(|s| -> Result<()> {
+        let (tx, rx) = mpsc::sync_channel::<(usize, Vec<f32>)>(workers);
+        for _ in 0..workers {
+            let tx = tx.clone();
+            let (next, embeddings) = (&next, &embeddings);
+            s.spawn(move || loop {
+                let i = next.fetch_add(1, Ordering::Relaxed);
+                let Some(ctx) = contexts.get(i) else { break };
+                let renderer = SceneRenderer::new(
+                    ctx.graph,
+                    ctx.layout,
+                    embeddings,
+                    config.render_params(),
+                    config.seed,
+                );
+                let mut buf = vec![0f32; ctx.graph.len() * panorama];
+                for (v, out) in buf.chunks_exact_mut(panorama).enumerate() {
+                    renderer.render(v, out);
+                }
+                if tx.send((i, buf)).is_err() {
+                    break;
+                }
+            });
+        }
+        drop(tx);
+        let mut pending: BTreeMap<usize, Vec<f32>> = BTreeMap::new();
+        let mut want = 0;
+        for (i, buf) in rx {
+            pending.insert(i, buf);
+            while let Some(buf) = pending.remove(&want) {
+                let ctx = &contexts[want];
+                for (v, row) in buf.chunks_exact(panorama).enumerate() {
+                    writer.add(ctx.scan, &ctx.graph.viewpoint(v).id, row)?;
+                    written += 1;
+                }
+                want += 1;
+            }
+        }
+        Ok(())
+    })?;
+    writer.finish()?;
+    Ok(written)
+}
+
+fn io_err(path: &Path) -> impl Fn(std::io::Error) -> EnvError + '_ {
+    move |e| EnvError::io(path, e)
+}
+
+/// Generates the world of `config` into `out` (replacing what is there) and returns its summary.
+///
+/// The files are first written to a sibling temporary folder which then replaces `out`, so a
+/// reader never sees a half-written world.
+pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary> {
+    config.validate()?;
+    let started = Instant::now();
+    let conn = if config.scans.is_empty() {
+        Connectivity::load_bundled()?
+    } else {
+        let scans: Vec<&str> = config.scans.iter().map(String::as_str).collect();
+        Connectivity::load_scans(&bundled_connectivity_dir(), &scans)?
+    };
+    let r2r = bundled_r2r_dir();
+    let (train_src, train_scans) = read_source(&r2r.join("R2R_train.json"), &conn)?;
+    let (val_src, val_scans) = read_source(&r2r.join("R2R_val_seen.json"), &conn)?;
+
+    let mut scan_ids: Vec<&str> = conn.scans().collect();
+    scan_ids.sort_unstable();
+    let graphs: Vec<_> = scan_ids
+        .iter()
+        .map(|s| conn.get(s))
+        .collect::<Result<Vec<_>>>()?;
+    let layouts: Vec<SceneLayout> = par_map(&graphs, |g| SceneLayout::build(g, config.seed));
+    let contexts: Vec<ScanContext<'_>> = scan_ids
+        .iter()
+        .zip(&graphs)
+        .zip(&layouts)
+        .map(|((scan, graph), layout)| ScanContext {
+            scan,
+            graph,
+            layout,
+        })
+        .collect();
+
+    let pick = |keep: &dyn Fn(&str) -> bool| -> Vec<ScanContext<'_>> {
+        contexts
+            .iter()
+            .filter(|c| keep(c.scan))
+            .map(|c| ScanContext {
+                scan: c.scan,
+                graph: c.graph,
+                layout: c.layout,
+            })
+            .collect()
+    };
+    let seen = pick(&|s| train_scans.contains(s));
+    let unseen = pick(&|s| !train_scans.contains(s) && !val_scans.contains(s));
+    if seen.is_empty() || unseen.is_empty() {
+        return Err(EnvError::Invalid(format!(
+            "benchmark config '{}': needs at least one R2R training scan and one scan in neither \
+             R2R_train nor R2R_val_seen (got {} and {})",
+            config.name,
+            seen.len(),
+            unseen.len()
+        )));
+    }
+
+    let mut exclude = HashSet::new();
+    let sizes = |paths| PlanSizes {
+        paths,
+        counting_share: config.counting_share,
+    };
+    let plans = [
+        (
+            Split::Train,
+            plan_split(
+                Split::Train,
+                &seen,
+                &train_src,
+                sizes(config.train_paths),
+                &mut exclude,
+                config.seed,
+            ),
+        ),
+        (
+            Split::ValSeen,
+            plan_split(
+                Split::ValSeen,
+                &seen,
+                &val_src,
+                sizes(config.val_seen_paths),
+                &mut exclude,
+                config.seed,
+            ),
+        ),
+        (
+            Split::ValUnseen,
+            plan_split(
+                Split::ValUnseen,
+                &unseen,
+                &[],
+                sizes(config.val_unseen_paths),
+                &mut exclude,
+                config.seed,
+            ),
+        ),
+    ];
+    let by_scan: BTreeMap<&str, ScanContext<'_>> = contexts
+        .iter()
+        .map(|c| {
+            (
+                c.scan,
+                ScanContext {
+                    scan: c.scan,
+                    graph: c.graph,
+                    layout: c.layout,
+                },
+            )
+        })
+        .collect();
+    let outputs: Vec<SplitOutput> = plans
+        .iter()
+        .map(|(split, planned)| write_split(*split, planned, &by_scan, config))
+        .collect();
+
+    // write into a temporary sibling, then swap it in
+    let parent = out
+        .parent()
+        .map(Path::to_path_buf)
+        .unwrap_or_else(|| PathBuf::from("."));
+    std::fs::create_dir_all(&parent).map_err(io_err(&parent))?;
+    let leaf = out
+        .file_name()
+        .map(|n| n.to_string_lossy().into_owned())
+        .unwrap_or_else(|| config.name.clone());
+    let tmp = parent.join(format!(".{leaf}.tmp-{}", std::process::id()));
+    if tmp.exists() {
+        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    std::fs::create_dir_all(&tmp).map_err(io_err(&tmp))?;
+
+    for o in &outputs {
+        write_r2r(&split_file(&tmp, o.split), &o.entries)?;
+    }
+    let viewpoints = write_features(&tmp.join(FEATURES_FILE), &contexts, config)?;
+
+    let vocabulary: BTreeSet<String> = outputs
+        .iter()
+        .flat_map(|o| o.entries.iter())
+        .flat_map(|e| e.instructions.iter())
+        .flat_map(|t| words(t).collect::<Vec<_>>())
+        .collect();
+    let summary = BenchmarkSummary {
+        version: GENERATOR_VERSION,
+        config: config.clone(),
+        scans: contexts.len(),
+        viewpoints,
+        rooms: layouts.iter().map(|l| l.rooms.len()).sum(),
+        objects: layouts.iter().map(|l| l.objects.len()).sum(),
+        doors: layouts.iter().map(|l| l.doors.len()).sum(),
+        splits: outputs.iter().map(|o| o.stats.clone()).collect(),
+        vocabulary_size: vocabulary.len(),
+        vocabulary: vocabulary.into_iter().collect(),
+        memory_instr_ids: outputs
+            .iter()
+            .map(|o| (o.split.name().to_string(), o.memory_ids.clone()))
+            .collect(),
+        generation_seconds: started.elapsed().as_secs_f64(),
+    };
+    let summary_path = tmp.join(SUMMARY_FILE);
+    let json = serde_json::to_string_pretty(&summary).map_err(|source| EnvError::Json {
+        what: summary_path.display().to_string(),
+        source,
+    })?;
+    std::fs::write(&summary_path, json).map_err(io_err(&summary_path))?;
+
+    if out.exists() {
+        std::fs::remove_dir_all(out).map_err(io_err(out))?;
+    }
+    std::fs::rename(&tmp, out).map_err(io_err(out))?;
+    Ok(summary)
+}

@@ -1,0 +1,222 @@
+//! Step and language-pass benchmark: step time and steps/s at batch 1, 8, 32, 64 for the default
+//! and the bert-base configuration (80 instruction tokens, 14 candidates + STOP), achieved
+//! GFLOP/s, next to the f32 matmul peak (2048^3) and the memory bandwidth measured with candle
+//! in the same run.
+//!
+//! `cargo bench -p vln-model --bench step [-- default|bert-base] [--batches 1,8] [--seconds S]
+//! [--no-baseline]` (`--no-baseline` skips the matmul/bandwidth measurements, e.g. for profiling).
+
+use std::time::{Duration, Instant};
+
+use candle_core::{DType, Device, Tensor};
+use rand::{Rng, SeedableRng};
+use vln_model::weights::{random_tensors, StoragePrecision};
+use vln_model::{
+    CandidateInput, InstructionTokenizer, ModelConfig, ModelMetadata, Navigator, StepInput,
+};
+
+const TOKENS: usize = 80;
+const CANDIDATES: usize = 14;
+
+fn median(mut v: Vec<f64>) -> f64 {
+    v.sort_by(|a, b| a.total_cmp(b));
+    v[v.len() / 2]
+}
+
+/// Runs `f` once to warm up, then until `budget` has passed (at least 3 times); median seconds.
+fn time(budget: Duration, mut f: impl FnMut()) -> f64 {
+    f();
+    let start = Instant::now();
+    let mut samples = Vec::new();
+    while samples.len() < 3 || (start.elapsed() < budget && samples.len() < 200) {
+        let t = Instant::now();
+        f();
+        samples.push(t.elapsed().as_secs_f64());
+    }
+    median(samples)
+}
+
+fn matmul_peak(budget: Duration) -> f64 {
+    let n = 2048;
+    let a = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).unwrap();
+    let b = Tensor::randn(0f32, 1.0, (n, n), &Device::Cpu).unwrap();
+    let t = time(budget, || {
+        a.matmul(&b).unwrap();
+    });
+    2.0 * (n as f64).powi(3) / t / 1e9
+}
+
+/// Read bandwidth: summing a 512 MiB f32 tensor (GB/s).
+fn bandwidth(budget: Duration) -> f64 {
+    let n = 128 << 20;
+    let x = Tensor::ones(n, DType::F32, &Device::Cpu).unwrap();
+    let t = time(budget, || {
+        x.sum_all().unwrap();
+    });
+    (n * 4) as f64 / t / 1e9
+}
+
+/// Floating-point operations of one episode's step (multiply-add = 2), language K/V cached.
+fn step_flops(cfg: &ModelConfig, tokens: usize, candidates: usize) -> f64 {
+    let (h, i, l) = (
+        cfg.hidden_size as f64,
+        cfg.intermediate_size as f64,
+        cfg.num_hidden_layers as f64,
+    );
+    let c = (candidates + 1) as f64; // + STOP
+    let q = 1.0 + c;
+    let keys = (tokens - 1) as f64 + q;
+    let per_layer = 2.0 * q * (4.0 * h * h + 2.0 * h * i) + 4.0 * q * keys * h;
+    let inputs = 2.0 * c * cfg.candidate_input_size() as f64 * h
+        + 2.0 * (h + cfg.angle_feature_size as f64) * h;
+    let heads = 2.0 * h * h + 4.0 * h * h + 12.0 * h * h; // pooler, state_proj, GRU
+    l * per_layer + inputs + heads
+}
+
+/// Bytes of the weights one step reads.
+fn step_weight_bytes(cfg: &ModelConfig) -> f64 {
+    let (h, i, l) = (
+        cfg.hidden_size as f64,
+        cfg.intermediate_size as f64,
+        cfg.num_hidden_layers as f64,
+    );
+    let floats = l * (4.0 * h * h + 2.0 * h * i)
+        + cfg.candidate_input_size() as f64 * h
+        + (h + cfg.angle_feature_size as f64) * h
+        + 9.0 * h * h;
+    floats * 4.0
+}
+
+fn navigator(cfg: &ModelConfig) -> Navigator {
+    let vocab = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("../../data/r2r/bert-base-uncased-vocab.txt.gz");
+    let tok = InstructionTokenizer::from_vocab(&vocab, cfg.max_instruction_tokens).unwrap();
+    let meta = ModelMetadata {
+        name: "bench".into(),
+        version: "0".into(),
+        trained: false,
+        extra: Default::default(),
+    };
+    let tensors = random_tensors(cfg, 1, StoragePrecision::F32).unwrap();
+    Navigator::from_parts(cfg.clone(), tok, meta, tensors, String::new()).unwrap()
+}
+
+fn bench_config(
+    name: &str,
+    cfg: &ModelConfig,
+    batches: &[usize],
+    budget: Duration,
+    peak: f64,
+    bw: f64,
+) {
+    let nav = navigator(cfg);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let max_b = batches.iter().copied().max().unwrap_or(1);
+    let ids: Vec<Vec<u32>> = (0..max_b.min(16))
+        .map(|_| {
+            let mut v = vec![101u32];
+            v.extend((0..TOKENS - 2).map(|_| rng.random_range(1000..29000)));
+            v.push(102);
+            v
+        })
+        .collect();
+    let lang_t = time(budget, || {
+        nav.encode_instruction(&ids[0]).unwrap();
+    });
+    let caches: Vec<_> = ids
+        .iter()
+        .map(|i| nav.encode_instruction(i).unwrap())
+        .collect();
+    let d = cfg.visual_feature_size;
+    let feats: Vec<Vec<f32>> = (0..CANDIDATES)
+        .map(|_| (0..d).map(|_| rng.random_range(0.0..1.0)).collect())
+        .collect();
+    let cands: Vec<CandidateInput> = feats
+        .iter()
+        .enumerate()
+        .map(|(j, f)| CandidateInput {
+            feature: f,
+            heading: j as f32 * 0.4 - 3.0,
+            elevation: 0.0,
+        })
+        .collect();
+    let states: Vec<Vec<f32>> = caches.iter().map(|c| c.initial_state()).collect();
+    let flops = step_flops(cfg, TOKENS, CANDIDATES);
+    let wbytes = step_weight_bytes(cfg);
+    println!(
+        "\n## {name}: hidden {}, {} layers, {} heads, intermediate {}; {TOKENS} tokens, {CANDIDATES} candidates + STOP",
+        cfg.hidden_size, cfg.num_hidden_layers, cfg.num_attention_heads, cfg.intermediate_size
+    );
+    println!(
+        "language pass (one instruction, incl. K/V cache): {:.2} ms; step work {:.3} GFLOP/episode; step weights {:.1} MB (streaming once at {bw:.1} GB/s: {:.2} ms)",
+        lang_t * 1e3,
+        flops / 1e9,
+        wbytes / 1e6,
+        wbytes / (bw * 1e9) * 1e3
+    );
+    println!("| batch | step time (ms) | steps/s | GFLOP/s | % of matmul peak |");
+    println!("|---:|---:|---:|---:|---:|");
+    for &b in batches {
+        let inputs: Vec<StepInput> = (0..b)
+            .map(|i| StepInput {
+                instruction: &caches[i % caches.len()],
+                state: &states[i % caches.len()],
+                heading: 0.1,
+                elevation: 0.0,
+                candidates: &cands,
+            })
+            .collect();
+        let t = time(budget, || {
+            nav.step(&inputs).unwrap();
+        });
+        let gflops = flops * b as f64 / t / 1e9;
+        println!(
+            "| {b} | {:.2} | {:.1} | {:.1} | {:.0}% |",
+            t * 1e3,
+            b as f64 / t,
+            gflops,
+            100.0 * gflops / peak
+        );
+    }
+}
+
+fn main() {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    let mut which = Vec::new();
+    let mut batches = vec![1usize, 8, 32, 64];
+    let mut seconds = 2.0f64;
+    let mut baseline = true;
+    let mut it = args.iter();
+    while let Some(a) = it.next() {
+        match a.as_str() {
+            "--batches" => {
+                batches = it
+                    .next()
+                    .map(|s| s.split(',').filter_map(|x| x.parse().ok()).collect())
+                    .unwrap_or(batches)
+            }
+            "--no-baseline" => baseline = false,
+            "--seconds" => seconds = it.next().and_then(|s| s.parse().ok()).unwrap_or(seconds),
+            "default" | "bert-base" => which.push(a.clone()),
+            _ => {} // cargo passes --bench
+        }
+    }
+    if which.is_empty() {
+        which = vec!["default".into(), "bert-base".into()];
+    }
+    let budget = Duration::from_secs_f64(seconds);
+    let (peak, bw) = if baseline {
+        (matmul_peak(budget), bandwidth(budget))
+    } else {
+        (f64::NAN, f64::NAN)
+    };
+    println!("candle f32 matmul 2048^3: {peak:.1} GFLOP/s; memory read bandwidth (sum of 512 MiB): {bw:.1} GB/s");
+    for w in which {
+        let cfg = if w == "default" {
+            ModelConfig::default()
+        } else {
+            ModelConfig::bert_base()
+        };
+        bench_config(&w, &cfg, &batches, budget, peak, bw);
+    }
+}

@@ -1,0 +1,267 @@
+//! BERT layers in the Hugging Face layout (`embeddings.*`, `encoder.layer.N.*`, `pooler.dense`):
+//! embeddings, one transformer layer with full self-attention (language pass) or with cached
+//! language keys/values (step pass), and the pooler.
+
+use candle_core::{DType, Result, Tensor, D};
+use candle_nn::{Embedding, VarBuilder};
+
+use crate::config::ModelConfig;
+use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode, BERT_INIT};
+
+/// Value added to the attention scores of masked positions (as in BERT).
+pub const MASK_VALUE: f64 = -10000.0;
+
+/// Word + position + token-type (type 0) embeddings followed by LayerNorm.
+#[derive(Clone, Debug)]
+pub struct BertEmbeddings {
+    word: Embedding,
+    position: Embedding,
+    token_type: Tensor,
+    layer_norm: LayerNorm,
+    dropout: f64,
+}
+
+impl BertEmbeddings {
+    /// Loads `word_embeddings`, `position_embeddings`, `token_type_embeddings`, `LayerNorm`.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let h = cfg.hidden_size;
+        let word =
+            vb.pp("word_embeddings")
+                .get_with_hints((cfg.vocab_size, h), "weight", BERT_INIT)?;
+        let position = vb.pp("position_embeddings").get_with_hints(
+            (cfg.max_position_embeddings, h),
+            "weight",
+            BERT_INIT,
+        )?;
+        let token_type = vb.pp("token_type_embeddings").get_with_hints(
+            (cfg.type_vocab_size, h),
+            "weight",
+            BERT_INIT,
+        )?;
+        Ok(BertEmbeddings {
+            word: Embedding::new(word, h),
+            position: Embedding::new(position, h),
+            token_type,
+            layer_norm: LayerNorm::load(vb.pp("LayerNorm"), h, cfg.layer_norm_eps)?,
+            dropout: cfg.hidden_dropout_prob,
+        })
+    }
+
+    /// `ids`: `[B, T]` u32 -> `[B, T, H]` (positions 0..T, token type 0).
+    pub fn forward(&self, ids: &Tensor, mode: Mode) -> Result<Tensor> {
+        let (_b, t) = ids.dims2()?;
+        let words = candle_nn::Module::forward(&self.word, ids)?;
+        let positions = Tensor::arange(0u32, t as u32, ids.device())?;
+        let pos = candle_nn::Module::forward(&self.position, &positions)?;
+        let tt = self.token_type.narrow(0, 0, 1)?;
+        let e = words.broadcast_add(&pos)?.broadcast_add(&tt)?;
+        let e = self.layer_norm.forward(&e, mode)?;
+        dropout(&e, self.dropout, mode)
+    }
+}
+
+/// One language layer's cached key/value projections of the instruction rows, in head layout:
+/// `keys_t` is `[B, heads, head_size, T']` (already transposed for `q @ k^T`), `values` is
+/// `[B, heads, T', head_size]`.
+#[derive(Clone, Debug)]
+pub struct LayerKv {
+    /// Transposed keys `[B, heads, head_size, T']`.
+    pub keys_t: Tensor,
+    /// Values `[B, heads, T', head_size]`.
+    pub values: Tensor,
+}
+
+/// Output of one step-pass layer.
+#[derive(Clone, Debug)]
+pub struct CrossLayerOutput {
+    /// Updated query rows `[B, Q, H]`.
+    pub hidden: Tensor,
+    /// Scores (scaled, mask added, before softmax) of the queries over the language keys
+    /// `[B, heads, Q, T']`.
+    pub scores_language: Tensor,
+    /// Scores of the queries over the state and candidate keys `[B, heads, Q, Q]`.
+    pub scores_own: Tensor,
+}
+
+/// One BERT layer (`attention.self.{query,key,value}`, `attention.output.{dense,LayerNorm}`,
+/// `intermediate.dense`, `output.{dense,LayerNorm}`), exact-erf GELU.
+#[derive(Clone, Debug)]
+pub struct BertLayer {
+    query: Linear,
+    key: Linear,
+    value: Linear,
+    attention_output: Linear,
+    attention_norm: LayerNorm,
+    intermediate: Linear,
+    output: Linear,
+    output_norm: LayerNorm,
+    heads: usize,
+    head_size: usize,
+    hidden_dropout: f64,
+    attention_dropout: f64,
+}
+
+impl BertLayer {
+    /// Loads one `encoder.layer.N` block.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        let h = cfg.hidden_size;
+        let att = vb.pp("attention");
+        let slf = att.pp("self");
+        Ok(BertLayer {
+            query: Linear::load(slf.pp("query"), h, h)?,
+            key: Linear::load(slf.pp("key"), h, h)?,
+            value: Linear::load(slf.pp("value"), h, h)?,
+            attention_output: Linear::load(att.pp("output").pp("dense"), h, h)?,
+            attention_norm: LayerNorm::load(
+                att.pp("output").pp("LayerNorm"),
+                h,
+                cfg.layer_norm_eps,
+            )?,
+            intermediate: Linear::load(
+                vb.pp("intermediate").pp("dense"),
+                h,
+                cfg.intermediate_size,
+            )?,
+            output: Linear::load(vb.pp("output").pp("dense"), cfg.intermediate_size, h)?,
+            output_norm: LayerNorm::load(vb.pp("output").pp("LayerNorm"), h, cfg.layer_norm_eps)?,
+            heads: cfg.num_attention_heads,
+            head_size: cfg.head_size(),
+            hidden_dropout: cfg.hidden_dropout_prob,
+            attention_dropout: cfg.attention_probs_dropout_prob,
+        })
+    }
+
+    /// Packs every dense layer for the inference kernel (see [`Linear::pack_for_inference`]).
+    pub fn pack_for_inference(&mut self) -> Result<()> {
+        for l in [
+            &mut self.query,
+            &mut self.key,
+            &mut self.value,
+            &mut self.attention_output,
+            &mut self.intermediate,
+            &mut self.output,
+        ] {
+            l.pack_for_inference()?;
+        }
+        Ok(())
+    }
+
+    fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, t, _) = x.dims3()?;
+        x.reshape((b, t, self.heads, self.head_size))?
+            .transpose(1, 2)?
+            .contiguous()
+    }
+
+    fn merge_heads(&self, x: &Tensor) -> Result<Tensor> {
+        let (b, _, t, _) = x.dims4()?;
+        x.transpose(1, 2)?
+            .contiguous()?
+            .reshape((b, t, self.heads * self.head_size))
+    }
+
+    fn scale(&self) -> f64 {
+        1.0 / (self.head_size as f64).sqrt()
+    }
+
+    /// Attention output block, feed-forward block, residuals and LayerNorms.
+    fn finish(&self, context: &Tensor, residual: &Tensor, mode: Mode) -> Result<Tensor> {
+        let a = self.attention_output.forward(context)?;
+        let a = dropout(&a, self.hidden_dropout, mode)?;
+        let a = self.attention_norm.forward(&(a + residual)?, mode)?;
+        let i = self.intermediate.forward(&a)?.gelu_erf()?;
+        let o = self.output.forward(&i)?;
+        let o = dropout(&o, self.hidden_dropout, mode)?;
+        self.output_norm.forward(&(o + a)?, mode)
+    }
+
+    /// Full self-attention layer (language pass). `x`: `[B, T, H]`; `mask`: additive
+    /// `[B, 1, 1, T]` (0 or -10000).
+    pub fn forward(&self, x: &Tensor, mask: &Tensor, mode: Mode) -> Result<Tensor> {
+        let q = self.split_heads(&self.query.forward(x)?)?;
+        let k = self.split_heads(&self.key.forward(x)?)?;
+        let v = self.split_heads(&self.value.forward(x)?)?;
+        let scores = (q.matmul(&k.t()?)? * self.scale())?.broadcast_add(mask)?;
+        let probs = softmax_last(&scores, mode)?;
+        let probs = dropout(&probs, self.attention_dropout, mode)?;
+        let context = self.merge_heads(&probs.matmul(&v)?)?;
+        self.finish(&context, x, mode)
+    }
+
+    /// Key/value projections of language rows `[B, T', H]`, cached for the whole episode.
+    pub fn project_kv(&self, x: &Tensor) -> Result<LayerKv> {
+        let k = self.split_heads(&self.key.forward(x)?)?;
+        let v = self.split_heads(&self.value.forward(x)?)?;
+        Ok(LayerKv {
+            keys_t: k.transpose(2, 3)?.contiguous()?,
+            values: v,
+        })
+    }
+
+    /// Step-pass layer: queries, keys and values of the `Q` own rows (state and candidates) are
+    /// computed here; the language rows contribute only their cached keys and values.
+    /// `own_mask`: `[B, 1, 1, Q]`, `language_mask`: `[B, 1, 1, T']`, both additive.
+    pub fn forward_cross(
+        &self,
+        hidden: &Tensor,
+        own_mask: &Tensor,
+        language: &LayerKv,
+        language_mask: &Tensor,
+        mode: Mode,
+    ) -> Result<CrossLayerOutput> {
+        let q = self.split_heads(&self.query.forward(hidden)?)?;
+        let k = self.split_heads(&self.key.forward(hidden)?)?;
+        let v = self.split_heads(&self.value.forward(hidden)?)?;
+        let scale = self.scale();
+        let scores_language =
+            (q.matmul(&language.keys_t)? * scale)?.broadcast_add(language_mask)?;
+        let scores_own = (q.matmul(&k.t()?)? * scale)?.broadcast_add(own_mask)?;
+        let t_lang = scores_language.dim(D::Minus1)?;
+        let q_rows = scores_own.dim(D::Minus1)?;
+        let scores = Tensor::cat(&[&scores_language, &scores_own], 3)?;
+        let probs = softmax_last(&scores, mode)?;
+        let probs = dropout(&probs, self.attention_dropout, mode)?;
+        let p_lang = probs.narrow(3, 0, t_lang)?.contiguous()?;
+        let p_own = probs.narrow(3, t_lang, q_rows)?.contiguous()?;
+        let context = (p_lang.matmul(&language.values)? + p_own.matmul(&v)?)?;
+        let context = self.merge_heads(&context)?;
+        let hidden = self.finish(&context, hidden, mode)?;
+        Ok(CrossLayerOutput {
+            hidden,
+            scores_language,
+            scores_own,
+        })
+    }
+}
+
+/// BERT pooler: `tanh(W x + b)` (`pooler.dense`).
+#[derive(Clone, Debug)]
+pub struct BertPooler {
+    dense: Linear,
+}
+
+impl BertPooler {
+    /// Loads `pooler.dense`.
+    pub fn load(vb: VarBuilder, cfg: &ModelConfig) -> Result<Self> {
+        Ok(BertPooler {
+            dense: Linear::load(vb.pp("dense"), cfg.hidden_size, cfg.hidden_size)?,
+        })
+    }
+
+    /// `[B, H]` -> `[B, H]`.
+    pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        self.dense.forward(x)?.tanh()
+    }
+
+    /// Packs the dense layer for the inference kernel.
+    pub fn pack_for_inference(&mut self) -> Result<()> {
+        self.dense.pack_for_inference()
+    }
+}
+
+/// Additive attention mask `[B, 1, 1, T]` from a `[B, T]` 0/1 validity mask.
+pub fn additive_mask(valid: &Tensor) -> Result<Tensor> {
+    let (b, t) = valid.dims2()?;
+    let m = ((valid.to_dtype(DType::F32)? - 1.0)? * (-MASK_VALUE))?;
+    m.reshape((b, 1, 1, t))
+}

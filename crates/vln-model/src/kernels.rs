@@ -1,0 +1,224 @@
+//! A packed f32 linear layer for no-grad inference with an AVX-512 micro-kernel.
+//!
+//! Skinny products (a step at batch 1 multiplies 16 rows by each weight matrix) are memory
+//! bound: the weights should be streamed once, without the packing copy a general GEMM makes on
+//! every call. [`PackedLinear`] packs `W^T` once, at load time, into column panels of 32
+//! (`[K, 32]` each, contiguous), and multiplies with an 8 x 32 register tile (16 zmm
+//! accumulators, broadcast-FMA over K) on as many threads as rayon has. The kernel is selected at
+//! run time with `is_x86_feature_detected!("avx512f")`; without AVX-512 [`PackedLinear::supported`]
+//! is false and callers keep the plain candle matmul.
+
+use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
+use rayon::prelude::*;
+
+/// Columns per panel (two 16-lane vectors).
+const NR: usize = 32;
+/// Rows per register tile.
+const MR: usize = 8;
+
+/// `y = x W^T + b` with `W^T` packed into panels of 32 columns.
+#[derive(Debug)]
+pub struct PackedLinear {
+    k: usize,
+    n: usize,
+    panels: Vec<f32>,
+    bias: Vec<f32>,
+}
+
+impl PackedLinear {
+    /// True when this machine has the AVX-512 kernel.
+    pub fn supported() -> bool {
+        #[cfg(target_arch = "x86_64")]
+        {
+            std::arch::is_x86_feature_detected!("avx512f")
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            false
+        }
+    }
+
+    /// Packs a PyTorch-layout weight `[n, k]` (row-major) and an optional bias `[n]`.
+    pub fn pack(weight: &[f32], bias: Option<&[f32]>, n: usize, k: usize) -> Self {
+        let panels_n = n.div_ceil(NR);
+        let mut panels = vec![0f32; panels_n * k * NR];
+        for p in 0..panels_n {
+            let base = p * k * NR;
+            for j in 0..NR.min(n - p * NR) {
+                let row = &weight[(p * NR + j) * k..(p * NR + j + 1) * k];
+                for (kk, w) in row.iter().enumerate() {
+                    panels[base + kk * NR + j] = *w;
+                }
+            }
+        }
+        let mut b = vec![0f32; panels_n * NR];
+        if let Some(bias) = bias {
+            b[..n].copy_from_slice(bias);
+        }
+        PackedLinear {
+            k,
+            n,
+            panels,
+            bias: b,
+        }
+    }
+
+    /// Input width.
+    pub fn in_dim(&self) -> usize {
+        self.k
+    }
+
+    /// Output width.
+    pub fn out_dim(&self) -> usize {
+        self.n
+    }
+
+    /// `out[m, n] = x[m, k] W^T + b`; `x` row-major `[m, k]`, `out` `[m, n]`.
+    pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32]) {
+        assert_eq!(x.len(), m * self.k, "packed linear: input size");
+        assert_eq!(out.len(), m * self.n, "packed linear: output size");
+        let panels_n = self.n.div_ceil(NR);
+        let threads = rayon::current_num_threads().max(1);
+        // A few chunks per thread for balance; each chunk owns whole column panels.
+        let chunk = panels_n.div_ceil(threads * 2).max(1);
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        (0..panels_n.div_ceil(chunk)).into_par_iter().for_each(|c| {
+            let out_ptr = &out_ptr;
+            for p in c * chunk..((c + 1) * chunk).min(panels_n) {
+                let panel = &self.panels[p * self.k * NR..(p + 1) * self.k * NR];
+                let bias = &self.bias[p * NR..(p + 1) * NR];
+                let cols = NR.min(self.n - p * NR);
+                let mut m0 = 0;
+                while m0 < m {
+                    let rows = MR.min(m - m0);
+                    // SAFETY: the feature was checked by `supported()` before packing was used
+                    // (see `Linear::pack_for_inference`); tiles write disjoint (row, panel)
+                    // blocks of `out`, which outlives the parallel loop.
+                    unsafe {
+                        kernel(
+                            &x[m0 * self.k..(m0 + rows) * self.k],
+                            self.k,
+                            rows,
+                            panel,
+                            bias,
+                            out_ptr.0.add(m0 * self.n + p * NR),
+                            self.n,
+                            cols,
+                        );
+                    }
+                    m0 += rows;
+                }
+            }
+        });
+    }
+}
+
+struct SendPtr(*mut f32);
+// SAFETY: used only to write disjoint blocks from the parallel tiles above.
+unsafe impl Sync for SendPtr {}
+unsafe impl Send for SendPtr {}
+
+#[cfg(target_arch = "x86_64")]
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx512f")]
+unsafe fn kernel(
+    x: &[f32],
+    k: usize,
+    rows: usize,
+    panel: &[f32],
+    bias: &[f32],
+    out: *mut f32,
+    ldo: usize,
+    cols: usize,
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 2]; MR];
+    let b0 = _mm512_loadu_ps(bias.as_ptr());
+    let b1 = _mm512_loadu_ps(bias.as_ptr().add(16));
+    for a in acc.iter_mut() {
+        a[0] = b0;
+        a[1] = b1;
+    }
+    let xp = x.as_ptr();
+    let pp = panel.as_ptr();
+    macro_rules! tile {
+        ($r:expr) => {{
+            for kk in 0..k {
+                let w0 = _mm512_loadu_ps(pp.add(kk * NR));
+                let w1 = _mm512_loadu_ps(pp.add(kk * NR + 16));
+                for r in 0..$r {
+                    let xv = _mm512_set1_ps(*xp.add(r * k + kk));
+                    acc[r][0] = _mm512_fmadd_ps(xv, w0, acc[r][0]);
+                    acc[r][1] = _mm512_fmadd_ps(xv, w1, acc[r][1]);
+                }
+            }
+        }};
+    }
+    match rows {
+        8 => tile!(8),
+        7 => tile!(7),
+        6 => tile!(6),
+        5 => tile!(5),
+        4 => tile!(4),
+        3 => tile!(3),
+        2 => tile!(2),
+        _ => tile!(1),
+    }
+    let lo = if cols >= 16 { 0xffffu16 } else { (1u32 << cols) as u16 - 1 };
+    let hi = if cols >= 32 { 0xffffu16 } else if cols > 16 { (1u32 << (cols - 16)) as u16 - 1 } else { 0 };
+    for (r, a) in acc.iter().enumerate().take(rows) {
+        let o = out.add(r * ldo);
+        _mm512_mask_storeu_ps(o, lo, a[0]);
+        if hi != 0 {
+            _mm512_mask_storeu_ps(o.add(16), hi, a[1]);
+        }
+    }
+}
+
+#[cfg(not(target_arch = "x86_64"))]
+#[allow(clippy::too_many_arguments)]
+unsafe fn kernel(
+    _x: &[f32],
+    _k: usize,
+    _rows: usize,
+    _panel: &[f32],
+    _bias: &[f32],
+    _out: *mut f32,
+    _ldo: usize,
+    _cols: usize,
+) {
+    unreachable!("PackedLinear is only used where PackedLinear::supported() is true")
+}
+
+/// [`PackedLinear`] as a candle op (no backward: inference only). Input `[.., k]` contiguous;
+/// output `[.., n]`.
+pub struct PackedMatmul<'a>(pub &'a PackedLinear);
+
+impl CustomOp1 for PackedMatmul<'_> {
+    fn name(&self) -> &'static str {
+        "packed-linear"
+    }
+
+    fn cpu_fwd(&self, storage: &CpuStorage, layout: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = match storage {
+            CpuStorage::F32(v) => v,
+            _ => candle_core::bail!("packed linear: expected f32 input"),
+        };
+        let dims = layout.shape().dims();
+        let k = dims[dims.len() - 1];
+        if k != self.0.k {
+            candle_core::bail!("packed linear: expected input width {}, got {k}", self.0.k);
+        }
+        let m = layout.shape().elem_count() / k.max(1);
+        let xs: &[f32] = match layout.contiguous_offsets() {
+            Some((a, b)) => &x[a..b],
+            None => candle_core::bail!("packed linear: expected a contiguous input"),
+        };
+        let mut out = vec![0f32; m * self.0.n];
+        self.0.forward(xs, m, &mut out);
+        let mut out_dims = dims.to_vec();
+        let last = out_dims.len() - 1;
+        out_dims[last] = self.0.n;
+        Ok((CpuStorage::F32(out), Shape::from(out_dims)))
+    }
+}

@@ -1,0 +1,387 @@
+//! [`Navigator`]: a loaded model for no-grad inference over many concurrent episodes.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::config::ModelConfig;
+use crate::error::{ModelError, Result};
+use crate::model::{angle_tensor, GrvlnBert, LanguageBatch, StepBatch};
+use crate::nn::Mode;
+use crate::tokenizer::InstructionTokenizer;
+use crate::weights::{
+    self, ModelMetadata, StoragePrecision, CONFIG_FILE, METADATA_FILE, TOKENIZER_FILE, WEIGHTS_FILE,
+};
+
+/// What an episode keeps from its instruction: X, s_0 and every layer's keys/values of X's
+/// language rows. Immutable for the episode; cheap to share (`Arc`-backed tensors).
+#[derive(Clone, Debug)]
+pub struct InstructionCache {
+    token_ids: Vec<u32>,
+    initial_state: Vec<f32>,
+    hidden_size: usize,
+    layers: usize,
+    language: LanguageBatch,
+}
+
+impl InstructionCache {
+    /// The instruction's token ids (`[CLS] .. [SEP]`).
+    pub fn token_ids(&self) -> &[u32] {
+        &self.token_ids
+    }
+
+    /// s_0, X's `[CLS]` row (length H).
+    pub fn initial_state(&self) -> Vec<f32> {
+        self.initial_state.clone()
+    }
+
+    /// Number of tokens, `[CLS]` and `[SEP]` included.
+    pub fn num_tokens(&self) -> usize {
+        self.token_ids.len()
+    }
+
+    /// Bytes held by the cached tensors (X rows, s_0 and per-layer keys/values).
+    pub fn memory_bytes(&self) -> usize {
+        let rows = self.num_tokens() - 1;
+        let floats = rows * self.hidden_size * (1 + 2 * self.layers) + 2 * self.hidden_size + rows;
+        floats * std::mem::size_of::<f32>() + self.token_ids.len() * std::mem::size_of::<u32>()
+    }
+
+    /// The tensors, as a single-episode [`LanguageBatch`].
+    pub fn language(&self) -> &LanguageBatch {
+        &self.language
+    }
+}
+
+/// One episode's input to a step.
+#[derive(Clone, Copy, Debug)]
+pub struct StepInput<'a> {
+    /// The episode's instruction cache.
+    pub instruction: &'a InstructionCache,
+    /// Current state s_t (length H); s_0 is [`InstructionCache::initial_state`].
+    pub state: &'a [f32],
+    /// Agent heading, radians.
+    pub heading: f32,
+    /// Agent elevation, radians.
+    pub elevation: f32,
+    /// Navigable candidates (may be empty: STOP is then the only choice).
+    pub candidates: &'a [CandidateInput<'a>],
+}
+
+/// One navigable candidate.
+#[derive(Clone, Copy, Debug)]
+pub struct CandidateInput<'a> {
+    /// Visual feature (D floats) of the panorama view the candidate lies in.
+    pub feature: &'a [f32],
+    /// Heading relative to the agent's heading, radians.
+    pub heading: f32,
+    /// Elevation, radians.
+    pub elevation: f32,
+}
+
+/// One episode's output of a step.
+#[derive(Clone, Debug, PartialEq)]
+pub struct StepOutput {
+    /// Logits over the candidates and STOP (STOP last).
+    pub logits: Vec<f32>,
+    /// Probabilities over the candidates and STOP (STOP last), summing to 1.
+    pub probabilities: Vec<f32>,
+    /// New state s_{t+1} (length H).
+    pub state: Vec<f32>,
+    /// Head-averaged attention of the state over the instruction, one value per token; the
+    /// `[CLS]` position (replaced by the state in the step) is 0.
+    pub language_attention: Vec<f32>,
+}
+
+/// A loaded GRVLN-BERT model for no-grad inference. `Send + Sync`: share it behind an `Arc`.
+#[derive(Debug)]
+pub struct Navigator {
+    model: GrvlnBert,
+    tensors: HashMap<String, Tensor>,
+    config: ModelConfig,
+    tokenizer: InstructionTokenizer,
+    metadata: ModelMetadata,
+    checksum: String,
+    device: Device,
+}
+
+fn check_finite(field: &str, values: &[f32]) -> Result<()> {
+    match values.iter().position(|v| !v.is_finite()) {
+        Some(index) => Err(ModelError::NonFinite {
+            field: field.to_string(),
+            index,
+            value: values[index],
+        }),
+        None => Ok(()),
+    }
+}
+
+fn check_angle(field: &str, v: f32) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ModelError::InvalidInput {
+            field: field.to_string(),
+            message: format!("expected a finite angle in radians, got {v}"),
+        })
+    }
+}
+
+impl Navigator {
+    /// Loads a model directory: `config.json`, `model.safetensors`, `tokenizer.json`,
+    /// `metadata.json`.
+    pub fn load(dir: &Path) -> Result<Self> {
+        let config = ModelConfig::load(&dir.join(CONFIG_FILE))?;
+        let tokenizer = InstructionTokenizer::from_file(
+            &dir.join(TOKENIZER_FILE),
+            config.max_instruction_tokens,
+        )?;
+        if tokenizer.vocab_size() > config.vocab_size {
+            return Err(ModelError::Config(format!(
+                "{}: tokenizer has {} tokens but the model's vocab_size is {}",
+                dir.join(TOKENIZER_FILE).display(),
+                tokenizer.vocab_size(),
+                config.vocab_size
+            )));
+        }
+        let metadata: ModelMetadata = weights::read_json(&dir.join(METADATA_FILE))?;
+        let path = dir.join(WEIGHTS_FILE);
+        let bytes = std::fs::read(&path).map_err(|e| ModelError::io(&path, e))?;
+        let checksum = weights::sha256_hex(&bytes);
+        let device = Device::Cpu;
+        let tensors = weights::tensors_from_safetensors(&path, &bytes, &device)?;
+        drop(bytes);
+        Self::from_parts(config, tokenizer, metadata, tensors, checksum)
+    }
+
+    /// Builds a navigator from in-memory parts (`checksum` is reported as given).
+    pub fn from_parts(
+        config: ModelConfig,
+        tokenizer: InstructionTokenizer,
+        metadata: ModelMetadata,
+        tensors: HashMap<String, Tensor>,
+        checksum: String,
+    ) -> Result<Self> {
+        let device = Device::Cpu;
+        let model =
+            weights::model_from_tensors(Path::new(WEIGHTS_FILE), &tensors, &config, &device)?;
+        Ok(Navigator {
+            model,
+            tensors,
+            config,
+            tokenizer,
+            metadata,
+            checksum,
+            device,
+        })
+    }
+
+    /// Writes the model to a directory (f32 weights); returns the new weights' sha256.
+    pub fn save(&self, dir: &Path, precision: StoragePrecision) -> Result<String> {
+        weights::save_model_dir(
+            dir,
+            &self.config,
+            &self.tokenizer,
+            &self.metadata,
+            &self.tensors,
+            precision,
+        )
+    }
+
+    /// The bundled untrained default model, `<repo>/models/default`.
+    pub fn bundled_dir() -> PathBuf {
+        Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("..")
+            .join("..")
+            .join("models")
+            .join("default")
+    }
+
+    /// The configuration.
+    pub fn config(&self) -> &ModelConfig {
+        &self.config
+    }
+
+    /// The tokenizer.
+    pub fn tokenizer(&self) -> &InstructionTokenizer {
+        &self.tokenizer
+    }
+
+    /// The metadata.
+    pub fn metadata(&self) -> &ModelMetadata {
+        &self.metadata
+    }
+
+    /// Hex sha256 of `model.safetensors`.
+    pub fn checksum(&self) -> &str {
+        &self.checksum
+    }
+
+    /// The underlying network (tensor-level API).
+    pub fn model(&self) -> &GrvlnBert {
+        &self.model
+    }
+
+    /// The named weights.
+    pub fn tensors(&self) -> &HashMap<String, Tensor> {
+        &self.tensors
+    }
+
+    /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
+    /// layer's keys/values of X's language rows.
+    pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
+        let n = token_ids.len();
+        if n < 3 {
+            return Err(ModelError::Shape {
+                field: "token_ids".into(),
+                expected: "at least 3 tokens ([CLS] word [SEP])".into(),
+                got: format!("{n}"),
+            });
+        }
+        if n > self.config.max_position_embeddings {
+            return Err(ModelError::Shape {
+                field: "token_ids".into(),
+                expected: format!("at most {} tokens", self.config.max_position_embeddings),
+                got: format!("{n}"),
+            });
+        }
+        if let Some((i, id)) = token_ids
+            .iter()
+            .enumerate()
+            .find(|(_, &id)| id as usize >= self.config.vocab_size)
+        {
+            return Err(ModelError::InvalidInput {
+                field: format!("token_ids[{i}]"),
+                message: format!(
+                    "expected an id below vocab_size {}, got {id}",
+                    self.config.vocab_size
+                ),
+            });
+        }
+        let ids = Tensor::from_slice(token_ids, (1, n), &self.device)?;
+        let language = self.model.encode_language(&ids, None, Mode::INFERENCE)?;
+        let initial_state = language.initial_state.flatten_all()?.to_vec1::<f32>()?;
+        Ok(InstructionCache {
+            token_ids: token_ids.to_vec(),
+            initial_state,
+            hidden_size: self.config.hidden_size,
+            layers: self.config.num_hidden_layers,
+            language,
+        })
+    }
+
+    /// Checks one step input (field names like `candidates[3].feature`).
+    pub fn validate_step_input(&self, input: &StepInput<'_>) -> Result<()> {
+        let h = self.config.hidden_size;
+        let d = self.config.visual_feature_size;
+        if input.instruction.hidden_size != h
+            || input.instruction.layers != self.config.num_hidden_layers
+        {
+            return Err(ModelError::InvalidInput {
+                field: "instruction".into(),
+                message: format!(
+                    "cache was made by a different model (hidden {} x {} layers, expected {h} x {})",
+                    input.instruction.hidden_size, input.instruction.layers, self.config.num_hidden_layers
+                ),
+            });
+        }
+        if input.state.len() != h {
+            return Err(ModelError::Shape {
+                field: "state".into(),
+                expected: format!("{h} floats (hidden size)"),
+                got: format!("{}", input.state.len()),
+            });
+        }
+        check_finite("state", input.state)?;
+        check_angle("heading", input.heading)?;
+        check_angle("elevation", input.elevation)?;
+        for (j, c) in input.candidates.iter().enumerate() {
+            let field = format!("candidates[{j}].feature");
+            if c.feature.len() != d {
+                return Err(ModelError::Shape {
+                    field,
+                    expected: format!("{d} floats (visual feature size)"),
+                    got: format!("{}", c.feature.len()),
+                });
+            }
+            check_finite(&field, c.feature)?;
+            check_angle(&format!("candidates[{j}].heading"), c.heading)?;
+            check_angle(&format!("candidates[{j}].elevation"), c.elevation)?;
+        }
+        Ok(())
+    }
+
+    /// One batched step over episodes with different instruction lengths and candidate counts.
+    pub fn step(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
+        if batch.is_empty() {
+            return Ok(Vec::new());
+        }
+        for (i, input) in batch.iter().enumerate() {
+            self.validate_step_input(input)
+                .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
+        }
+        let cfg = &self.config;
+        let (h, d, a) = (
+            cfg.hidden_size,
+            cfg.visual_feature_size,
+            cfg.angle_feature_size,
+        );
+        let b = batch.len();
+        let c_max = batch.iter().map(|x| x.candidates.len()).max().unwrap_or(0) + 1;
+        let width = d + a;
+        let mut cand = vec![0f32; b * c_max * width];
+        let mut valid = vec![0f32; b * c_max];
+        let mut state = Vec::with_capacity(b * h);
+        let mut agent = Vec::with_capacity(b);
+        for (i, input) in batch.iter().enumerate() {
+            state.extend_from_slice(input.state);
+            agent.push((input.heading, input.elevation));
+            for (j, c) in input.candidates.iter().enumerate() {
+                let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
+                row[..d].copy_from_slice(c.feature);
+                row[d..].copy_from_slice(&crate::nn::angle_feature(c.heading, c.elevation, a));
+            }
+            // Candidates and STOP (row `len`, all zero) are valid.
+            for v in &mut valid[i * c_max..i * c_max + input.candidates.len() + 1] {
+                *v = 1.0;
+            }
+        }
+        let dev = &self.device;
+        let state = Tensor::from_vec(state, (b, h), dev)?;
+        let agent_angle = angle_tensor(&agent, a, dev)?;
+        let candidates = Tensor::from_vec(cand, (b, c_max, width), dev)?;
+        let candidate_valid = Tensor::from_vec(valid, (b, c_max), dev)?;
+        let parts: Vec<&LanguageBatch> = batch.iter().map(|x| &x.instruction.language).collect();
+        let language = LanguageBatch::concat(&parts)?;
+        let out = self.model.step(
+            &StepBatch {
+                language: &language,
+                state: &state,
+                agent_angle: &agent_angle,
+                candidates: &candidates,
+                candidate_valid: &candidate_valid,
+            },
+            Mode::INFERENCE,
+        )?;
+        let logits = out.logits.to_dtype(DType::F32)?.to_vec2::<f32>()?;
+        let probs = out.probabilities.to_vec2::<f32>()?;
+        let states = out.state.to_vec2::<f32>()?;
+        let lang_att = out.language_attention.to_vec2::<f32>()?;
+        let mut results = Vec::with_capacity(b);
+        for (i, input) in batch.iter().enumerate() {
+            let k = input.candidates.len() + 1;
+            let rows = input.instruction.num_tokens() - 1;
+            let mut attention = Vec::with_capacity(rows + 1);
+            attention.push(0.0);
+            attention.extend_from_slice(&lang_att[i][..rows]);
+            results.push(StepOutput {
+                logits: logits[i][..k].to_vec(),
+                probabilities: probs[i][..k].to_vec(),
+                state: states[i].clone(),
+                language_attention: attention,
+            });
+        }
+        Ok(results)
+    }
+}

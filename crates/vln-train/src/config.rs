@@ -1,0 +1,333 @@
+//! Training hyper-parameters, saved with every checkpoint (`training.json`).
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// What the loss is made of.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "kebab-case")]
+pub enum TrainMode {
+    /// Imitation learning only.
+    Il,
+    /// Reinforcement learning only.
+    Rl,
+    /// `L = L_RL + lambda_IL * L_IL` (the seed's eq. 15).
+    IlRl,
+}
+
+impl std::str::FromStr for TrainMode {
+    type Err = TrainError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "il" => Ok(TrainMode::Il),
+            "rl" => Ok(TrainMode::Rl),
+            "il+rl" | "il-rl" => Ok(TrainMode::IlRl),
+            other => Err(TrainError::Config(format!(
+                "mode: expected il, rl or il+rl, got {other:?}"
+            ))),
+        }
+    }
+}
+
+impl TrainMode {
+    /// Whether the imitation loss is part of the objective.
+    pub fn uses_il(self) -> bool {
+        matches!(self, TrainMode::Il | TrainMode::IlRl)
+    }
+
+    /// Whether the reinforcement loss is part of the objective.
+    pub fn uses_rl(self) -> bool {
+        matches!(self, TrainMode::Rl | TrainMode::IlRl)
+    }
+
+    /// `il`, `rl` or `il+rl`.
+    pub fn name(self) -> &'static str {
+        match self {
+            TrainMode::Il => "il",
+            TrainMode::Rl => "rl",
+            TrainMode::IlRl => "il+rl",
+        }
+    }
+}
+
+/// The reinforcement-learning algorithm.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Algorithm {
+    /// Proximal policy optimisation: clipped surrogate over several epochs per batch.
+    Ppo,
+    /// Advantage actor-critic: one unclipped policy-gradient update per batch.
+    A2c,
+}
+
+impl std::str::FromStr for Algorithm {
+    type Err = TrainError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "ppo" => Ok(Algorithm::Ppo),
+            "a2c" => Ok(Algorithm::A2c),
+            other => Err(TrainError::Config(format!(
+                "rl-algorithm: expected ppo or a2c, got {other:?}"
+            ))),
+        }
+    }
+}
+
+/// Which action the agent takes during the imitation rollout (the label is always the expert's).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Feedback {
+    /// Teacher forcing: the agent follows the expert.
+    Teacher,
+    /// Student forcing: the agent samples its own action; the label is the expert's next hop
+    /// from wherever it is.
+    Sample,
+    /// Alternate: teacher forcing on even iterations, sampling on odd ones.
+    Mixed,
+}
+
+impl std::str::FromStr for Feedback {
+    type Err = TrainError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "teacher" => Ok(Feedback::Teacher),
+            "sample" => Ok(Feedback::Sample),
+            "mixed" => Ok(Feedback::Mixed),
+            other => Err(TrainError::Config(format!(
+                "il-feedback: expected teacher, sample or mixed, got {other:?}"
+            ))),
+        }
+    }
+}
+
+/// Learning-rate schedule over the iterations, after a linear warm-up.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Schedule {
+    /// Constant after warm-up.
+    Constant,
+    /// Linear decay to 10% of the peak.
+    Linear,
+    /// Cosine decay to 10% of the peak.
+    Cosine,
+}
+
+impl std::str::FromStr for Schedule {
+    type Err = TrainError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "constant" => Ok(Schedule::Constant),
+            "linear" => Ok(Schedule::Linear),
+            "cosine" => Ok(Schedule::Cosine),
+            other => Err(TrainError::Config(format!(
+                "schedule: expected constant, linear or cosine, got {other:?}"
+            ))),
+        }
+    }
+}
+
+/// Every training setting.
+#[derive(Clone, Debug, PartialEq, Serialize, Deserialize)]
+pub struct TrainConfig {
+    /// IL, RL or both.
+    pub mode: TrainMode,
+    /// PPO or A2C for the RL part.
+    pub algorithm: Algorithm,
+    /// Imitation rollout feedback.
+    pub il_feedback: Feedback,
+    /// Weight of the imitation loss in `il+rl` mode.
+    pub il_lambda: f64,
+    /// Optimiser updates (iterations; one batch of episodes each).
+    pub iterations: usize,
+    /// Episodes per batch.
+    pub batch_size: usize,
+    /// Peak learning rate.
+    pub learning_rate: f64,
+    /// Warm-up iterations (linear from 0).
+    pub warmup: usize,
+    /// Schedule after warm-up.
+    pub schedule: Schedule,
+    /// AdamW weight decay.
+    pub weight_decay: f64,
+    /// Clip the global gradient norm to this (0: no clipping).
+    pub grad_clip: f64,
+    /// Most actions per episode (moves and STOP); an agent still walking then is stopped.
+    pub max_steps: usize,
+    /// Dropout on the visual part of candidate features, drawn from the trainer's seeded RNG.
+    pub feature_dropout: f64,
+    /// Also apply the model's own hidden/attention dropout (candle's unseeded RNG: training
+    /// is then no longer bit-for-bit reproducible).
+    pub model_dropout: bool,
+    /// Seed of episode order, feature dropout, sampling and initialisation.
+    pub seed: u64,
+    /// Share of the training episodes used (the data-scarcity ablation), taken by path.
+    pub train_fraction: f64,
+    /// Discount factor of the RL returns.
+    pub gamma: f64,
+    /// GAE lambda.
+    pub gae_lambda: f64,
+    /// PPO clip range epsilon.
+    pub ppo_clip: f64,
+    /// PPO epochs over each collected batch.
+    pub ppo_epochs: usize,
+    /// Weight of the critic's squared error.
+    pub value_coef: f64,
+    /// Weight of the entropy bonus.
+    pub entropy_coef: f64,
+    /// Add nDTW shaping to the reward.
+    pub ndtw_reward: bool,
+    /// Evaluate (and maybe keep the best checkpoint) every this many iterations (0: only at
+    /// the end).
+    pub eval_every: usize,
+    /// Evaluate on at most this many episodes per split during training (0: all).
+    pub eval_episodes: usize,
+}
+
+impl Default for TrainConfig {
+    fn default() -> Self {
+        TrainConfig {
+            mode: TrainMode::Il,
+            algorithm: Algorithm::Ppo,
+            il_feedback: Feedback::Mixed,
+            il_lambda: 0.2,
+            iterations: 1000,
+            batch_size: 32,
+            learning_rate: 3e-4,
+            warmup: 50,
+            schedule: Schedule::Cosine,
+            weight_decay: 0.01,
+            grad_clip: 5.0,
+            max_steps: 15,
+            feature_dropout: 0.4,
+            model_dropout: false,
+            seed: 0,
+            train_fraction: 1.0,
+            gamma: 0.9,
+            gae_lambda: 0.95,
+            ppo_clip: 0.2,
+            ppo_epochs: 2,
+            value_coef: 0.5,
+            entropy_coef: 0.01,
+            ndtw_reward: false,
+            eval_every: 200,
+            eval_episodes: 300,
+        }
+    }
+}
+
+impl TrainConfig {
+    /// Checks the settings, naming the one at fault.
+    pub fn validate(&self) -> Result<()> {
+        let bad = |m: String| Err(TrainError::Config(m));
+        if self.batch_size == 0 {
+            return bad("batch-size: expected a positive number, got 0".into());
+        }
+        if self.max_steps == 0 {
+            return bad("max-steps: expected a positive number, got 0".into());
+        }
+        if !(self.learning_rate.is_finite() && self.learning_rate > 0.0) {
+            return bad(format!(
+                "learning-rate: expected a positive number, got {}",
+                self.learning_rate
+            ));
+        }
+        if !(0.0..1.0).contains(&self.feature_dropout) {
+            return bad(format!(
+                "feature-dropout: expected a probability in [0, 1), got {}",
+                self.feature_dropout
+            ));
+        }
+        if !(self.train_fraction > 0.0 && self.train_fraction <= 1.0) {
+            return bad(format!(
+                "train-fraction: expected a share in (0, 1], got {}",
+                self.train_fraction
+            ));
+        }
+        for (name, v) in [("gamma", self.gamma), ("gae-lambda", self.gae_lambda)] {
+            if !(0.0..=1.0).contains(&v) {
+                return bad(format!("{name}: expected a number in [0, 1], got {v}"));
+            }
+        }
+        if !(self.ppo_clip > 0.0 && self.ppo_clip < 1.0) {
+            return bad(format!(
+                "ppo-clip: expected a number in (0, 1), got {}",
+                self.ppo_clip
+            ));
+        }
+        if self.ppo_epochs == 0 {
+            return bad("ppo-epochs: expected a positive number, got 0".into());
+        }
+        for (name, v) in [
+            ("il-lambda", self.il_lambda),
+            ("value-coef", self.value_coef),
+            ("entropy-coef", self.entropy_coef),
+            ("weight-decay", self.weight_decay),
+            ("grad-clip", self.grad_clip),
+        ] {
+            if !(v.is_finite() && v >= 0.0) {
+                return bad(format!("{name}: expected a non-negative number, got {v}"));
+            }
+        }
+        Ok(())
+    }
+
+    /// The learning rate at an iteration (0-based): linear warm-up, then the schedule down to
+    /// 10% of the peak at the last iteration.
+    pub fn learning_rate_at(&self, iteration: usize) -> f64 {
+        let peak = self.learning_rate;
+        if iteration < self.warmup {
+            return peak * (iteration + 1) as f64 / self.warmup as f64;
+        }
+        let span = self.iterations.saturating_sub(self.warmup).max(1) as f64;
+        let progress = ((iteration - self.warmup) as f64 / span).min(1.0);
+        let floor = 0.1 * peak;
+        match self.schedule {
+            Schedule::Constant => peak,
+            Schedule::Linear => peak - (peak - floor) * progress,
+            Schedule::Cosine => {
+                floor + (peak - floor) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn schedule_warms_up_then_decays_to_a_tenth() {
+        let cfg = TrainConfig {
+            iterations: 110,
+            warmup: 10,
+            learning_rate: 1.0,
+            schedule: Schedule::Linear,
+            ..TrainConfig::default()
+        };
+        assert!((cfg.learning_rate_at(0) - 0.1).abs() < 1e-12);
+        assert!((cfg.learning_rate_at(9) - 1.0).abs() < 1e-12);
+        assert!((cfg.learning_rate_at(10) - 1.0).abs() < 1e-12);
+        // Half way through the decay: 1 - 0.9 * 0.5.
+        assert!((cfg.learning_rate_at(60) - 0.55).abs() < 1e-12);
+        assert!((cfg.learning_rate_at(110) - 0.1).abs() < 1e-12);
+        let cos = TrainConfig {
+            schedule: Schedule::Cosine,
+            ..cfg.clone()
+        };
+        assert!((cos.learning_rate_at(60) - 0.55).abs() < 1e-12);
+        assert!((cos.learning_rate_at(110) - 0.1).abs() < 1e-12);
+    }
+
+    #[test]
+    fn invalid_settings_name_the_field() {
+        let cfg = TrainConfig {
+            feature_dropout: 1.0,
+            ..TrainConfig::default()
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("feature-dropout"), "{e}");
+        assert!("il+rl".parse::<TrainMode>().unwrap() == TrainMode::IlRl);
+        assert!("xx".parse::<TrainMode>().is_err());
+    }
+}

@@ -1,0 +1,91 @@
+//! Greedy evaluation on a split, in-process, with the environment's metric code; trajectories
+//! in R2R submission format.
+
+use rand::SeedableRng;
+use serde::Serialize;
+use vln_env::{score_episode, EpisodeScore, Summary, TrajectoryEntry};
+use vln_model::{GrvlnBert, Mode};
+
+use crate::data::{Dataset, EpisodeData};
+use crate::error::Result;
+use crate::rollout::{rollout, Driver, RolloutOptions};
+
+/// The result of evaluating a split.
+#[derive(Clone, Debug, Serialize)]
+pub struct Evaluation {
+    /// The split.
+    pub split: String,
+    /// Mean metrics over every episode.
+    pub summary: Summary,
+    /// Mean metrics over the history-dependent episodes, when the data marks them.
+    pub memory: Option<Summary>,
+    /// Per-episode scores (instr_id, score), in episode order.
+    #[serde(skip)]
+    pub scores: Vec<(String, EpisodeScore)>,
+    /// The walked trajectories, in episode order.
+    #[serde(skip)]
+    pub trajectories: Vec<TrajectoryEntry>,
+}
+
+/// Walks every episode greedily (most probable action, no dropout) in batches and scores it.
+/// `limit` keeps only the first that many episodes (0: all).
+pub fn evaluate(
+    model: &GrvlnBert,
+    data: &Dataset,
+    split: &str,
+    batch_size: usize,
+    max_steps: usize,
+    limit: usize,
+) -> Result<Evaluation> {
+    let episodes = data.split(split)?;
+    let episodes = if limit > 0 && limit < episodes.len() {
+        &episodes[..limit]
+    } else {
+        episodes
+    };
+    let options = RolloutOptions {
+        max_steps,
+        feature_dropout: 0.0,
+        mode: Mode::INFERENCE,
+    };
+    // Greedy rollouts draw no random numbers; the generator only satisfies the signature.
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let mut scores = Vec::with_capacity(episodes.len());
+    let mut trajectories = Vec::with_capacity(episodes.len());
+    for chunk in episodes.chunks(batch_size.max(1)) {
+        let batch: Vec<&EpisodeData> = chunk.iter().collect();
+        let ro = rollout(model, data, &batch, Driver::Argmax, options, &mut rng)?;
+        for (agent, ep) in ro.agents.iter().zip(&batch) {
+            let graph = data.graph(ep)?;
+            scores.push((
+                ep.episode.instr_id.clone(),
+                score_episode(graph, &ep.reference, &agent.path),
+            ));
+            trajectories.push(agent.entry(ep, data)?);
+        }
+    }
+    let all: Vec<EpisodeScore> = scores.iter().map(|(_, s)| *s).collect();
+    let memory = data.memory_ids.get(split).and_then(|ids| {
+        let sel: Vec<EpisodeScore> = scores
+            .iter()
+            .filter(|(id, _)| ids.contains(id))
+            .map(|(_, s)| *s)
+            .collect();
+        (!sel.is_empty()).then(|| Summary::from_scores(&sel))
+    });
+    Ok(Evaluation {
+        split: split.to_string(),
+        summary: Summary::from_scores(&all),
+        memory,
+        scores,
+        trajectories,
+    })
+}
+
+/// One line of metrics: `TL NE OSR SR SPL nDTW SDTW` with the episode count.
+pub fn format_summary(s: &Summary) -> String {
+    format!(
+        "TL {:.2}  NE {:.2}  OSR {:.3}  SR {:.3}  SPL {:.3}  nDTW {:.3}  SDTW {:.3}  ({} episodes)",
+        s.tl, s.ne, s.osr, s.sr, s.spl, s.ndtw, s.sdtw, s.episodes
+    )
+}

@@ -1,0 +1,209 @@
+//! Tensors of a batched step: padded instruction tokens, the language rows of the agents still
+//! walking, and the candidate/angle inputs of their observations.
+
+use candle_core::{DType, Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+use vln_env::Candidate;
+use vln_model::{angle_feature, LanguageBatch};
+
+use crate::error::{Result, TrainError};
+
+/// Padded token ids `[B, T]` (u32, 0 as padding) and their 0/1 validity `[B, T]` (f32).
+pub fn token_batch(seqs: &[&[u32]], device: &Device) -> Result<(Tensor, Tensor)> {
+    let b = seqs.len();
+    let t = seqs.iter().map(|s| s.len()).max().unwrap_or(0);
+    if b == 0 || t < 2 {
+        return Err(TrainError::Data(
+            "a batch needs at least one instruction of two or more tokens".into(),
+        ));
+    }
+    let mut ids = vec![0u32; b * t];
+    let mut valid = vec![0f32; b * t];
+    for (i, s) in seqs.iter().enumerate() {
+        ids[i * t..i * t + s.len()].copy_from_slice(s);
+        valid[i * t..i * t + s.len()].fill(1.0);
+    }
+    Ok((
+        Tensor::from_vec(ids, (b, t), device)?,
+        Tensor::from_vec(valid, (b, t), device)?,
+    ))
+}
+
+/// The rows `index` (positions in the batch) of a language batch; the whole batch is returned
+/// as is when `index` is `0..B`. Differentiable (index_select).
+pub fn select_language(lang: &LanguageBatch, index: &[usize]) -> Result<LanguageBatch> {
+    let b = lang.len();
+    if index.len() == b && index.iter().enumerate().all(|(i, &j)| i == j) {
+        return Ok(lang.clone());
+    }
+    let idx: Vec<u32> = index.iter().map(|&i| i as u32).collect();
+    let idx = Tensor::from_vec(idx, index.len(), lang.rows.device())?;
+    let sel = |t: &Tensor| t.index_select(&idx, 0);
+    let kv = lang
+        .kv
+        .iter()
+        .map(|kv| {
+            Ok(vln_model::bert::LayerKv {
+                keys_t: sel(&kv.keys_t)?,
+                values: sel(&kv.values)?,
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Ok(LanguageBatch {
+        rows: sel(&lang.rows)?,
+        valid: sel(&lang.valid)?,
+        mask: sel(&lang.mask)?,
+        initial_state: sel(&lang.initial_state)?,
+        kv,
+    })
+}
+
+/// One agent's observation: the panorama (36 x D, view-major), the candidates and the agent's
+/// heading and elevation.
+#[derive(Clone, Copy, Debug)]
+pub struct ObservationRef<'a> {
+    /// The 36 x D panorama features.
+    pub panorama: &'a [f32],
+    /// Navigable candidates (STOP is added after them).
+    pub candidates: &'a [Candidate],
+    /// Absolute heading, radians.
+    pub heading: f64,
+    /// Elevation, radians.
+    pub elevation: f64,
+}
+
+/// The step tensors of a set of observations.
+#[derive(Clone, Debug)]
+pub struct StepTensors {
+    /// Agent angle features `[n, A]`.
+    pub agent_angle: Tensor,
+    /// Candidate inputs `[n, C, D + A]` (STOP row zero).
+    pub candidates: Tensor,
+    /// 1 for candidates and STOP, 0 for padding `[n, C]`.
+    pub valid: Tensor,
+}
+
+/// Builds the step tensors exactly as the server does from a client's observation: each
+/// candidate takes the feature of its view and the angle feature of its relative heading and
+/// elevation; STOP is an all-zero row after the candidates. With `dropout = Some((rng, p))`
+/// the visual part is dropped (and rescaled by 1/(1-p)) element-wise from the seeded RNG.
+pub fn step_tensors(
+    observations: &[ObservationRef<'_>],
+    dim: usize,
+    angle_size: usize,
+    mut dropout: Option<(&mut ChaCha8Rng, f64)>,
+    device: &Device,
+) -> Result<StepTensors> {
+    let n = observations.len();
+    let c_max = observations
+        .iter()
+        .map(|o| o.candidates.len())
+        .max()
+        .unwrap_or(0)
+        + 1;
+    let width = dim + angle_size;
+    let mut cand = vec![0f32; n * c_max * width];
+    let mut valid = vec![0f32; n * c_max];
+    let mut agent = Vec::with_capacity(n * angle_size);
+    for (i, o) in observations.iter().enumerate() {
+        if o.panorama.len() != vln_env::VIEWS * dim {
+            return Err(TrainError::Features(format!(
+                "panorama of {} floats, expected {} (36 x {dim})",
+                o.panorama.len(),
+                vln_env::VIEWS * dim
+            )));
+        }
+        agent.extend(angle_feature(o.heading as f32, o.elevation as f32, angle_size));
+        for (j, c) in o.candidates.iter().enumerate() {
+            let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
+            let view = &o.panorama[c.view_index * dim..(c.view_index + 1) * dim];
+            match dropout.as_mut() {
+                Some((rng, p)) if *p > 0.0 => {
+                    let keep = 1.0 / (1.0 - *p) as f32;
+                    for (dst, &src) in row[..dim].iter_mut().zip(view) {
+                        *dst = if rng.random::<f64>() < *p { 0.0 } else { src * keep };
+                    }
+                }
+                _ => row[..dim].copy_from_slice(view),
+            }
+            row[dim..].copy_from_slice(&angle_feature(
+                c.heading as f32,
+                c.elevation as f32,
+                angle_size,
+            ));
+        }
+        valid[i * c_max..i * c_max + o.candidates.len() + 1].fill(1.0);
+    }
+    Ok(StepTensors {
+        agent_angle: Tensor::from_vec(agent, (n, angle_size), device)?,
+        candidates: Tensor::from_vec(cand, (n, c_max, width), device)?,
+        valid: Tensor::from_vec(valid, (n, c_max), device)?,
+    })
+}
+
+/// The 0/1 validity `[n, C]` as a u8 mask tensor.
+pub fn valid_mask(valid: &Tensor) -> Result<Tensor> {
+    Ok(valid.ne(0f32)?.to_dtype(DType::U8)?)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn token_batch_pads_with_zero_and_marks_validity() {
+        let (ids, valid) = token_batch(&[&[101, 5, 102], &[101, 102]], &Device::Cpu).unwrap();
+        assert_eq!(
+            ids.to_vec2::<u32>().unwrap(),
+            vec![vec![101, 5, 102], vec![101, 102, 0]]
+        );
+        assert_eq!(
+            valid.to_vec2::<f32>().unwrap(),
+            vec![vec![1., 1., 1.], vec![1., 1., 0.]]
+        );
+    }
+
+    #[test]
+    fn step_tensors_place_views_angles_and_stop() {
+        let dim = 2;
+        let panorama: Vec<f32> = (0..36 * dim).map(|i| i as f32).collect();
+        let cands = vec![Candidate {
+            viewpoint: 1,
+            viewpoint_id: "b".into(),
+            view_index: 13,
+            heading: 0.5,
+            elevation: 0.0,
+            distance: 2.0,
+        }];
+        let obs = [
+            ObservationRef {
+                panorama: &panorama,
+                candidates: &cands,
+                heading: 1.0,
+                elevation: 0.0,
+            },
+            ObservationRef {
+                panorama: &panorama,
+                candidates: &[],
+                heading: 0.0,
+                elevation: 0.0,
+            },
+        ];
+        let t = step_tensors(&obs, dim, 4, None, &Device::Cpu).unwrap();
+        let c = t.candidates.to_vec3::<f32>().unwrap();
+        // Candidate 0 of agent 0: view 13's features, then [sin .5, cos .5, sin 0, cos 0].
+        assert_eq!(&c[0][0][..2], &[26.0, 27.0]);
+        assert!((c[0][0][2] - 0.5f32.sin()).abs() < 1e-6);
+        assert!((c[0][0][3] - 0.5f32.cos()).abs() < 1e-6);
+        assert_eq!(c[0][0][5], 1.0);
+        // STOP rows are zero; agent 1 has STOP at row 0 and padding at row 1.
+        assert!(c[0][1].iter().all(|&v| v == 0.0));
+        assert_eq!(
+            t.valid.to_vec2::<f32>().unwrap(),
+            vec![vec![1., 1.], vec![1., 0.]]
+        );
+        let a = t.agent_angle.to_vec2::<f32>().unwrap();
+        assert!((a[0][0] - 1f32.sin()).abs() < 1e-6);
+    }
+}

@@ -1,0 +1,620 @@
+//! The training loop: batches in a seeded order, IL / RL / IL+RL updates with AdamW, the
+//! learning-rate schedule and gradient clipping, periodic evaluation, the best checkpoint by
+//! the selection split's SPL, curves and a progress bar.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use candle_core::Tensor;
+use candle_nn::{AdamW, Optimizer, ParamsAdamW};
+use indicatif::{ProgressBar, ProgressStyle};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use rand_chacha::ChaCha8Rng;
+use serde_json::json;
+use vln_model::weights::random_tensors;
+use vln_model::{hf, InstructionTokenizer, ModelConfig, ModelMetadata, Mode, StoragePrecision};
+
+use crate::checkpoint::{load_checkpoint, Trainable, TrainerState};
+use crate::config::{Algorithm, Feedback, TrainConfig, TrainMode};
+use crate::curves::{append_jsonl, plot_png, read_jsonl, write_csv, CurvePoint};
+use crate::data::{default_tokenizer, subset_by_path, Dataset, EpisodeData};
+use crate::error::{Result, TrainError};
+use crate::eval::{evaluate, format_summary, Evaluation};
+use crate::imitation::il_loss;
+use crate::optim::clip_grad_norm;
+use crate::ppo::{collect, rl_loss};
+use crate::rollout::{rollout, Driver, RolloutOptions, RolloutTiming};
+
+/// How the weights start.
+#[derive(Clone, Debug, PartialEq)]
+pub enum Init {
+    /// Seeded random initialisation (BERT style).
+    Random,
+    /// The language stream from a Hugging Face BERT directory; the rest random.
+    Language(PathBuf),
+    /// Continue from a checkpoint directory; with `Some(config)`, the checkpoint must have it.
+    Resume(PathBuf, Option<ModelConfig>),
+}
+
+/// The model a run starts from.
+pub struct Prepared {
+    /// The weights to train.
+    pub trainable: Trainable,
+    /// The trainer state when resuming.
+    pub state: Option<TrainerState>,
+    /// How it was initialised (for the metadata).
+    pub initialisation: String,
+}
+
+/// Builds the starting model.
+pub fn prepare(init: &Init, model_config: &ModelConfig, seed: u64) -> Result<Prepared> {
+    let (config, tokenizer, tensors, state, initialisation) = match init {
+        Init::Random => {
+            model_config.validate()?;
+            let tok = default_tokenizer(model_config.max_instruction_tokens)?;
+            let t = random_tensors(model_config, seed, StoragePrecision::F32)?;
+            (model_config.clone(), tok, t, None, "random".to_string())
+        }
+        Init::Language(dir) => {
+            let cfg = hf::language_config(dir, model_config)?;
+            let tok = InstructionTokenizer::from_file(
+                &dir.join("tokenizer.json"),
+                cfg.max_instruction_tokens,
+            )?;
+            let mut t = random_tensors(&cfg, seed, StoragePrecision::F32)?;
+            let src = hf::load_language_tensors(dir, &candle_core::Device::Cpu)?;
+            hf::init_language(&mut t, &src, &dir.join("model.safetensors"))?;
+            let name = dir
+                .file_name()
+                .map(|s| s.to_string_lossy().into_owned())
+                .unwrap_or_else(|| "bert".into());
+            (cfg, tok, t, None, format!("language stream from {name}"))
+        }
+        Init::Resume(dir, expected) => {
+            let ck = load_checkpoint(dir, expected.as_ref())?;
+            let init = ck
+                .metadata
+                .extra
+                .get("initialisation")
+                .and_then(|v| v.as_str())
+                .unwrap_or("checkpoint")
+                .to_string();
+            (ck.config, ck.tokenizer, ck.tensors, ck.state, init)
+        }
+    };
+    if tokenizer.vocab_size() > config.vocab_size {
+        return Err(TrainError::Config(format!(
+            "the tokenizer has {} tokens but vocab_size is {}",
+            tokenizer.vocab_size(),
+            config.vocab_size
+        )));
+    }
+    Ok(Prepared {
+        trainable: Trainable::new(config, tokenizer, tensors)?,
+        state,
+        initialisation,
+    })
+}
+
+/// Where a run writes and how it reports.
+#[derive(Clone, Debug)]
+pub struct RunOptions {
+    /// The best checkpoint (a model directory the server loads).
+    pub out: PathBuf,
+    /// Curves, the last checkpoint (`last/`) and the log of evaluations.
+    pub run_dir: PathBuf,
+    /// Storage precision of the written weights.
+    pub precision: StoragePrecision,
+    /// Show a progress bar.
+    pub progress: bool,
+    /// Log a curve point (and a line to stderr) every this many iterations.
+    pub log_every: usize,
+    /// Model name in the metadata.
+    pub name: String,
+    /// Batch size of evaluation rollouts.
+    pub eval_batch_size: usize,
+}
+
+/// Seconds spent in each part of training.
+#[derive(Clone, Debug, Default, serde::Serialize)]
+pub struct Timings {
+    /// Language passes (training rollouts).
+    pub language: f64,
+    /// Feature reads and input tensors.
+    pub observe: f64,
+    /// Step passes (forward).
+    pub step: f64,
+    /// Losses (log-softmax, critic, bookkeeping).
+    pub loss: f64,
+    /// Backward passes.
+    pub backward: f64,
+    /// Clipping and AdamW.
+    pub optimizer: f64,
+    /// Evaluation and checkpoints.
+    pub evaluation: f64,
+}
+
+impl Timings {
+    fn add_rollout(&mut self, t: &RolloutTiming) {
+        self.language += t.language;
+        self.observe += t.observe;
+        self.step += t.step;
+    }
+
+    /// Training time without evaluation.
+    pub fn training(&self) -> f64 {
+        self.language + self.observe + self.step + self.loss + self.backward + self.optimizer
+    }
+
+    /// A one-line breakdown in percent of training time.
+    pub fn breakdown(&self) -> String {
+        let t = self.training().max(1e-9);
+        format!(
+            "language {:.0}%  observe {:.0}%  step {:.0}%  loss {:.0}%  backward {:.0}%  optimizer {:.0}%  (training {:.1} s, evaluation {:.1} s)",
+            100.0 * self.language / t,
+            100.0 * self.observe / t,
+            100.0 * self.step / t,
+            100.0 * self.loss / t,
+            100.0 * self.backward / t,
+            100.0 * self.optimizer / t,
+            self.training(),
+            self.evaluation
+        )
+    }
+}
+
+/// What a finished run reports.
+#[derive(Clone, Debug)]
+pub struct TrainReport {
+    /// Iterations completed.
+    pub iterations: usize,
+    /// Episodes trained on.
+    pub episodes: usize,
+    /// The best checkpoint's iteration.
+    pub best_iteration: usize,
+    /// Its selection-split SPL.
+    pub best_spl: f64,
+    /// Its evaluations.
+    pub best_evaluations: Vec<Evaluation>,
+    /// Training episodes per second (evaluation excluded).
+    pub episodes_per_second: f64,
+    /// Where the time went.
+    pub timings: Timings,
+    /// Mean loss over the first logged window and the last.
+    pub first_loss: f64,
+    /// Mean loss over the last logged window.
+    pub last_loss: f64,
+}
+
+/// The training episodes of iteration `it` (0-based): consecutive batches over per-epoch seeded
+/// permutations of `pool`.
+pub fn batch_indices(pool: &[usize], batch_size: usize, seed: u64, it: usize) -> Vec<usize> {
+    let n = pool.len();
+    let mut out = Vec::with_capacity(batch_size);
+    let mut pos = it * batch_size;
+    let mut cached: Option<(usize, Vec<usize>)> = None;
+    while out.len() < batch_size {
+        let epoch = pos / n;
+        let perm = match &cached {
+            Some((e, p)) if *e == epoch => p,
+            _ => {
+                let mut p = pool.to_vec();
+                let mut rng = ChaCha8Rng::seed_from_u64(mix(seed, epoch as u64, 0xe90c));
+                p.shuffle(&mut rng);
+                cached = Some((epoch, p));
+                &cached.as_ref().expect("just set").1
+            }
+        };
+        out.push(perm[pos % n]);
+        pos += 1;
+    }
+    out
+}
+
+/// A seed for (run seed, counter, purpose).
+pub fn mix(seed: u64, counter: u64, tag: u64) -> u64 {
+    let mut z = seed
+        .wrapping_mul(0x9E37_79B9_7F4A_7C15)
+        .wrapping_add(counter.wrapping_mul(0xBF58_476D_1CE4_E5B9))
+        .wrapping_add(tag);
+    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+    z ^ (z >> 31)
+}
+
+fn git_revision() -> String {
+    std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .current_dir(env!("CARGO_MANIFEST_DIR"))
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
+        .unwrap_or_else(|| "unknown".into())
+}
+
+fn scalar(t: &Tensor) -> Result<f64> {
+    Ok(t.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?)
+}
+
+struct Window {
+    loss: f64,
+    il: f64,
+    rl: f64,
+    il_n: usize,
+    rl_n: usize,
+    n: usize,
+    sr: f64,
+    sr_n: usize,
+    episodes: usize,
+    seconds: f64,
+}
+
+impl Window {
+    fn new() -> Self {
+        Window {
+            loss: 0.0,
+            il: 0.0,
+            rl: 0.0,
+            il_n: 0,
+            rl_n: 0,
+            n: 0,
+            sr: 0.0,
+            sr_n: 0,
+            episodes: 0,
+            seconds: 0.0,
+        }
+    }
+    fn mean(sum: f64, n: usize) -> Option<f64> {
+        (n > 0).then(|| sum / n as f64)
+    }
+}
+
+/// Evaluates the validation splits there are.
+fn evaluate_all(
+    t: &Trainable,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    limit: usize,
+) -> Result<Vec<Evaluation>> {
+    let mut out = Vec::new();
+    for split in ["val_seen", "val_unseen"] {
+        if data.splits.get(split).is_some_and(|s| !s.is_empty()) {
+            out.push(evaluate(
+                &t.frozen,
+                data,
+                split,
+                opts.eval_batch_size,
+                cfg.max_steps,
+                limit,
+            )?);
+        }
+    }
+    Ok(out)
+}
+
+fn metadata(
+    opts: &RunOptions,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    initialisation: &str,
+    state: &TrainerState,
+    evals: &[Evaluation],
+) -> ModelMetadata {
+    let mut extra = serde_json::Map::new();
+    extra.insert("data".into(), json!(data.description));
+    extra.insert("seed".into(), json!(cfg.seed));
+    extra.insert("step".into(), json!(state.iteration));
+    extra.insert("episodes".into(), json!(state.episodes));
+    extra.insert("initialisation".into(), json!(initialisation));
+    extra.insert("git_revision".into(), json!(git_revision()));
+    extra.insert("trainer".into(), json!("vln-train"));
+    let metrics: serde_json::Map<String, serde_json::Value> = evals
+        .iter()
+        .map(|e| (e.split.clone(), json!(e.summary)))
+        .collect();
+    extra.insert("metrics".into(), serde_json::Value::Object(metrics));
+    extra.insert(
+        "training".into(),
+        serde_json::to_value(cfg).unwrap_or(serde_json::Value::Null),
+    );
+    ModelMetadata {
+        name: opts.name.clone(),
+        version: env!("CARGO_PKG_VERSION").to_string(),
+        trained: true,
+        extra,
+    }
+}
+
+fn selection_spl(evals: &[Evaluation], split: Option<&str>) -> f64 {
+    split
+        .and_then(|s| evals.iter().find(|e| e.split == s))
+        .map(|e| e.summary.spl)
+        .unwrap_or(f64::NAN)
+}
+
+fn eval_point(point: &mut CurvePoint, evals: &[Evaluation]) {
+    for e in evals {
+        match e.split.as_str() {
+            "val_seen" => {
+                point.val_seen_sr = Some(e.summary.sr);
+                point.val_seen_spl = Some(e.summary.spl);
+            }
+            "val_unseen" => {
+                point.val_unseen_sr = Some(e.summary.sr);
+                point.val_unseen_spl = Some(e.summary.spl);
+            }
+            _ => {}
+        }
+    }
+}
+
+/// Runs the training loop.
+pub fn train(
+    prepared: Prepared,
+    data: &Dataset,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+) -> Result<TrainReport> {
+    cfg.validate()?;
+    let Prepared {
+        trainable: t,
+        state,
+        initialisation,
+    } = prepared;
+    data.check_feature_dim(t.config.visual_feature_size)?;
+    std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;
+    let train_eps = data.split("train")?;
+    let pool = subset_by_path(train_eps, cfg.train_fraction, cfg.seed);
+    let selection = data.selection_split();
+    let vars = t.vars()?;
+    let mut opt = AdamW::new(
+        vars.clone(),
+        ParamsAdamW {
+            lr: cfg.learning_rate,
+            weight_decay: cfg.weight_decay,
+            ..ParamsAdamW::default()
+        },
+    )?;
+    let mut state = state.unwrap_or(TrainerState {
+        iteration: 0,
+        episodes: 0,
+        best_spl: f64::NEG_INFINITY,
+        best_iteration: 0,
+    });
+    let curves_path = opts.run_dir.join("curves.jsonl");
+    if state.iteration == 0 && curves_path.exists() {
+        std::fs::remove_file(&curves_path).map_err(|e| TrainError::io(&curves_path, e))?;
+    }
+    let train_mode = if cfg.model_dropout {
+        Mode::TRAIN
+    } else {
+        Mode::TRAIN_NO_DROPOUT
+    };
+    let bar = if opts.progress {
+        let b = ProgressBar::new(cfg.iterations as u64);
+        b.set_style(
+            ProgressStyle::with_template(
+                "{elapsed_precise} [{bar:30}] {pos}/{len} {msg} (eta {eta})",
+            )
+            .map_err(|e| TrainError::Config(format!("progress bar: {e}")))?
+            .progress_chars("=> "),
+        );
+        b.set_position(state.iteration as u64);
+        b
+    } else {
+        ProgressBar::hidden()
+    };
+    let mut timings = Timings::default();
+    let mut window = Window::new();
+    let mut first_loss = f64::NAN;
+    let mut last_loss = f64::NAN;
+    let mut best_evals: Vec<Evaluation> = Vec::new();
+    let mut last_sr: Option<f64> = None;
+    let start_iteration = state.iteration;
+    let mut last_eval_iteration = None;
+    for it in start_iteration..cfg.iterations {
+        let iter_clock = Instant::now();
+        let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, it as u64, 0x7a11));
+        let idx = batch_indices(&pool, cfg.batch_size.min(pool.len()), cfg.seed, it);
+        let batch: Vec<&EpisodeData> = idx.iter().map(|&i| &train_eps[i]).collect();
+        let lr = cfg.learning_rate_at(it);
+        opt.set_learning_rate(lr);
+        let driver_il = match cfg.il_feedback {
+            Feedback::Teacher => Driver::Teacher,
+            Feedback::Sample => Driver::Sample,
+            Feedback::Mixed if it % 2 == 0 => Driver::Teacher,
+            Feedback::Mixed => Driver::Sample,
+        };
+        let il_options = RolloutOptions {
+            max_steps: cfg.max_steps,
+            feature_dropout: cfg.feature_dropout,
+            mode: train_mode,
+        };
+        let updates = if cfg.mode.uses_rl() {
+            match cfg.algorithm {
+                Algorithm::Ppo => cfg.ppo_epochs,
+                Algorithm::A2c => 1,
+            }
+        } else {
+            1
+        };
+        let collected = if cfg.mode.uses_rl() {
+            let clock = Instant::now();
+            let c = collect(&t.frozen, data, &batch, cfg, &mut rng)?;
+            timings.step += clock.elapsed().as_secs_f64();
+            window.sr += c.success_rate;
+            window.sr_n += 1;
+            last_sr = Some(c.success_rate);
+            Some(c)
+        } else {
+            None
+        };
+        for _ in 0..updates {
+            let clock = Instant::now();
+            let mut total: Option<Tensor> = None;
+            if cfg.mode.uses_il() {
+                let ro = rollout(&t.model, data, &batch, driver_il, il_options, &mut rng)?;
+                timings.add_rollout(&ro.timing);
+                if matches!(driver_il, Driver::Sample) && !cfg.mode.uses_rl() {
+                    let sr = ro.success_rate(data, &batch)?;
+                    window.sr += sr;
+                    window.sr_n += 1;
+                    last_sr = Some(sr);
+                }
+                let c2 = Instant::now();
+                let (il, _) = il_loss(&ro)?;
+                timings.loss += c2.elapsed().as_secs_f64();
+                window.il += scalar(&il)?;
+                window.il_n += 1;
+                let weight = if cfg.mode == TrainMode::IlRl {
+                    cfg.il_lambda
+                } else {
+                    1.0
+                };
+                total = Some((il * weight)?);
+            }
+            if let Some(c) = &collected {
+                let rl = rl_loss(&t.model, data, &batch, c, cfg, train_mode, &mut rng)?;
+                window.rl += scalar(&rl.total)?;
+                window.rl_n += 1;
+                total = Some(match total {
+                    Some(x) => (x + rl.total)?,
+                    None => rl.total,
+                });
+            }
+            let Some(loss) = total else {
+                return Err(TrainError::Config("the objective is empty".into()));
+            };
+            let value = scalar(&loss)?;
+            let forward = clock.elapsed().as_secs_f64();
+            // Rollout parts were already counted; the rest of the forward is loss time.
+            let _ = forward;
+            if !value.is_finite() {
+                return Err(TrainError::NonFinite {
+                    iteration: it,
+                    what: "loss".into(),
+                    value,
+                });
+            }
+            window.loss += value;
+            window.n += 1;
+            let clock = Instant::now();
+            let mut grads = loss.backward()?;
+            timings.backward += clock.elapsed().as_secs_f64();
+            let clock = Instant::now();
+            let norm = clip_grad_norm(&vars, &mut grads, cfg.grad_clip)?;
+            if !norm.is_finite() {
+                return Err(TrainError::NonFinite {
+                    iteration: it,
+                    what: "gradient norm".into(),
+                    value: norm,
+                });
+            }
+            opt.step(&grads)?;
+            timings.optimizer += clock.elapsed().as_secs_f64();
+        }
+        state.iteration = it + 1;
+        state.episodes += batch.len();
+        window.episodes += batch.len();
+        window.seconds += iter_clock.elapsed().as_secs_f64();
+        let eps = window.episodes as f64 / window.seconds.max(1e-9);
+        bar.set_message(format!(
+            "loss {:.3} SR {} {:.1} ep/s",
+            window.loss / window.n.max(1) as f64,
+            last_sr.map_or_else(|| "-".into(), |s| format!("{s:.2}")),
+            eps
+        ));
+        bar.inc(1);
+        let is_eval = (cfg.eval_every > 0 && state.iteration % cfg.eval_every == 0)
+            || state.iteration == cfg.iterations;
+        let is_log = opts.log_every > 0 && state.iteration % opts.log_every == 0;
+        if is_log || is_eval {
+            let mut point = CurvePoint {
+                iteration: state.iteration,
+                episodes: state.episodes,
+                learning_rate: lr,
+                loss: window.loss / window.n.max(1) as f64,
+                il_loss: Window::mean(window.il, window.il_n),
+                rl_loss: Window::mean(window.rl, window.rl_n),
+                train_sr: Window::mean(window.sr, window.sr_n),
+                episodes_per_second: eps,
+                ..CurvePoint::default()
+            };
+            if first_loss.is_nan() {
+                first_loss = point.loss;
+            }
+            last_loss = point.loss;
+            if is_eval {
+                let clock = Instant::now();
+                let evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes)?;
+                eval_point(&mut point, &evals);
+                let spl = selection_spl(&evals, selection);
+                let line: Vec<String> = evals
+                    .iter()
+                    .map(|e| format!("{}: {}", e.split, format_summary(&e.summary)))
+                    .collect();
+                bar.println(format!("iteration {} | {}", state.iteration, line.join(" | ")));
+                if spl > state.best_spl || !state.best_spl.is_finite() {
+                    state.best_spl = spl;
+                    state.best_iteration = state.iteration;
+                    let meta = metadata(opts, data, cfg, &initialisation, &state, &evals);
+                    t.save(&opts.out, &meta, opts.precision, None)?;
+                    best_evals = evals.clone();
+                }
+                let meta = metadata(opts, data, cfg, &initialisation, &state, &evals);
+                t.save(&opts.run_dir.join("last"), &meta, StoragePrecision::F32, Some(&state))?;
+                timings.evaluation += clock.elapsed().as_secs_f64();
+                last_eval_iteration = Some(state.iteration);
+            }
+            append_jsonl(&curves_path, &point)?;
+            if !opts.progress {
+                eprintln!(
+                    "iteration {}/{} loss {:.4} il {} rl {} train SR {} lr {:.2e} {:.1} ep/s",
+                    state.iteration,
+                    cfg.iterations,
+                    point.loss,
+                    point.il_loss.map_or("-".into(), |v| format!("{v:.4}")),
+                    point.rl_loss.map_or("-".into(), |v| format!("{v:.4}")),
+                    point.train_sr.map_or("-".into(), |v| format!("{v:.3}")),
+                    lr,
+                    eps
+                );
+            }
+            window = Window::new();
+        }
+    }
+    bar.finish_and_clear();
+    if last_eval_iteration.is_none() && best_evals.is_empty() {
+        // Nothing to do (resumed a finished run): evaluate the checkpoint as it is.
+        best_evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes)?;
+    }
+    let points = read_jsonl(&curves_path).unwrap_or_default();
+    write_csv(&opts.run_dir.join("curves.csv"), &points)?;
+    if let Err(e) = plot_png(&opts.run_dir.join("curves.png"), &points) {
+        eprintln!("warning: {e}");
+    }
+    let trained = state.episodes.saturating_sub(start_iteration * cfg.batch_size);
+    Ok(TrainReport {
+        iterations: state.iteration,
+        episodes: state.episodes,
+        best_iteration: state.best_iteration,
+        best_spl: state.best_spl,
+        best_evaluations: best_evals,
+        episodes_per_second: trained as f64 / timings.training().max(1e-9),
+        timings,
+        first_loss,
+        last_loss,
+    })
+}
+
+/// Writes evaluation summaries as JSON (`evaluations.json` in the run folder).
+pub fn write_evaluations(path: &Path, evals: &[Evaluation]) -> Result<()> {
+    let map: HashMap<&str, &Evaluation> = evals.iter().map(|e| (e.split.as_str(), e)).collect();
+    let text = serde_json::to_string_pretty(&map)
+        .map_err(|e| TrainError::Config(format!("evaluations: {e}")))?;
+    std::fs::write(path, text + "\n").map_err(|e| TrainError::io(path, e))
+}

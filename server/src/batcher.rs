@@ -1,0 +1,510 @@
+//! Cross-session dynamic batching. Steps are queued through a channel, each with a oneshot
+//! reply; dedicated compute threads (never the tokio reactor) collect batches and run ONE
+//! batched model call per batch.
+//!
+//! A batch is dispatched as soon as one of these holds:
+//! - it has `max_batch_size` steps;
+//! - every open episode has a step in it or in a batch being computed (nobody else can send);
+//! - `max_queue_delay` has passed since its first step was taken.
+//!
+//! So a lone episode never waits, and under load the steps of many episodes share a call.
+//! Steps whose caller has gone (cancelled, timed out) are dropped before the call; two steps
+//! of one episode never share a batch (the later one waits for the next batch). If a batched
+//! call fails, its steps are retried one by one so only the faulty step gets the error.
+
+use std::collections::{HashSet, VecDeque};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::mpsc::{self, RecvTimeoutError, TryRecvError};
+use std::sync::{Arc, Mutex};
+use std::time::{Duration, Instant};
+
+use tokio::sync::oneshot;
+
+use crate::error::{Result, ServiceError};
+use crate::metrics;
+
+/// A validated candidate of an observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CandidateObs {
+    /// View index 0..36.
+    pub view_index: usize,
+    /// Heading relative to the agent's, radians.
+    pub heading: f32,
+    /// Elevation, radians.
+    pub elevation: f32,
+}
+
+/// A validated observation.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ObservationInput {
+    /// 36 x D features, view-major.
+    pub features: Vec<f32>,
+    /// The agent's heading, radians.
+    pub heading: f32,
+    /// The agent's elevation, radians.
+    pub elevation: f32,
+    /// The candidates.
+    pub candidates: Vec<CandidateObs>,
+}
+
+/// One step to compute.
+pub struct StepJob<I> {
+    /// The episode (two jobs of one episode never share a batch).
+    pub episode_id: String,
+    /// The encoded instruction.
+    pub instruction: Arc<I>,
+    /// s_t.
+    pub state: Vec<f32>,
+    /// What the agent sees.
+    pub observation: ObservationInput,
+}
+
+/// The model's answer for one step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepResult {
+    /// Candidates then STOP.
+    pub probabilities: Vec<f32>,
+    /// s_{t+1}.
+    pub state: Vec<f32>,
+    /// One weight per instruction token.
+    pub language_attention: Vec<f32>,
+}
+
+/// What the compute threads run: one batched model call.
+pub trait StepBackend: Send + Sync + 'static {
+    /// The encoded instruction kept per session.
+    type Instruction: Send + Sync + 'static;
+    /// Runs every job in ONE call; one result per job, in order.
+    fn step_batch(&self, jobs: &[&StepJob<Self::Instruction>]) -> Result<Vec<StepResult>>;
+}
+
+/// Batching settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct BatchConfig {
+    /// Most steps per model call.
+    pub max_batch_size: usize,
+    /// Longest the first step of a batch waits for others.
+    pub max_queue_delay: Duration,
+    /// Compute threads (each runs its own batches).
+    pub threads: usize,
+    /// Most steps waiting; more get RESOURCE_EXHAUSTED.
+    pub max_queue: usize,
+}
+
+struct Pending<I> {
+    job: StepJob<I>,
+    reply: oneshot::Sender<Result<StepResult>>,
+    enqueued: Instant,
+}
+
+struct Queue<I> {
+    rx: mpsc::Receiver<Pending<I>>,
+    deferred: VecDeque<Pending<I>>,
+}
+
+struct Counters {
+    queued: AtomicUsize,
+    computing: AtomicUsize,
+}
+
+/// The handle the service submits steps to. Cloning is cheap; the compute threads stop when
+/// every handle is dropped.
+pub struct Batcher<I> {
+    tx: mpsc::Sender<Pending<I>>,
+    counters: Arc<Counters>,
+    max_queue: usize,
+}
+
+impl<I> Clone for Batcher<I> {
+    fn clone(&self) -> Self {
+        Self {
+            tx: self.tx.clone(),
+            counters: self.counters.clone(),
+            max_queue: self.max_queue,
+        }
+    }
+}
+
+impl<I: Send + Sync + 'static> Batcher<I> {
+    /// Starts the compute threads over `backend`. `active_episodes` is the number of open
+    /// sessions (see the module docs).
+    pub fn start<B>(
+        backend: Arc<B>,
+        config: BatchConfig,
+        active_episodes: Arc<AtomicUsize>,
+    ) -> std::io::Result<Self>
+    where
+        B: StepBackend<Instruction = I>,
+    {
+        let (tx, rx) = mpsc::channel();
+        let queue = Arc::new(Mutex::new(Queue {
+            rx,
+            deferred: VecDeque::new(),
+        }));
+        let counters = Arc::new(Counters {
+            queued: AtomicUsize::new(0),
+            computing: AtomicUsize::new(0),
+        });
+        for k in 0..config.threads.max(1) {
+            let queue = queue.clone();
+            let backend = backend.clone();
+            let config = config.clone();
+            let counters = counters.clone();
+            let active = active_episodes.clone();
+            std::thread::Builder::new()
+                .name(format!("vln-compute-{k}"))
+                .spawn(move || compute_loop(&*backend, &queue, &config, &counters, &active))?;
+        }
+        Ok(Self {
+            tx,
+            counters,
+            max_queue: config.max_queue,
+        })
+    }
+
+    /// Queues one step and waits for its answer.
+    pub async fn run(&self, job: StepJob<I>) -> Result<StepResult> {
+        if self.counters.queued.load(Ordering::Relaxed) >= self.max_queue {
+            return Err(ServiceError::ResourceExhausted(format!(
+                "the step queue is full ({} steps waiting, --max-queue); retry later",
+                self.max_queue
+            )));
+        }
+        let (reply, rx) = oneshot::channel();
+        self.counters.queued.fetch_add(1, Ordering::Relaxed);
+        if self
+            .tx
+            .send(Pending {
+                job,
+                reply,
+                enqueued: Instant::now(),
+            })
+            .is_err()
+        {
+            self.counters.queued.fetch_sub(1, Ordering::Relaxed);
+            return Err(stopped());
+        }
+        rx.await.map_err(|_| stopped())?
+    }
+}
+
+fn stopped() -> ServiceError {
+    ServiceError::Unavailable("the compute backend has stopped".into())
+}
+
+fn compute_loop<B: StepBackend>(
+    backend: &B,
+    queue: &Mutex<Queue<B::Instruction>>,
+    config: &BatchConfig,
+    counters: &Counters,
+    active: &AtomicUsize,
+) {
+    loop {
+        let batch = {
+            let mut q = queue.lock().unwrap_or_else(|p| p.into_inner());
+            match collect_batch(&mut q, config, counters, active) {
+                Some(batch) => batch,
+                None => return,
+            }
+        };
+        counters.queued.fetch_sub(batch.len(), Ordering::Relaxed);
+        // Skip the steps whose caller has gone.
+        let batch: Vec<Pending<B::Instruction>> =
+            batch.into_iter().filter(|p| !p.reply.is_closed()).collect();
+        if batch.is_empty() {
+            continue;
+        }
+        counters.computing.fetch_add(batch.len(), Ordering::SeqCst);
+        run_batch(backend, batch, counters);
+    }
+}
+
+/// Takes the next batch off the queue; `None` once every sender is gone and the queue drained.
+fn collect_batch<I>(
+    q: &mut Queue<I>,
+    config: &BatchConfig,
+    counters: &Counters,
+    active: &AtomicUsize,
+) -> Option<Vec<Pending<I>>> {
+    let max = config.max_batch_size.max(1);
+    let mut batch: Vec<Pending<I>> = Vec::with_capacity(max);
+    let mut episodes: HashSet<String> = HashSet::new();
+
+    // Deferred steps first (their episode's previous step went in an earlier batch).
+    let mut still_deferred = VecDeque::new();
+    while let Some(p) = q.deferred.pop_front() {
+        if batch.len() < max && episodes.insert(p.job.episode_id.clone()) {
+            batch.push(p);
+        } else {
+            still_deferred.push_back(p);
+        }
+    }
+    q.deferred = still_deferred;
+
+    if batch.is_empty() {
+        match q.rx.recv() {
+            Ok(p) => {
+                episodes.insert(p.job.episode_id.clone());
+                batch.push(p);
+            }
+            Err(_) => return None,
+        }
+    }
+    let deadline = Instant::now() + config.max_queue_delay;
+    while batch.len() < max {
+        let next = match q.rx.try_recv() {
+            Ok(p) => Some(p),
+            Err(TryRecvError::Disconnected) => break,
+            Err(TryRecvError::Empty) => {
+                let everyone_in = batch.len() + counters.computing.load(Ordering::SeqCst)
+                    >= active.load(Ordering::SeqCst);
+                let now = Instant::now();
+                if everyone_in || now >= deadline {
+                    break;
+                }
+                match q.rx.recv_timeout(deadline - now) {
+                    Ok(p) => Some(p),
+                    Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
+                }
+            }
+        };
+        if let Some(p) = next {
+            if episodes.insert(p.job.episode_id.clone()) {
+                batch.push(p);
+            } else {
+                q.deferred.push_back(p);
+            }
+        }
+    }
+    Some(batch)
+}
+
+fn run_batch<B: StepBackend>(
+    backend: &B,
+    batch: Vec<Pending<B::Instruction>>,
+    counters: &Counters,
+) {
+    let started = Instant::now();
+    for p in &batch {
+        metrics::queue_wait(started.saturating_duration_since(p.enqueued));
+    }
+    metrics::batch_size(batch.len());
+    let jobs: Vec<&StepJob<B::Instruction>> = batch.iter().map(|p| &p.job).collect();
+    let outcome = backend.step_batch(&jobs);
+    metrics::compute_time(started.elapsed());
+    let results: Vec<Result<StepResult>> = match outcome {
+        Ok(results) if results.len() == batch.len() => results.into_iter().map(Ok).collect(),
+        Ok(results) => {
+            let msg = format!(
+                "the model returned {} results for {} steps",
+                results.len(),
+                batch.len()
+            );
+            batch
+                .iter()
+                .map(|_| Err(ServiceError::Internal(msg.clone())))
+                .collect()
+        }
+        Err(e) if batch.len() == 1 => vec![Err(e)],
+        Err(_) => jobs
+            .iter()
+            .map(|job| {
+                backend.step_batch(&[*job]).and_then(|mut r| {
+                    r.pop().ok_or_else(|| {
+                        ServiceError::Internal("the model returned no result".into())
+                    })
+                })
+            })
+            .collect(),
+    };
+    drop(jobs);
+    counters.computing.fetch_sub(batch.len(), Ordering::SeqCst);
+    for (p, result) in batch.into_iter().zip(results) {
+        // The caller may have gone meanwhile; nothing to do then.
+        let _ = p.reply.send(result);
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::sync::atomic::AtomicBool;
+
+    /// A fake model: the result's state is the input state plus one; it records each batch's
+    /// episode ids, and fails any batch containing an episode named "bad".
+    struct Fake {
+        batches: Mutex<Vec<Vec<String>>>,
+        gate: AtomicBool,
+    }
+
+    impl StepBackend for Fake {
+        type Instruction = ();
+        fn step_batch(&self, jobs: &[&StepJob<()>]) -> Result<Vec<StepResult>> {
+            while self.gate.load(Ordering::SeqCst) {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            self.batches
+                .lock()
+                .unwrap()
+                .push(jobs.iter().map(|j| j.episode_id.clone()).collect());
+            if jobs.iter().any(|j| j.episode_id == "bad") {
+                return Err(ServiceError::invalid("candidates[0].feature", "bad"));
+            }
+            Ok(jobs
+                .iter()
+                .map(|j| StepResult {
+                    probabilities: vec![1.0],
+                    state: j.state.iter().map(|x| x + 1.0).collect(),
+                    language_attention: vec![],
+                })
+                .collect())
+        }
+    }
+
+    fn job(id: &str, x: f32) -> StepJob<()> {
+        StepJob {
+            episode_id: id.into(),
+            instruction: Arc::new(()),
+            state: vec![x],
+            observation: ObservationInput {
+                features: vec![],
+                heading: 0.0,
+                elevation: 0.0,
+                candidates: vec![],
+            },
+        }
+    }
+
+    fn setup(active: usize, delay_ms: u64) -> (Arc<Fake>, Batcher<()>) {
+        let fake = Arc::new(Fake {
+            batches: Mutex::new(vec![]),
+            gate: AtomicBool::new(false),
+        });
+        let config = BatchConfig {
+            max_batch_size: 4,
+            max_queue_delay: Duration::from_millis(delay_ms),
+            threads: 1,
+            max_queue: 100,
+        };
+        let batcher =
+            Batcher::start(fake.clone(), config, Arc::new(AtomicUsize::new(active))).unwrap();
+        (fake, batcher)
+    }
+
+    #[tokio::test]
+    async fn answers_each_step_with_its_own_result() {
+        let (_fake, b) = setup(1, 0);
+        let r = b.run(job("a", 2.0)).await.unwrap();
+        assert_eq!(r.state, vec![3.0]);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn concurrent_steps_share_a_batch_up_to_the_maximum() {
+        // 6 open episodes: the first batch fills to 4, the other 2 follow after the delay.
+        let (fake, b) = setup(6, 50);
+        let handles: Vec<_> = (0..6)
+            .map(|i| {
+                let b = b.clone();
+                tokio::spawn(async move { b.run(job(&format!("e{i}"), i as f32)).await })
+            })
+            .collect();
+        for (i, h) in handles.into_iter().enumerate() {
+            assert_eq!(h.await.unwrap().unwrap().state, vec![i as f32 + 1.0]);
+        }
+        let sizes: Vec<usize> = fake
+            .batches
+            .lock()
+            .unwrap()
+            .iter()
+            .map(|b| b.len())
+            .collect();
+        assert_eq!(sizes.iter().sum::<usize>(), 6);
+        assert!(sizes.iter().all(|&s| s <= 4), "{sizes:?}");
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn never_two_steps_of_one_episode_in_a_batch() {
+        let (fake, b) = setup(8, 50);
+        fake.gate.store(true, Ordering::SeqCst); // hold the first batch so others pile up
+        let first = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("z", 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let handles: Vec<_> = ["a", "a", "b", "a"]
+            .iter()
+            .map(|id| {
+                let b = b.clone();
+                let id = id.to_string();
+                tokio::spawn(async move { b.run(job(&id, 0.0)).await })
+            })
+            .collect();
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        fake.gate.store(false, Ordering::SeqCst);
+        first.await.unwrap().unwrap();
+        for h in handles {
+            h.await.unwrap().unwrap();
+        }
+        for batch in fake.batches.lock().unwrap().iter() {
+            let unique: HashSet<&String> = batch.iter().collect();
+            assert_eq!(unique.len(), batch.len(), "duplicate episode in {batch:?}");
+        }
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_failing_step_does_not_fail_its_batch_mates() {
+        let (fake, b) = setup(3, 200);
+        fake.gate.store(true, Ordering::SeqCst);
+        let hold = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let good = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("good", 1.0)).await })
+        };
+        let bad = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("bad", 1.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        fake.gate.store(false, Ordering::SeqCst);
+        hold.await.unwrap().unwrap();
+        assert_eq!(good.await.unwrap().unwrap().state, vec![2.0]);
+        assert!(matches!(
+            bad.await.unwrap(),
+            Err(ServiceError::InvalidArgument { .. })
+        ));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn skips_steps_whose_caller_has_gone() {
+        let (fake, b) = setup(3, 0);
+        fake.gate.store(true, Ordering::SeqCst);
+        let hold = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let gone = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("gone", 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        gone.abort();
+        let _ = gone.await;
+        fake.gate.store(false, Ordering::SeqCst);
+        hold.await.unwrap().unwrap();
+        b.run(job("after", 0.0)).await.unwrap();
+        let seen: Vec<String> = fake
+            .batches
+            .lock()
+            .unwrap()
+            .iter()
+            .flatten()
+            .cloned()
+            .collect();
+        assert!(!seen.contains(&"gone".to_string()), "{seen:?}");
+    }
+}

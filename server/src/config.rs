@@ -1,0 +1,240 @@
+//! Server configuration: every flag has an environment variable and a `--help` text.
+
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::time::Duration;
+
+use clap::{Parser, ValueEnum};
+
+use crate::batcher::BatchConfig;
+use crate::sessions::Limits;
+
+/// Default gRPC address.
+pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
+/// Default metrics address.
+pub const DEFAULT_METRICS_LISTEN: &str = "127.0.0.1:9464";
+
+/// Log output format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum LogFormat {
+    /// Human-readable lines.
+    Human,
+    /// One JSON object per line.
+    Json,
+}
+
+/// `vln-server`: serves a GRVLN-BERT navigation model over gRPC (package `vln.v1`).
+#[derive(Debug, Clone, Parser)]
+#[command(name = "vln-server", version, about, long_about = None)]
+pub struct ServerConfig {
+    /// Address of the gRPC service (plus health and reflection).
+    #[arg(long, env = "VLN_LISTEN", default_value = DEFAULT_LISTEN)]
+    pub listen: SocketAddr,
+
+    /// Address of the Prometheus metrics endpoint (GET /metrics); `off` disables it.
+    #[arg(long, env = "VLN_METRICS_LISTEN", default_value = DEFAULT_METRICS_LISTEN)]
+    pub metrics_listen: String,
+
+    /// Model directory (config.json, model.safetensors, tokenizer.json, metadata.json);
+    /// default: the model bundled in the repository (models/default).
+    #[arg(long, env = "VLN_MODEL")]
+    pub model: Option<PathBuf>,
+
+    /// Most concurrent episode sessions; more StartEpisode calls get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "VLN_MAX_SESSIONS", default_value_t = 4096)]
+    pub max_sessions: usize,
+
+    /// Seconds a session may stay unused before the reaper evicts it.
+    #[arg(long, env = "VLN_IDLE_TTL", default_value_t = 300.0)]
+    pub idle_ttl: f64,
+
+    /// Seconds a session may live at all before the reaper evicts it.
+    #[arg(long, env = "VLN_MAX_LIFETIME", default_value_t = 3600.0)]
+    pub max_lifetime: f64,
+
+    /// Most steps per episode; the next Step gets FAILED_PRECONDITION.
+    #[arg(long, env = "VLN_MAX_STEPS", default_value_t = 100)]
+    pub max_steps: u32,
+
+    /// Seconds between two reaper passes.
+    #[arg(long, env = "VLN_REAP_INTERVAL", default_value_t = 1.0)]
+    pub reap_interval: f64,
+
+    /// Most steps (of different episodes) per batched model call.
+    #[arg(long, env = "VLN_MAX_BATCH_SIZE", default_value_t = 64)]
+    pub max_batch_size: usize,
+
+    /// Longest a step waits for other episodes' steps to join its batch, microseconds. A
+    /// batch goes earlier when it is full or every open episode has a step in it.
+    #[arg(long, env = "VLN_MAX_QUEUE_DELAY_US", default_value_t = 2000)]
+    pub max_queue_delay_us: u64,
+
+    /// Most steps waiting for the model; more get RESOURCE_EXHAUSTED.
+    #[arg(long, env = "VLN_MAX_QUEUE", default_value_t = 8192)]
+    pub max_queue: usize,
+
+    /// Dedicated compute threads running batched model calls.
+    #[arg(long, env = "VLN_COMPUTE_THREADS", default_value_t = 1)]
+    pub compute_threads: usize,
+
+    /// Largest accepted request message, bytes (one 36 x 2048 f32 observation is ~295 KB).
+    #[arg(long, env = "VLN_MAX_MESSAGE_BYTES", default_value_t = 4 * 1024 * 1024)]
+    pub max_message_bytes: usize,
+
+    /// Seconds to let in-flight steps finish after SIGTERM/Ctrl-C before exiting anyway.
+    #[arg(long, env = "VLN_SHUTDOWN_GRACE", default_value_t = 30.0)]
+    pub shutdown_grace: f64,
+
+    /// Log format.
+    #[arg(long, env = "VLN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
+    pub log_format: LogFormat,
+}
+
+impl Default for ServerConfig {
+    /// The defaults of the command line, ignoring the environment.
+    fn default() -> Self {
+        Self {
+            listen: DEFAULT_LISTEN.parse().expect("valid default address"),
+            metrics_listen: DEFAULT_METRICS_LISTEN.into(),
+            model: None,
+            max_sessions: 4096,
+            idle_ttl: 300.0,
+            max_lifetime: 3600.0,
+            max_steps: 100,
+            reap_interval: 1.0,
+            max_batch_size: 64,
+            max_queue_delay_us: 2000,
+            max_queue: 8192,
+            compute_threads: 1,
+            max_message_bytes: 4 * 1024 * 1024,
+            shutdown_grace: 30.0,
+            log_format: LogFormat::Human,
+        }
+    }
+}
+
+/// A configuration value that cannot be used.
+#[derive(Debug, thiserror::Error)]
+#[error("--{flag}: {message}")]
+pub struct ConfigError {
+    /// The flag.
+    pub flag: &'static str,
+    /// What is wrong.
+    pub message: String,
+}
+
+fn seconds(flag: &'static str, v: f64) -> Result<Duration, ConfigError> {
+    Duration::try_from_secs_f64(v).map_err(|_| ConfigError {
+        flag,
+        message: format!("expected a non-negative number of seconds, got {v}"),
+    })
+}
+
+impl ServerConfig {
+    /// The metrics address, `None` when disabled (`off`, `none` or empty).
+    pub fn metrics_addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
+        let v = self.metrics_listen.trim();
+        if v.is_empty() || v.eq_ignore_ascii_case("off") || v.eq_ignore_ascii_case("none") {
+            return Ok(None);
+        }
+        v.parse().map(Some).map_err(|e| ConfigError {
+            flag: "metrics-listen",
+            message: format!("expected HOST:PORT or `off`, got {v:?} ({e})"),
+        })
+    }
+
+    /// The session limits.
+    pub fn limits(&self) -> Result<Limits, ConfigError> {
+        if self.max_sessions == 0 {
+            return Err(ConfigError {
+                flag: "max-sessions",
+                message: "must be at least 1".into(),
+            });
+        }
+        Ok(Limits {
+            max_sessions: self.max_sessions,
+            idle_ttl: seconds("idle-ttl", self.idle_ttl)?,
+            max_lifetime: seconds("max-lifetime", self.max_lifetime)?,
+            max_steps: self.max_steps,
+        })
+    }
+
+    /// The batching settings.
+    pub fn batch(&self) -> Result<BatchConfig, ConfigError> {
+        if self.max_batch_size == 0 {
+            return Err(ConfigError {
+                flag: "max-batch-size",
+                message: "must be at least 1".into(),
+            });
+        }
+        if self.compute_threads == 0 {
+            return Err(ConfigError {
+                flag: "compute-threads",
+                message: "must be at least 1".into(),
+            });
+        }
+        Ok(BatchConfig {
+            max_batch_size: self.max_batch_size,
+            max_queue_delay: Duration::from_micros(self.max_queue_delay_us),
+            threads: self.compute_threads,
+            max_queue: self.max_queue.max(1),
+        })
+    }
+
+    /// The reaper interval.
+    pub fn reap_interval(&self) -> Result<Duration, ConfigError> {
+        let d = seconds("reap-interval", self.reap_interval)?;
+        if d.is_zero() {
+            return Err(ConfigError {
+                flag: "reap-interval",
+                message: "must be positive".into(),
+            });
+        }
+        Ok(d)
+    }
+
+    /// The shutdown grace period.
+    pub fn shutdown_grace(&self) -> Result<Duration, ConfigError> {
+        seconds("shutdown-grace", self.shutdown_grace)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn no_arguments_gives_the_documented_defaults() {
+        let parsed = ServerConfig::try_parse_from(["vln-server"]).unwrap();
+        let d = ServerConfig::default();
+        // The environment may override; only compare when it does not.
+        if std::env::vars().all(|(k, _)| !k.starts_with("VLN_")) {
+            assert_eq!(parsed.listen, d.listen);
+            assert_eq!(parsed.max_sessions, d.max_sessions);
+            assert_eq!(parsed.max_queue_delay_us, d.max_queue_delay_us);
+            assert_eq!(parsed.metrics_listen, d.metrics_listen);
+        }
+        assert_eq!(d.listen.to_string(), "127.0.0.1:50051");
+    }
+
+    #[test]
+    fn metrics_can_be_disabled_and_bad_values_are_named() {
+        let mut c = ServerConfig {
+            metrics_listen: "off".into(),
+            ..Default::default()
+        };
+        assert_eq!(c.metrics_addr().unwrap(), None);
+        c.metrics_listen = "nope".into();
+        assert!(c
+            .metrics_addr()
+            .unwrap_err()
+            .to_string()
+            .starts_with("--metrics-listen"));
+        c.idle_ttl = -1.0;
+        assert!(c
+            .limits()
+            .unwrap_err()
+            .to_string()
+            .starts_with("--idle-ttl"));
+    }
+}

@@ -1,0 +1,74 @@
+//! The service's error kinds. Every message names the field or id at fault and what was
+//! expected; `status.rs` maps each kind to one gRPC code.
+
+use thiserror::Error;
+
+/// Everything a request can fail with.
+#[derive(Debug, Error, Clone, PartialEq)]
+pub enum ServiceError {
+    /// A request field is malformed (wrong length, non-finite, out of range, missing).
+    #[error("{field}: {message}")]
+    InvalidArgument {
+        /// The field at fault, e.g. `observation.features`.
+        field: String,
+        /// What was wrong and what was expected.
+        message: String,
+    },
+    /// The episode does not exist (never started, ended, or evicted).
+    #[error("episode {episode_id:?} not found: {reason}")]
+    EpisodeNotFound {
+        /// The unknown episode id.
+        episode_id: String,
+        /// Why (unknown, ended, evicted because idle, ...).
+        reason: String,
+    },
+    /// A client-chosen episode id is already in use.
+    #[error("episode {episode_id:?} already exists; choose another id or leave it empty")]
+    EpisodeExists {
+        /// The duplicate id.
+        episode_id: String,
+    },
+    /// The episode cannot take this step now (a step in flight, or its step limit reached).
+    #[error("episode {episode_id:?}: {message}")]
+    FailedPrecondition {
+        /// The episode.
+        episode_id: String,
+        /// What is in the way.
+        message: String,
+    },
+    /// A capacity limit is reached (sessions, queue, message size).
+    #[error("{0}")]
+    ResourceExhausted(String),
+    /// The server is shutting down or its compute backend has stopped.
+    #[error("{0}")]
+    Unavailable(String),
+    /// The model failed on inputs that passed validation: a bug, not the caller's fault.
+    #[error("internal error: {0}")]
+    Internal(String),
+}
+
+impl ServiceError {
+    /// Shorthand for [`ServiceError::InvalidArgument`].
+    pub fn invalid(field: impl Into<String>, message: impl Into<String>) -> Self {
+        Self::InvalidArgument {
+            field: field.into(),
+            message: message.into(),
+        }
+    }
+
+    /// A short stable name of the kind, used as a metrics label and in logs.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            Self::InvalidArgument { .. } => "invalid_argument",
+            Self::EpisodeNotFound { .. } => "not_found",
+            Self::EpisodeExists { .. } => "already_exists",
+            Self::FailedPrecondition { .. } => "failed_precondition",
+            Self::ResourceExhausted(_) => "resource_exhausted",
+            Self::Unavailable(_) => "unavailable",
+            Self::Internal(_) => "internal",
+        }
+    }
+}
+
+/// Result alias for the service.
+pub type Result<T, E = ServiceError> = std::result::Result<T, E>;

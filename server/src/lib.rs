@@ -1,0 +1,328 @@
+//! `vln-server` as a library: the gRPC navigation service (`vln.v1.Navigator`) with
+//! per-episode sessions, cross-session dynamic batching on dedicated compute threads,
+//! grpc.health.v1, server reflection (v1 and v1alpha), Prometheus metrics on their own port
+//! and graceful shutdown.
+//!
+//! ```no_run
+//! # async fn run() -> Result<(), vln_server::ServerError> {
+//! let config = vln_server::ServerConfig { listen: "127.0.0.1:0".parse().unwrap(), ..Default::default() };
+//! let server = vln_server::start(config, vln_server::shutdown::signal()).await?;
+//! println!("serving on {}", server.addr);
+//! server.wait().await
+//! # }
+//! ```
+
+pub mod backend;
+pub mod batcher;
+pub mod config;
+pub mod error;
+pub mod metrics;
+pub mod service;
+pub mod sessions;
+pub mod shutdown;
+pub mod size_limit;
+pub mod status;
+pub mod validate;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::sync::Arc;
+
+use tokio::sync::watch;
+use tonic::transport::server::TcpIncoming;
+use tonic_health::ServingStatus;
+
+pub use backend::Backend;
+pub use config::{LogFormat, ServerConfig};
+pub use error::ServiceError;
+
+use service::{NavigatorService, Shared};
+use sessions::{EndReason, SessionStore};
+use vln_api::navigator_server::NavigatorServer;
+
+/// Why the server could not start or run.
+#[derive(Debug, thiserror::Error)]
+pub enum ServerError {
+    /// A flag has an unusable value.
+    #[error(transparent)]
+    Config(#[from] config::ConfigError),
+    /// The model could not be loaded.
+    #[error("{0}")]
+    Model(String),
+    /// An address could not be bound.
+    #[error("binding {what} on {addr}: {source}")]
+    Bind {
+        /// gRPC or metrics.
+        what: &'static str,
+        /// The address.
+        addr: SocketAddr,
+        /// The cause.
+        #[source]
+        source: std::io::Error,
+    },
+    /// The compute threads could not be started.
+    #[error("starting the compute threads: {0}")]
+    Threads(#[source] std::io::Error),
+    /// Metrics could not be set up.
+    #[error("metrics: {0}")]
+    Metrics(String),
+    /// Reflection could not be set up.
+    #[error("reflection: {0}")]
+    Reflection(String),
+    /// The transport failed while serving.
+    #[error("serving gRPC: {0}")]
+    Transport(#[from] tonic::transport::Error),
+    /// The server task panicked or was cancelled.
+    #[error("server task: {0}")]
+    Task(String),
+}
+
+/// A server running in the background.
+pub struct RunningServer {
+    /// The bound gRPC address (the real port when `--listen` asked for port 0).
+    pub addr: SocketAddr,
+    /// The bound metrics address, when enabled.
+    pub metrics_addr: Option<SocketAddr>,
+    /// The loaded model.
+    pub backend: Arc<Backend>,
+    task: tokio::task::JoinHandle<Result<(), ServerError>>,
+}
+
+impl RunningServer {
+    /// Waits until the server has shut down.
+    pub async fn wait(self) -> Result<(), ServerError> {
+        self.task
+            .await
+            .map_err(|e| ServerError::Task(e.to_string()))?
+    }
+}
+
+/// Loads the model named by the configuration (the bundled one by default).
+pub fn load_backend(config: &ServerConfig) -> Result<Arc<Backend>, ServerError> {
+    let dir = config
+        .model
+        .clone()
+        .unwrap_or_else(backend::bundled_model_dir);
+    Backend::load(&dir)
+        .map(Arc::new)
+        .map_err(ServerError::Model)
+}
+
+/// Loads the model, binds, and serves until `shutdown` resolves; then shuts down gracefully.
+pub async fn serve(
+    config: ServerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<(), ServerError> {
+    start(config, shutdown).await?.wait().await
+}
+
+/// Like [`serve`], but returns once the server listens.
+pub async fn start(
+    config: ServerConfig,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<RunningServer, ServerError> {
+    let backend = load_backend(&config)?;
+    start_with_backend(config, backend, shutdown).await
+}
+
+fn model_info(backend: &Backend, config: &ServerConfig) -> vln_api::ModelInfo {
+    let d = backend.description();
+    vln_api::ModelInfo {
+        name: d.name.clone(),
+        version: if d.trained {
+            d.version.clone()
+        } else {
+            format!("{} (UNTRAINED)", d.version)
+        },
+        trained: d.trained,
+        checksum: d.checksum.clone(),
+        feature_size: d.feature_size as u32,
+        views: validate::VIEWS as u32,
+        hidden_size: d.hidden_size as u32,
+        num_layers: d.num_layers as u32,
+        num_heads: d.num_heads as u32,
+        max_tokens: d.max_tokens as u32,
+        vocab_size: d.vocab_size as u32,
+        state_update: d.state_update.clone(),
+        config_json: d.config_json.clone(),
+        limits: Some(vln_api::ServerLimits {
+            max_sessions: config.max_sessions as u32,
+            max_steps: config.max_steps,
+            idle_ttl_seconds: config.idle_ttl,
+            max_lifetime_seconds: config.max_lifetime,
+            max_batch_size: config.max_batch_size as u32,
+            max_queue_delay_micros: config.max_queue_delay_us,
+            max_message_bytes: config.max_message_bytes as u64,
+        }),
+        active_sessions: 0,
+        session_memory_bytes: 0,
+    }
+}
+
+/// Like [`start`], with an already loaded model (tests share one between servers).
+pub async fn start_with_backend(
+    config: ServerConfig,
+    backend: Arc<Backend>,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> Result<RunningServer, ServerError> {
+    let limits = config.limits()?;
+    let batch = config.batch()?;
+    let reap_interval = config.reap_interval()?;
+    let grace = config.shutdown_grace()?;
+    let metrics_addr = config.metrics_addr()?;
+
+    let d = backend.description();
+    tracing::info!(
+        model = %d.name, version = %d.version, trained = d.trained, checksum = %d.checksum,
+        dir = %d.dir.display(), feature_size = d.feature_size, hidden_size = d.hidden_size,
+        layers = d.num_layers, state_update = %d.state_update, "model loaded"
+    );
+    if !d.trained {
+        tracing::warn!(
+            "THE MODEL IS UNTRAINED (metadata.trained = false): its answers are random; train one \
+             and pass --model DIR"
+        );
+    }
+    tracing::info!(
+        max_sessions = limits.max_sessions,
+        idle_ttl_s = limits.idle_ttl.as_secs_f64(),
+        max_lifetime_s = limits.max_lifetime.as_secs_f64(),
+        max_steps = limits.max_steps,
+        max_batch_size = batch.max_batch_size,
+        max_queue_delay_us = batch.max_queue_delay.as_micros() as u64,
+        compute_threads = batch.threads,
+        max_message_bytes = config.max_message_bytes,
+        "limits"
+    );
+
+    let (stop_tx, stop_rx) = watch::channel(false);
+    let sessions = Arc::new(SessionStore::new(limits));
+    let batcher = batcher::Batcher::start(backend.clone(), batch, sessions.active_counter())
+        .map_err(ServerError::Threads)?;
+    let shared = Arc::new(Shared {
+        backend: backend.clone(),
+        sessions: sessions.clone(),
+        batcher,
+        info: model_info(&backend, &config),
+        stop: stop_rx.clone(),
+    });
+
+    // Metrics.
+    let mut bound_metrics = None;
+    if let Some(addr) = metrics_addr {
+        let handle = metrics::install().map_err(ServerError::Metrics)?;
+        let listener = metrics::bind(addr)
+            .await
+            .map_err(|source| ServerError::Bind {
+                what: "metrics",
+                addr,
+                source,
+            })?;
+        let local = listener.local_addr().map_err(|source| ServerError::Bind {
+            what: "metrics",
+            addr,
+            source,
+        })?;
+        tracing::info!(addr = %local, "metrics on http://{local}/metrics");
+        bound_metrics = Some(local);
+        tokio::spawn(metrics::serve(listener, handle, stop_rx.clone()));
+    }
+
+    // Health and reflection.
+    let (health, health_service) = tonic_health::server::health_reporter();
+    health
+        .set_serving::<NavigatorServer<NavigatorService>>()
+        .await;
+    health.set_service_status("", ServingStatus::Serving).await;
+    let reflection_v1 = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(vln_api::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1()
+        .map_err(|e| ServerError::Reflection(e.to_string()))?;
+    let reflection_v1alpha = tonic_reflection::server::Builder::configure()
+        .register_encoded_file_descriptor_set(vln_api::FILE_DESCRIPTOR_SET)
+        .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
+        .build_v1alpha()
+        .map_err(|e| ServerError::Reflection(e.to_string()))?;
+
+    let navigator = NavigatorServer::new(NavigatorService::new(shared))
+        .max_decoding_message_size(config.max_message_bytes)
+        .max_encoding_message_size(config.max_message_bytes.max(16 * 1024 * 1024));
+
+    let listener = tokio::net::TcpListener::bind(config.listen)
+        .await
+        .map_err(|source| ServerError::Bind {
+            what: "gRPC",
+            addr: config.listen,
+            source,
+        })?;
+    let addr = listener.local_addr().map_err(|source| ServerError::Bind {
+        what: "gRPC",
+        addr: config.listen,
+        source,
+    })?;
+    let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
+    tracing::info!(%addr, "serving vln.v1.Navigator (health, reflection v1 + v1alpha)");
+
+    // Reaper.
+    tokio::spawn(sessions::run_reaper(
+        sessions.clone(),
+        reap_interval,
+        stop_rx.clone(),
+    ));
+
+    // Shutdown: health NOT_SERVING, refuse new episodes, tell streams and tonic.
+    {
+        let health = health.clone();
+        let sessions = sessions.clone();
+        tokio::spawn(async move {
+            shutdown.await;
+            health
+                .set_not_serving::<NavigatorServer<NavigatorService>>()
+                .await;
+            health
+                .set_service_status("", ServingStatus::NotServing)
+                .await;
+            sessions.close();
+            tracing::info!(
+                open_sessions = sessions.len(),
+                "draining: no new episodes; finishing in-flight steps"
+            );
+            let _ = stop_tx.send(true);
+        });
+    }
+
+    let router = tonic::transport::Server::builder()
+        .tcp_nodelay(true)
+        .layer(size_limit::SizeLimitLayer)
+        .add_service(health_service)
+        .add_service(reflection_v1)
+        .add_service(reflection_v1alpha)
+        .add_service(navigator);
+    let task = tokio::spawn(async move {
+        let mut stop_for_tonic = stop_rx.clone();
+        let mut stop_for_grace = stop_rx.clone();
+        let serving = router.serve_with_incoming_shutdown(incoming, async move {
+            service::stopped(&mut stop_for_tonic).await;
+        });
+        let result = tokio::select! {
+            r = serving => r.map_err(ServerError::from),
+            _ = async {
+                service::stopped(&mut stop_for_grace).await;
+                tokio::time::sleep(grace).await;
+            } => {
+                tracing::warn!(grace_s = grace.as_secs_f64(), "shutdown grace period over; exiting with requests in flight");
+                Ok(())
+            }
+        };
+        let closed = sessions.clear(EndReason::Shutdown);
+        tracing::info!(closed_sessions = closed, "server stopped");
+        result
+    });
+    Ok(RunningServer {
+        addr,
+        metrics_addr: bound_metrics,
+        backend,
+        task,
+    })
+}

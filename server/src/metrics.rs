@@ -1,0 +1,153 @@
+//! Prometheus metrics, served on their own port (`--metrics-listen`, `GET /metrics`).
+//!
+//! | name | kind | labels |
+//! |---|---|---|
+//! | `vln_requests_total` | counter | `method`, `code` |
+//! | `vln_request_duration_seconds` | histogram | `method` |
+//! | `vln_sessions_active` | gauge | |
+//! | `vln_session_memory_bytes` | gauge | |
+//! | `vln_sessions_started_total` | counter | |
+//! | `vln_sessions_ended_total` | counter | `reason` (ended, stream_closed, idle_ttl, max_lifetime, shutdown) |
+//! | `vln_episode_steps` | histogram | |
+//! | `vln_batch_size` | histogram | |
+//! | `vln_queue_wait_seconds` | histogram | |
+//! | `vln_compute_seconds` | histogram | |
+
+use std::net::SocketAddr;
+use std::sync::OnceLock;
+use std::time::Duration;
+
+use metrics::{counter, gauge, histogram};
+use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
+use tokio::io::{AsyncReadExt, AsyncWriteExt};
+use tokio::net::TcpListener;
+
+static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+
+const LATENCY_BUCKETS: &[f64] = &[
+    0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5,
+    1.0, 2.5, 5.0,
+];
+const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
+const STEP_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0];
+
+/// Installs the process-wide Prometheus recorder (once; later calls return the same handle).
+pub fn install() -> Result<PrometheusHandle, String> {
+    if let Some(h) = HANDLE.get() {
+        return Ok(h.clone());
+    }
+    let builder = PrometheusBuilder::new()
+        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
+        .and_then(|b| {
+            b.set_buckets_for_metric(Matcher::Full("vln_batch_size".into()), BATCH_BUCKETS)
+        })
+        .and_then(|b| {
+            b.set_buckets_for_metric(Matcher::Full("vln_episode_steps".into()), STEP_BUCKETS)
+        })
+        .map_err(|e| e.to_string())?;
+    let recorder = builder.build_recorder();
+    let handle = recorder.handle();
+    match metrics::set_global_recorder(recorder) {
+        Ok(()) => {
+            let _ = HANDLE.set(handle);
+        }
+        Err(_) => {
+            // Another recorder was installed first (e.g. by an embedding program): keep ours
+            // for rendering only if none was stored yet.
+            let _ = HANDLE.set(handle);
+        }
+    }
+    describe();
+    HANDLE
+        .get()
+        .cloned()
+        .ok_or_else(|| "metrics recorder unavailable".to_string())
+}
+
+fn describe() {
+    metrics::describe_counter!(
+        "vln_requests_total",
+        "RPCs answered, by method and gRPC code"
+    );
+    metrics::describe_histogram!("vln_request_duration_seconds", "RPC latency, by method");
+    metrics::describe_gauge!("vln_sessions_active", "Open episode sessions");
+    metrics::describe_gauge!("vln_session_memory_bytes", "Memory held by open sessions");
+    metrics::describe_counter!("vln_sessions_started_total", "Episodes started");
+    metrics::describe_counter!("vln_sessions_ended_total", "Episodes ended, by reason");
+    metrics::describe_histogram!("vln_episode_steps", "Steps per ended episode");
+    metrics::describe_histogram!("vln_batch_size", "Steps per batched model call");
+    metrics::describe_histogram!("vln_queue_wait_seconds", "Time a step waited for its batch");
+    metrics::describe_histogram!("vln_compute_seconds", "Time of one batched model call");
+}
+
+/// Serves `GET /metrics` (any path, in fact) in the Prometheus text format until `stop`.
+pub async fn serve(
+    listener: TcpListener,
+    handle: PrometheusHandle,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    loop {
+        let accepted = tokio::select! {
+            a = listener.accept() => a,
+            _ = stop.changed() => return,
+        };
+        let Ok((mut socket, _)) = accepted else {
+            continue;
+        };
+        let handle = handle.clone();
+        tokio::spawn(async move {
+            let mut buf = [0u8; 2048];
+            // Read the request head; its content does not matter.
+            let _ = tokio::time::timeout(Duration::from_secs(5), socket.read(&mut buf)).await;
+            let body = handle.render();
+            let head = format!(
+                "HTTP/1.1 200 OK\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
+                body.len()
+            );
+            let _ = socket.write_all(head.as_bytes()).await;
+            let _ = socket.write_all(body.as_bytes()).await;
+            let _ = socket.shutdown().await;
+        });
+    }
+}
+
+/// Binds the metrics listener.
+pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
+    TcpListener::bind(addr).await
+}
+
+/// Counts one answered RPC.
+pub fn request(method: &'static str, code: &'static str, elapsed: Duration) {
+    counter!("vln_requests_total", "method" => method, "code" => code).increment(1);
+    histogram!("vln_request_duration_seconds", "method" => method).record(elapsed.as_secs_f64());
+}
+
+/// A session opened.
+pub fn session_started(active: usize, memory_bytes: usize) {
+    counter!("vln_sessions_started_total").increment(1);
+    gauge!("vln_sessions_active").set(active as f64);
+    gauge!("vln_session_memory_bytes").set(memory_bytes as f64);
+}
+
+/// A session closed.
+pub fn session_ended(reason: &'static str, steps: u32, active: usize, memory_bytes: usize) {
+    counter!("vln_sessions_ended_total", "reason" => reason).increment(1);
+    histogram!("vln_episode_steps").record(f64::from(steps));
+    gauge!("vln_sessions_active").set(active as f64);
+    gauge!("vln_session_memory_bytes").set(memory_bytes as f64);
+}
+
+/// One batched call of this many steps.
+pub fn batch_size(n: usize) {
+    histogram!("vln_batch_size").record(n as f64);
+}
+
+/// How long a step waited in the queue.
+pub fn queue_wait(d: Duration) {
+    histogram!("vln_queue_wait_seconds").record(d.as_secs_f64());
+}
+
+/// How long a batched model call took.
+pub fn compute_time(d: Duration) {
+    histogram!("vln_compute_seconds").record(d.as_secs_f64());
+}

@@ -1,0 +1,389 @@
+//! The tonic implementation of `vln.v1.Navigator`. A Step's path, one way: validate (here)
+//! -> check out the session, one step in flight (sessions) -> enqueue (batcher) -> batched
+//! model step (compute thread) -> reply and check the session back in.
+
+use std::pin::Pin;
+use std::sync::Arc;
+use std::time::Instant;
+
+use tokio::sync::{mpsc, watch};
+use tokio_stream::wrappers::ReceiverStream;
+use tokio_stream::Stream;
+use tonic::{Code, Request, Response, Status, Streaming};
+use tracing::Instrument;
+
+use vln_api::episode_request::Message as In;
+use vln_api::episode_response::Message as Out;
+use vln_api::{
+    EndEpisodeRequest, EndEpisodeResponse, EpisodeRequest, EpisodeResponse, GetModelInfoRequest,
+    ModelInfo, StartEpisodeRequest, StartEpisodeResponse, StepRequest, StepResponse,
+};
+
+use crate::backend::{Backend, Instruction};
+use crate::batcher::{Batcher, StepJob};
+use crate::error::{Result, ServiceError};
+use crate::sessions::{EndReason, SessionStore};
+use crate::status::code_label;
+use crate::{metrics, validate};
+
+/// State shared by every RPC.
+pub struct Shared {
+    /// The model.
+    pub backend: Arc<Backend>,
+    /// Open sessions.
+    pub sessions: Arc<SessionStore<Instruction>>,
+    /// The queue to the compute threads.
+    pub batcher: Batcher<Instruction>,
+    /// GetModelInfo's static part.
+    pub info: ModelInfo,
+    /// Turns true when shutdown begins.
+    pub stop: watch::Receiver<bool>,
+}
+
+/// The `Navigator` service.
+#[derive(Clone)]
+pub struct NavigatorService {
+    shared: Arc<Shared>,
+}
+
+impl NavigatorService {
+    /// A service over the shared state.
+    pub fn new(shared: Arc<Shared>) -> Self {
+        Self { shared }
+    }
+}
+
+/// Records the outcome of one RPC (or stream message) and converts the error.
+fn finish<T>(
+    method: &'static str,
+    started: Instant,
+    result: Result<T>,
+) -> std::result::Result<T, Status> {
+    let result = result.map_err(Status::from);
+    let code = match &result {
+        Ok(_) => Code::Ok,
+        Err(s) => s.code(),
+    };
+    metrics::request(method, code_label(code), started.elapsed());
+    if let Err(status) = &result {
+        if code == Code::Internal {
+            tracing::error!(method, error = %status.message(), "request failed");
+        } else {
+            tracing::debug!(method, code = ?code, error = %status.message(), "request rejected");
+        }
+    }
+    result
+}
+
+impl Shared {
+    async fn start_episode(
+        &self,
+        req: StartEpisodeRequest,
+        header: Option<&str>,
+    ) -> Result<StartEpisodeResponse> {
+        let requested = validate::resolve_episode_id(header, &req.episode_id)?;
+        self.sessions.admit(requested.as_deref())?;
+        let has_text = !req.instruction.is_empty();
+        let has_ids = !req.token_ids.is_empty();
+        let tokens = match (has_text, has_ids) {
+            (true, false) => self.backend.tokenize(&req.instruction)?,
+            (false, true) => self.backend.check_token_ids(&req.token_ids)?,
+            (true, true) => {
+                return Err(ServiceError::invalid(
+                    "instruction",
+                    "set either instruction or token_ids, not both",
+                ))
+            }
+            (false, false) => {
+                return Err(ServiceError::invalid(
+                    "instruction",
+                    "expected the instruction text (or token_ids), got an empty instruction",
+                ))
+            }
+        };
+        let backend = self.backend.clone();
+        let ids = tokens.ids.clone();
+        let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
+        let episode_id = self.sessions.insert(
+            requested,
+            encoded.instruction,
+            encoded.initial_state,
+            encoded.memory_bytes,
+        )?;
+        tracing::Span::current().record("episode_id", episode_id.as_str());
+        tracing::debug!(
+            tokens = tokens.ids.len(),
+            truncated = tokens.truncated,
+            "episode started"
+        );
+        Ok(StartEpisodeResponse {
+            episode_id,
+            token_ids: tokens.ids,
+            tokens: tokens.tokens,
+            truncated: tokens.truncated,
+            model_name: self.info.name.clone(),
+            model_version: self.info.version.clone(),
+            max_steps: self.sessions.limits().max_steps,
+        })
+    }
+
+    async fn step(
+        &self,
+        req: StepRequest,
+        header: Option<&str>,
+        stream_id: Option<&str>,
+    ) -> Result<StepResponse> {
+        let episode_id = match stream_id {
+            Some(id) => {
+                let body = validate::resolve_episode_id(header, &req.episode_id)?;
+                if let Some(body) = body.filter(|b| b != id) {
+                    return Err(ServiceError::invalid(
+                        "step.episode_id",
+                        format!("this stream's episode is {id:?}, got {body:?}; leave it empty or send the same id"),
+                    ));
+                }
+                id.to_string()
+            }
+            None => validate::require_episode_id(header, &req.episode_id)?,
+        };
+        tracing::Span::current().record("episode_id", episode_id.as_str());
+        let (observation, viewpoint_ids) =
+            validate::observation(req.observation, self.backend.description().feature_size)?;
+        let checkout = self.sessions.checkout(&episode_id)?;
+        let candidates = observation.candidates.clone();
+        let job = StepJob {
+            episode_id: episode_id.clone(),
+            instruction: checkout.instruction().clone(),
+            state: checkout.state().to_vec(),
+            observation,
+        };
+        let result = self.batcher.run(job).await?;
+        if result.probabilities.len() != candidates.len() + 1 {
+            return Err(ServiceError::Internal(format!(
+                "the model returned {} probabilities for {} candidates + STOP",
+                result.probabilities.len(),
+                candidates.len()
+            )));
+        }
+        let action = validate::argmax(&result.probabilities);
+        let step = checkout.step();
+        let view_probabilities = validate::view_probabilities(&candidates, &result.probabilities);
+        let stop = action == candidates.len();
+        let action_viewpoint_id = viewpoint_ids.get(action).cloned().unwrap_or_default();
+        let language_attention = if req.return_attention {
+            result.language_attention
+        } else {
+            Vec::new()
+        };
+        checkout.commit(result.state);
+        Ok(StepResponse {
+            episode_id,
+            probabilities: result.probabilities,
+            action: action as u32,
+            step,
+            view_probabilities,
+            language_attention,
+            action_viewpoint_id,
+            stop,
+        })
+    }
+
+    fn end_episode(
+        &self,
+        req: EndEpisodeRequest,
+        header: Option<&str>,
+    ) -> Result<EndEpisodeResponse> {
+        let episode_id = validate::require_episode_id(header, &req.episode_id)?;
+        tracing::Span::current().record("episode_id", episode_id.as_str());
+        let ended = self.sessions.end(&episode_id, EndReason::Ended)?;
+        Ok(EndEpisodeResponse {
+            episode_id,
+            steps: ended.steps,
+        })
+    }
+
+    fn model_info(&self) -> ModelInfo {
+        let mut info = self.info.clone();
+        info.active_sessions = self.sessions.len() as u32;
+        info.session_memory_bytes = self.sessions.memory_bytes() as u64;
+        info
+    }
+
+    /// Serves one Episode stream until the client closes it, an error, or shutdown.
+    async fn run_stream(
+        self: Arc<Self>,
+        header: Option<String>,
+        mut inbound: Streaming<EpisodeRequest>,
+        tx: mpsc::Sender<std::result::Result<EpisodeResponse, Status>>,
+    ) {
+        let mut stop = self.stop.clone();
+        let mut episode: Option<String> = None;
+        loop {
+            let next = tokio::select! {
+                biased;
+                m = inbound.message() => m,
+                _ = stopped(&mut stop) => {
+                    let _ = tx.send(Err(Status::unavailable(
+                        "the server is shutting down; this episode has ended"))).await;
+                    break;
+                }
+            };
+            let started = Instant::now();
+            let (method, reply) = match next {
+                Ok(None) => break,
+                Err(status) => {
+                    let status = crate::size_limit::map_status(status);
+                    metrics::request("Episode", code_label(status.code()), started.elapsed());
+                    let _ = tx.send(Err(status)).await;
+                    break;
+                }
+                Ok(Some(EpisodeRequest {
+                    message: Some(In::Start(start)),
+                })) => {
+                    let r = if episode.is_some() {
+                        Err(ServiceError::invalid(
+                            "start",
+                            "this stream's episode has already started; one stream is one episode",
+                        ))
+                    } else {
+                        self.start_episode(start, header.as_deref()).await
+                    };
+                    if let Ok(s) = &r {
+                        episode = Some(s.episode_id.clone());
+                    }
+                    ("Episode.start", r.map(Out::Started))
+                }
+                Ok(Some(EpisodeRequest {
+                    message: Some(In::Step(step)),
+                })) => {
+                    let r = match &episode {
+                        None => Err(ServiceError::invalid(
+                            "step",
+                            "the first message of an Episode stream must be `start`",
+                        )),
+                        Some(id) => self.step(step, header.as_deref(), Some(id)).await,
+                    };
+                    ("Episode.step", r.map(Out::Step))
+                }
+                Ok(Some(EpisodeRequest { message: None })) => (
+                    "Episode",
+                    Err(ServiceError::invalid(
+                        "message",
+                        "expected `start` or `step`, got neither",
+                    )),
+                ),
+            };
+            match finish(method, started, reply) {
+                Ok(out) => {
+                    if tx
+                        .send(Ok(EpisodeResponse { message: Some(out) }))
+                        .await
+                        .is_err()
+                    {
+                        break;
+                    }
+                }
+                Err(status) => {
+                    let _ = tx.send(Err(status)).await;
+                    break;
+                }
+            }
+        }
+        if let Some(id) = episode {
+            let _ = self.sessions.end(&id, EndReason::StreamClosed);
+        }
+    }
+}
+
+/// Resolves once the shutdown flag is true (never if its sender is gone while false).
+pub async fn stopped(stop: &mut watch::Receiver<bool>) {
+    loop {
+        if *stop.borrow_and_update() {
+            return;
+        }
+        if stop.changed().await.is_err() {
+            std::future::pending::<()>().await;
+        }
+    }
+}
+
+fn span(method: &'static str) -> tracing::Span {
+    tracing::info_span!("rpc", method, episode_id = tracing::field::Empty)
+}
+
+#[tonic::async_trait]
+impl vln_api::navigator_server::Navigator for NavigatorService {
+    async fn start_episode(
+        &self,
+        request: Request<StartEpisodeRequest>,
+    ) -> std::result::Result<Response<StartEpisodeResponse>, Status> {
+        let started = Instant::now();
+        let result = async {
+            let header = validate::header_episode_id(request.metadata())?;
+            self.shared
+                .start_episode(request.into_inner(), header.as_deref())
+                .await
+        }
+        .instrument(span("StartEpisode"))
+        .await;
+        finish("StartEpisode", started, result).map(Response::new)
+    }
+
+    async fn step(
+        &self,
+        request: Request<StepRequest>,
+    ) -> std::result::Result<Response<StepResponse>, Status> {
+        let started = Instant::now();
+        let result = async {
+            let header = validate::header_episode_id(request.metadata())?;
+            self.shared
+                .step(request.into_inner(), header.as_deref(), None)
+                .await
+        }
+        .instrument(span("Step"))
+        .await;
+        finish("Step", started, result).map(Response::new)
+    }
+
+    async fn end_episode(
+        &self,
+        request: Request<EndEpisodeRequest>,
+    ) -> std::result::Result<Response<EndEpisodeResponse>, Status> {
+        let started = Instant::now();
+        let _guard = span("EndEpisode").entered();
+        let result = validate::header_episode_id(request.metadata()).and_then(|header| {
+            self.shared
+                .end_episode(request.into_inner(), header.as_deref())
+        });
+        finish("EndEpisode", started, result).map(Response::new)
+    }
+
+    async fn get_model_info(
+        &self,
+        _request: Request<GetModelInfoRequest>,
+    ) -> std::result::Result<Response<ModelInfo>, Status> {
+        let started = Instant::now();
+        finish("GetModelInfo", started, Ok(self.shared.model_info())).map(Response::new)
+    }
+
+    type EpisodeStream =
+        Pin<Box<dyn Stream<Item = std::result::Result<EpisodeResponse, Status>> + Send + 'static>>;
+
+    async fn episode(
+        &self,
+        request: Request<Streaming<EpisodeRequest>>,
+    ) -> std::result::Result<Response<Self::EpisodeStream>, Status> {
+        let header = validate::header_episode_id(request.metadata()).map_err(Status::from)?;
+        let inbound = request.into_inner();
+        let (tx, rx) = mpsc::channel(4);
+        let shared = self.shared.clone();
+        tokio::spawn(
+            shared
+                .run_stream(header, inbound, tx)
+                .instrument(span("Episode")),
+        );
+        Ok(Response::new(Box::pin(ReceiverStream::new(rx))))
+    }
+}

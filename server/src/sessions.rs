@@ -1,0 +1,600 @@
+//! Per-episode sessions: the encoded instruction, the recurrent state s_t and the step count,
+//! with the limits (capacity, idle TTL, lifetime, steps) and a reaper that evicts idle and
+//! expired sessions.
+//!
+//! A session has at most one step in flight: [`SessionStore::checkout`] marks it busy and
+//! returns a [`Checkout`] guard; [`Checkout::commit`] stores the new state and counts the
+//! step, and dropping the guard without committing (an error, a cancelled call) leaves the
+//! session exactly as it was. The store never calls the model.
+
+use std::collections::{HashMap, VecDeque};
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::{Arc, Mutex, MutexGuard};
+use std::time::{Duration, Instant};
+
+use rand::Rng;
+
+use crate::error::{Result, ServiceError};
+use crate::metrics;
+
+/// Longest client-chosen episode id, bytes.
+pub const MAX_EPISODE_ID_BYTES: usize = 128;
+
+/// How many recently ended episodes are remembered to explain a NOT_FOUND.
+const RECENTLY_ENDED: usize = 4096;
+
+/// Session limits.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Limits {
+    /// Most concurrent sessions; more StartEpisode calls get RESOURCE_EXHAUSTED.
+    pub max_sessions: usize,
+    /// A session unused for longer is evicted.
+    pub idle_ttl: Duration,
+    /// A session older than this is evicted.
+    pub max_lifetime: Duration,
+    /// Most steps per episode; the next step gets FAILED_PRECONDITION.
+    pub max_steps: u32,
+}
+
+/// Why a session ended.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum EndReason {
+    /// EndEpisode was called.
+    Ended,
+    /// The Episode stream that owned it closed.
+    StreamClosed,
+    /// Unused for longer than the idle TTL.
+    Idle,
+    /// Older than the maximum lifetime.
+    Lifetime,
+    /// The server shut down.
+    Shutdown,
+}
+
+impl EndReason {
+    /// Stable label for logs and metrics.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Ended => "ended",
+            Self::StreamClosed => "stream_closed",
+            Self::Idle => "idle_ttl",
+            Self::Lifetime => "max_lifetime",
+            Self::Shutdown => "shutdown",
+        }
+    }
+
+    fn explain(self) -> &'static str {
+        match self {
+            Self::Ended => "it was ended",
+            Self::StreamClosed => "its stream closed",
+            Self::Idle => "it was evicted after the idle TTL",
+            Self::Lifetime => "it was evicted after the maximum lifetime",
+            Self::Shutdown => "the server is shutting down",
+        }
+    }
+}
+
+struct Entry<I> {
+    instruction: Arc<I>,
+    state: Vec<f32>,
+    steps: u32,
+    created: Instant,
+    last_used: Instant,
+    in_flight: bool,
+    memory_bytes: usize,
+}
+
+struct Inner<I> {
+    entries: HashMap<String, Entry<I>>,
+    ended: HashMap<String, EndReason>,
+    ended_order: VecDeque<String>,
+    memory_bytes: usize,
+}
+
+impl<I> Inner<I> {
+    fn remember_end(&mut self, id: String, reason: EndReason) {
+        if self.ended.insert(id.clone(), reason).is_none() {
+            self.ended_order.push_back(id);
+        }
+        while self.ended_order.len() > RECENTLY_ENDED {
+            if let Some(old) = self.ended_order.pop_front() {
+                self.ended.remove(&old);
+            }
+        }
+    }
+
+    fn not_found(&self, id: &str) -> ServiceError {
+        let reason = match self.ended.get(id) {
+            Some(r) => r.explain().to_string(),
+            None => "no such episode was started (or it ended long ago)".to_string(),
+        };
+        ServiceError::EpisodeNotFound {
+            episode_id: id.to_string(),
+            reason,
+        }
+    }
+}
+
+/// The store of open sessions. `I` is the model's encoded instruction.
+pub struct SessionStore<I> {
+    inner: Mutex<Inner<I>>,
+    limits: Limits,
+    closing: AtomicBool,
+    active: Arc<AtomicUsize>,
+}
+
+/// What a step needs from its session, plus the right to update it.
+pub struct Checkout<I> {
+    store: Arc<SessionStore<I>>,
+    episode_id: String,
+    instruction: Arc<I>,
+    state: Vec<f32>,
+    step: u32,
+    done: bool,
+}
+
+impl<I> Checkout<I> {
+    /// The episode id.
+    pub fn episode_id(&self) -> &str {
+        &self.episode_id
+    }
+    /// The encoded instruction.
+    pub fn instruction(&self) -> &Arc<I> {
+        &self.instruction
+    }
+    /// The current state s_t.
+    pub fn state(&self) -> &[f32] {
+        &self.state
+    }
+    /// The number this step will have once committed (from 1).
+    pub fn step(&self) -> u32 {
+        self.step
+    }
+    /// Stores s_{t+1}, counts the step and frees the session for the next one.
+    pub fn commit(mut self, new_state: Vec<f32>) {
+        self.done = true;
+        let mut inner = self.store.lock();
+        if let Some(entry) = inner.entries.get_mut(&self.episode_id) {
+            entry.state = new_state;
+            entry.steps = self.step;
+            entry.in_flight = false;
+            entry.last_used = Instant::now();
+        }
+    }
+}
+
+impl<I> Drop for Checkout<I> {
+    fn drop(&mut self) {
+        if !self.done {
+            let mut inner = self.store.lock();
+            if let Some(entry) = inner.entries.get_mut(&self.episode_id) {
+                entry.in_flight = false;
+            }
+        }
+    }
+}
+
+/// A session's summary, for EndEpisode and logs.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Ended {
+    /// Steps taken.
+    pub steps: u32,
+    /// How long it lived.
+    pub age: Duration,
+}
+
+impl<I> SessionStore<I> {
+    /// An empty store with these limits.
+    pub fn new(limits: Limits) -> Self {
+        Self {
+            inner: Mutex::new(Inner {
+                entries: HashMap::new(),
+                ended: HashMap::new(),
+                ended_order: VecDeque::new(),
+                memory_bytes: 0,
+            }),
+            limits,
+            closing: AtomicBool::new(false),
+            active: Arc::new(AtomicUsize::new(0)),
+        }
+    }
+
+    fn lock(&self) -> MutexGuard<'_, Inner<I>> {
+        // A panic while holding the lock cannot leave the map inconsistent (every update is
+        // a single insert/remove/field write), so a poisoned lock is still usable.
+        self.inner.lock().unwrap_or_else(|p| p.into_inner())
+    }
+
+    /// The limits.
+    pub fn limits(&self) -> &Limits {
+        &self.limits
+    }
+
+    /// A shared counter of open sessions (the batcher reads it to know when every episode
+    /// has a step queued).
+    pub fn active_counter(&self) -> Arc<AtomicUsize> {
+        self.active.clone()
+    }
+
+    /// Open sessions.
+    pub fn len(&self) -> usize {
+        self.lock().entries.len()
+    }
+
+    /// True when no session is open.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Memory held by the open sessions, bytes.
+    pub fn memory_bytes(&self) -> usize {
+        self.lock().memory_bytes
+    }
+
+    /// Refuse new episodes from now on (shutdown).
+    pub fn close(&self) {
+        self.closing.store(true, Ordering::SeqCst);
+    }
+
+    /// True once [`SessionStore::close`] was called.
+    pub fn is_closing(&self) -> bool {
+        self.closing.load(Ordering::SeqCst)
+    }
+
+    /// Checks, before the (costly) instruction encoding, that a new episode could be
+    /// admitted with this client-chosen id (or none).
+    pub fn admit(&self, episode_id: Option<&str>) -> Result<()> {
+        if self.is_closing() {
+            return Err(ServiceError::Unavailable(
+                "the server is shutting down and accepts no new episodes; retry on another replica"
+                    .into(),
+            ));
+        }
+        if let Some(id) = episode_id {
+            validate_episode_id(id)?;
+        }
+        let inner = self.lock();
+        if let Some(id) = episode_id {
+            if inner.entries.contains_key(id) {
+                return Err(ServiceError::EpisodeExists {
+                    episode_id: id.to_string(),
+                });
+            }
+        }
+        if inner.entries.len() >= self.limits.max_sessions {
+            return Err(capacity_error(self.limits.max_sessions));
+        }
+        Ok(())
+    }
+
+    /// Opens a session; assigns an id when `episode_id` is `None`. Returns the id.
+    pub fn insert(
+        &self,
+        episode_id: Option<String>,
+        instruction: Arc<I>,
+        initial_state: Vec<f32>,
+        memory_bytes: usize,
+    ) -> Result<String> {
+        self.admit(episode_id.as_deref())?;
+        let mut inner = self.lock();
+        if inner.entries.len() >= self.limits.max_sessions {
+            return Err(capacity_error(self.limits.max_sessions));
+        }
+        let id = match episode_id {
+            Some(id) => {
+                if inner.entries.contains_key(&id) {
+                    return Err(ServiceError::EpisodeExists { episode_id: id });
+                }
+                id
+            }
+            None => loop {
+                let id = new_episode_id();
+                if !inner.entries.contains_key(&id) {
+                    break id;
+                }
+            },
+        };
+        let now = Instant::now();
+        let memory_bytes = memory_bytes + initial_state.len() * std::mem::size_of::<f32>();
+        inner.ended.remove(&id);
+        inner.memory_bytes += memory_bytes;
+        inner.entries.insert(
+            id.clone(),
+            Entry {
+                instruction,
+                state: initial_state,
+                steps: 0,
+                created: now,
+                last_used: now,
+                in_flight: false,
+                memory_bytes,
+            },
+        );
+        let n = inner.entries.len();
+        self.active.store(n, Ordering::SeqCst);
+        metrics::session_started(n, inner.memory_bytes);
+        Ok(id)
+    }
+
+    /// Marks the session busy for one step and hands out what the step needs.
+    pub fn checkout(self: &Arc<Self>, episode_id: &str) -> Result<Checkout<I>> {
+        let mut inner = self.lock();
+        let Some(entry) = inner.entries.get_mut(episode_id) else {
+            return Err(inner.not_found(episode_id));
+        };
+        if entry.in_flight {
+            return Err(ServiceError::FailedPrecondition {
+                episode_id: episode_id.to_string(),
+                message: "its previous step is still running; send one step at a time and wait \
+                          for each reply"
+                    .into(),
+            });
+        }
+        if entry.steps >= self.limits.max_steps {
+            return Err(ServiceError::FailedPrecondition {
+                episode_id: episode_id.to_string(),
+                message: format!(
+                    "reached the limit of {} steps per episode; end it and start a new one",
+                    self.limits.max_steps
+                ),
+            });
+        }
+        entry.in_flight = true;
+        entry.last_used = Instant::now();
+        Ok(Checkout {
+            store: self.clone(),
+            episode_id: episode_id.to_string(),
+            instruction: entry.instruction.clone(),
+            state: entry.state.clone(),
+            step: entry.steps + 1,
+            done: false,
+        })
+    }
+
+    /// Closes a session (a step in flight still completes, its result is discarded).
+    pub fn end(&self, episode_id: &str, reason: EndReason) -> Result<Ended> {
+        let mut inner = self.lock();
+        let Some(entry) = inner.entries.remove(episode_id) else {
+            return Err(inner.not_found(episode_id));
+        };
+        Ok(self.finish(&mut inner, episode_id, entry, reason))
+    }
+
+    fn finish(&self, inner: &mut Inner<I>, id: &str, entry: Entry<I>, reason: EndReason) -> Ended {
+        inner.memory_bytes -= entry.memory_bytes;
+        inner.remember_end(id.to_string(), reason);
+        let n = inner.entries.len();
+        self.active.store(n, Ordering::SeqCst);
+        metrics::session_ended(reason.label(), entry.steps, n, inner.memory_bytes);
+        Ended {
+            steps: entry.steps,
+            age: entry.created.elapsed(),
+        }
+    }
+
+    /// Evicts the sessions that are idle past the TTL or older than the lifetime, as of
+    /// `now`; a session with a step in flight is left for the next pass.
+    pub fn reap(&self, now: Instant) -> Vec<(String, EndReason, Ended)> {
+        let mut inner = self.lock();
+        let expired: Vec<(String, EndReason)> = inner
+            .entries
+            .iter()
+            .filter(|(_, e)| !e.in_flight)
+            .filter_map(|(id, e)| {
+                if now.saturating_duration_since(e.created) > self.limits.max_lifetime {
+                    Some((id.clone(), EndReason::Lifetime))
+                } else if now.saturating_duration_since(e.last_used) > self.limits.idle_ttl {
+                    Some((id.clone(), EndReason::Idle))
+                } else {
+                    None
+                }
+            })
+            .collect();
+        let mut out = Vec::with_capacity(expired.len());
+        for (id, reason) in expired {
+            if let Some(entry) = inner.entries.remove(&id) {
+                let ended = self.finish(&mut inner, &id, entry, reason);
+                out.push((id, reason, ended));
+            }
+        }
+        out
+    }
+
+    /// Ends every session (at shutdown, after the in-flight steps finished).
+    pub fn clear(&self, reason: EndReason) -> usize {
+        let mut inner = self.lock();
+        let ids: Vec<String> = inner.entries.keys().cloned().collect();
+        for id in &ids {
+            if let Some(entry) = inner.entries.remove(id) {
+                self.finish(&mut inner, id, entry, reason);
+            }
+        }
+        ids.len()
+    }
+}
+
+/// Runs [`SessionStore::reap`] every `interval` until `stop` turns true, logging and
+/// counting each eviction.
+pub async fn run_reaper<I: Send + Sync + 'static>(
+    store: Arc<SessionStore<I>>,
+    interval: Duration,
+    mut stop: tokio::sync::watch::Receiver<bool>,
+) {
+    let mut ticker = tokio::time::interval(interval);
+    ticker.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        tokio::select! {
+            _ = ticker.tick() => {}
+            _ = stop.changed() => {}
+        }
+        if *stop.borrow() {
+            return;
+        }
+        for (id, reason, ended) in store.reap(Instant::now()) {
+            tracing::info!(
+                episode_id = %id,
+                reason = reason.label(),
+                steps = ended.steps,
+                age_s = ended.age.as_secs_f64(),
+                "session evicted"
+            );
+        }
+    }
+}
+
+fn capacity_error(max: usize) -> ServiceError {
+    ServiceError::ResourceExhausted(format!(
+        "session capacity reached: {max} episodes are open (--max-sessions); end finished \
+         episodes or retry later"
+    ))
+}
+
+/// Checks a client-chosen episode id: 1 to 128 printable ASCII characters, no spaces.
+pub fn validate_episode_id(id: &str) -> Result<()> {
+    if id.is_empty() || id.len() > MAX_EPISODE_ID_BYTES {
+        return Err(ServiceError::invalid(
+            "episode_id",
+            format!(
+                "expected 1 to {MAX_EPISODE_ID_BYTES} bytes, got {}",
+                id.len()
+            ),
+        ));
+    }
+    if let Some(c) = id.chars().find(|c| !c.is_ascii_graphic()) {
+        return Err(ServiceError::invalid(
+            "episode_id",
+            format!("expected printable ASCII without spaces, found {c:?}"),
+        ));
+    }
+    Ok(())
+}
+
+fn new_episode_id() -> String {
+    let v: u128 = rand::rng().random();
+    format!("ep-{v:032x}")
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn limits() -> Limits {
+        Limits {
+            max_sessions: 2,
+            idle_ttl: Duration::from_secs(10),
+            max_lifetime: Duration::from_secs(100),
+            max_steps: 3,
+        }
+    }
+
+    fn store() -> Arc<SessionStore<&'static str>> {
+        Arc::new(SessionStore::new(limits()))
+    }
+
+    #[test]
+    fn assigns_ids_and_rejects_duplicates() {
+        let s = store();
+        let a = s.insert(None, Arc::new("x"), vec![0.0; 4], 100).unwrap();
+        assert!(a.starts_with("ep-"));
+        s.insert(Some("mine".into()), Arc::new("x"), vec![0.0; 4], 100)
+            .unwrap();
+        let err = s
+            .insert(Some("mine".into()), Arc::new("x"), vec![0.0; 4], 100)
+            .unwrap_err();
+        assert!(matches!(err, ServiceError::EpisodeExists { .. }), "{err:?}");
+        assert_eq!(s.memory_bytes(), 2 * (100 + 16));
+    }
+
+    #[test]
+    fn capacity_is_enforced_and_freed_by_end() {
+        let s = store();
+        s.insert(Some("a".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        s.insert(Some("b".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        let err = s
+            .insert(Some("c".into()), Arc::new("x"), vec![], 0)
+            .unwrap_err();
+        assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err:?}");
+        assert!(matches!(
+            s.admit(None),
+            Err(ServiceError::ResourceExhausted(_))
+        ));
+        s.end("a", EndReason::Ended).unwrap();
+        s.insert(Some("c".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        assert_eq!(s.active_counter().load(Ordering::SeqCst), 2);
+    }
+
+    #[test]
+    fn one_step_in_flight_and_rollback_on_drop() {
+        let s = store();
+        s.insert(Some("a".into()), Arc::new("x"), vec![1.0, 2.0], 0)
+            .unwrap();
+        let c = s.checkout("a").unwrap();
+        assert_eq!(c.step(), 1);
+        let err = s.checkout("a").err().unwrap();
+        assert!(
+            matches!(err, ServiceError::FailedPrecondition { .. }),
+            "{err:?}"
+        );
+        drop(c); // failed step: nothing changes
+        let c = s.checkout("a").unwrap();
+        assert_eq!(c.step(), 1);
+        assert_eq!(c.state(), &[1.0, 2.0]);
+        c.commit(vec![3.0, 4.0]);
+        let c = s.checkout("a").unwrap();
+        assert_eq!(c.step(), 2);
+        assert_eq!(c.state(), &[3.0, 4.0]);
+    }
+
+    #[test]
+    fn step_limit_gives_failed_precondition() {
+        let s = store();
+        s.insert(Some("a".into()), Arc::new("x"), vec![0.0], 0)
+            .unwrap();
+        for _ in 0..3 {
+            s.checkout("a").unwrap().commit(vec![0.0]);
+        }
+        let err = s.checkout("a").err().unwrap();
+        assert!(err.to_string().contains("limit of 3 steps"), "{err}");
+        assert_eq!(s.end("a", EndReason::Ended).unwrap().steps, 3);
+    }
+
+    #[test]
+    fn reaper_evicts_idle_and_old_but_not_busy() {
+        let s = store();
+        s.insert(Some("idle".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        s.insert(Some("busy".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        let busy = s.checkout("busy").unwrap();
+        let later = Instant::now() + Duration::from_secs(11);
+        let evicted = s.reap(later);
+        assert_eq!(evicted.len(), 1);
+        assert_eq!(evicted[0].0, "idle");
+        assert_eq!(evicted[0].1, EndReason::Idle);
+        let err = s.checkout("idle").err().unwrap();
+        assert!(err.to_string().contains("idle TTL"), "{err}");
+        drop(busy);
+        let evicted = s.reap(Instant::now() + Duration::from_secs(101));
+        assert_eq!(evicted[0].1, EndReason::Lifetime);
+        assert!(s.is_empty());
+    }
+
+    #[test]
+    fn closing_refuses_new_episodes() {
+        let s = store();
+        s.close();
+        let err = s.insert(None, Arc::new("x"), vec![], 0).unwrap_err();
+        assert!(matches!(err, ServiceError::Unavailable(_)), "{err:?}");
+    }
+
+    #[test]
+    fn episode_ids_are_checked() {
+        assert!(validate_episode_id("4242_0").is_ok());
+        assert!(validate_episode_id("").is_err());
+        assert!(validate_episode_id("has space").is_err());
+        assert!(validate_episode_id(&"x".repeat(129)).is_err());
+    }
+}

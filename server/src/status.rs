@@ -1,0 +1,108 @@
+//! The one table that maps each [`ServiceError`] kind to a gRPC status code.
+
+use tonic::{Code, Status};
+
+use crate::error::ServiceError;
+
+/// The gRPC code for an error kind.
+pub fn code(error: &ServiceError) -> Code {
+    match error {
+        ServiceError::InvalidArgument { .. } => Code::InvalidArgument,
+        ServiceError::EpisodeNotFound { .. } => Code::NotFound,
+        ServiceError::EpisodeExists { .. } => Code::AlreadyExists,
+        ServiceError::FailedPrecondition { .. } => Code::FailedPrecondition,
+        ServiceError::ResourceExhausted(_) => Code::ResourceExhausted,
+        ServiceError::Unavailable(_) => Code::Unavailable,
+        ServiceError::Internal(_) => Code::Internal,
+    }
+}
+
+impl From<ServiceError> for Status {
+    fn from(error: ServiceError) -> Self {
+        Status::new(code(&error), error.to_string())
+    }
+}
+
+/// A short lower-case name of a code, used as a metrics label.
+pub fn code_label(code: Code) -> &'static str {
+    match code {
+        Code::Ok => "ok",
+        Code::Cancelled => "cancelled",
+        Code::Unknown => "unknown",
+        Code::InvalidArgument => "invalid_argument",
+        Code::DeadlineExceeded => "deadline_exceeded",
+        Code::NotFound => "not_found",
+        Code::AlreadyExists => "already_exists",
+        Code::PermissionDenied => "permission_denied",
+        Code::ResourceExhausted => "resource_exhausted",
+        Code::FailedPrecondition => "failed_precondition",
+        Code::Aborted => "aborted",
+        Code::OutOfRange => "out_of_range",
+        Code::Unimplemented => "unimplemented",
+        Code::Internal => "internal",
+        Code::Unavailable => "unavailable",
+        Code::DataLoss => "data_loss",
+        Code::Unauthenticated => "unauthenticated",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_kind_has_the_documented_code() {
+        let cases = [
+            (
+                ServiceError::invalid("observation", "required"),
+                Code::InvalidArgument,
+            ),
+            (
+                ServiceError::EpisodeNotFound {
+                    episode_id: "e".into(),
+                    reason: "unknown".into(),
+                },
+                Code::NotFound,
+            ),
+            (
+                ServiceError::EpisodeExists {
+                    episode_id: "e".into(),
+                },
+                Code::AlreadyExists,
+            ),
+            (
+                ServiceError::FailedPrecondition {
+                    episode_id: "e".into(),
+                    message: "busy".into(),
+                },
+                Code::FailedPrecondition,
+            ),
+            (
+                ServiceError::ResourceExhausted("full".into()),
+                Code::ResourceExhausted,
+            ),
+            (
+                ServiceError::Unavailable("closing".into()),
+                Code::Unavailable,
+            ),
+            (ServiceError::Internal("bug".into()), Code::Internal),
+        ];
+        for (error, expected) in cases {
+            let status = Status::from(error.clone());
+            assert_eq!(status.code(), expected, "{error:?}");
+            assert_eq!(status.message(), error.to_string());
+        }
+    }
+
+    #[test]
+    fn messages_name_the_field() {
+        let status = Status::from(ServiceError::invalid(
+            "observation.features",
+            "expected 73728 floats (36 x 2048), got 73727",
+        ));
+        assert_eq!(
+            status.message(),
+            "observation.features: expected 73728 floats (36 x 2048), got 73727"
+        );
+    }
+}

@@ -1,0 +1,285 @@
+//! Input validation for the service: every malformed request is rejected here, before it
+//! touches a session, with a message naming the field and what was expected.
+
+use tonic::metadata::MetadataMap;
+
+use crate::batcher::{CandidateObs, ObservationInput};
+use crate::error::{Result, ServiceError};
+
+/// Views per observation.
+pub const VIEWS: usize = 36;
+
+/// Most candidates per observation (a real panorama has at most a few dozen).
+pub const MAX_CANDIDATES: usize = 256;
+
+/// The episode id of the `x-episode-id` header, if present.
+pub fn header_episode_id(metadata: &MetadataMap) -> Result<Option<String>> {
+    match metadata.get(vln_api::EPISODE_ID_HEADER) {
+        None => Ok(None),
+        Some(v) => v
+            .to_str()
+            .map(|s| Some(s.trim().to_string()).filter(|s| !s.is_empty()))
+            .map_err(|_| {
+                ServiceError::invalid(vln_api::EPISODE_ID_HEADER, "expected printable ASCII")
+            }),
+    }
+}
+
+/// Combines the header's and the body's episode id: they must agree when both are given.
+/// `None` when neither is.
+pub fn resolve_episode_id(header: Option<&str>, body: &str) -> Result<Option<String>> {
+    let body = body.trim();
+    match (header, body.is_empty()) {
+        (Some(h), false) if h != body => Err(ServiceError::invalid(
+            "episode_id",
+            format!(
+                "the body says {body:?} but the {} header says {h:?}; they must agree",
+                vln_api::EPISODE_ID_HEADER
+            ),
+        )),
+        (Some(h), _) => Ok(Some(h.to_string())),
+        (None, false) => Ok(Some(body.to_string())),
+        (None, true) => Ok(None),
+    }
+}
+
+/// Like [`resolve_episode_id`], for calls on an existing episode (one id is required).
+pub fn require_episode_id(header: Option<&str>, body: &str) -> Result<String> {
+    resolve_episode_id(header, body)?.ok_or_else(|| {
+        ServiceError::invalid(
+            "episode_id",
+            format!(
+                "required, in the body or the {} header",
+                vln_api::EPISODE_ID_HEADER
+            ),
+        )
+    })
+}
+
+fn finite(field: &str, v: f32) -> Result<()> {
+    if v.is_finite() {
+        Ok(())
+    } else {
+        Err(ServiceError::invalid(
+            field,
+            format!("expected a finite number of radians, got {v}"),
+        ))
+    }
+}
+
+/// Checks an observation for a model with `dim` floats per view. Returns the model input and
+/// the candidates' viewpoint ids.
+pub fn observation(
+    obs: Option<vln_api::Observation>,
+    dim: usize,
+) -> Result<(ObservationInput, Vec<String>)> {
+    let obs = obs.ok_or_else(|| {
+        ServiceError::invalid(
+            "observation",
+            "required: the features, heading, elevation and candidates",
+        )
+    })?;
+    let expected = VIEWS * dim;
+    if obs.features.len() != expected {
+        return Err(ServiceError::invalid(
+            "observation.features",
+            format!(
+                "expected {expected} floats ({VIEWS} x {dim}), got {}",
+                obs.features.len()
+            ),
+        ));
+    }
+    if let Some((i, v)) = obs
+        .features
+        .iter()
+        .enumerate()
+        .find(|(_, v)| !v.is_finite())
+    {
+        return Err(ServiceError::invalid(
+            format!("observation.features[{i}]"),
+            format!(
+                "expected finite numbers, got {v} (view {}, element {})",
+                i / dim.max(1),
+                i % dim.max(1)
+            ),
+        ));
+    }
+    finite("observation.heading", obs.heading)?;
+    finite("observation.elevation", obs.elevation)?;
+    if obs.candidates.len() > MAX_CANDIDATES {
+        return Err(ServiceError::invalid(
+            "observation.candidates",
+            format!(
+                "expected at most {MAX_CANDIDATES} candidates, got {}",
+                obs.candidates.len()
+            ),
+        ));
+    }
+    let mut candidates = Vec::with_capacity(obs.candidates.len());
+    let mut ids = Vec::with_capacity(obs.candidates.len());
+    for (i, c) in obs.candidates.into_iter().enumerate() {
+        if c.view_index as usize >= VIEWS {
+            return Err(ServiceError::invalid(
+                format!("observation.candidates[{i}].view_index"),
+                format!("expected 0..{VIEWS}, got {}", c.view_index),
+            ));
+        }
+        finite(&format!("observation.candidates[{i}].heading"), c.heading)?;
+        finite(
+            &format!("observation.candidates[{i}].elevation"),
+            c.elevation,
+        )?;
+        candidates.push(CandidateObs {
+            view_index: c.view_index as usize,
+            heading: c.heading,
+            elevation: c.elevation,
+        });
+        ids.push(c.viewpoint_id);
+    }
+    Ok((
+        ObservationInput {
+            features: obs.features,
+            heading: obs.heading,
+            elevation: obs.elevation,
+            candidates,
+        },
+        ids,
+    ))
+}
+
+/// Probability mass per view: the sum of the candidates' probabilities in each view (STOP,
+/// the last probability, belongs to no view).
+pub fn view_probabilities(candidates: &[CandidateObs], probabilities: &[f32]) -> Vec<f32> {
+    let mut views = vec![0.0f32; VIEWS];
+    for (c, p) in candidates.iter().zip(probabilities) {
+        views[c.view_index] += p;
+    }
+    views
+}
+
+/// Index of the most probable entry (the first one on ties).
+pub fn argmax(probabilities: &[f32]) -> usize {
+    let mut best = 0;
+    for (i, &p) in probabilities.iter().enumerate() {
+        if p > probabilities[best] {
+            best = i;
+        }
+    }
+    best
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn obs(dim: usize) -> vln_api::Observation {
+        vln_api::Observation {
+            features: vec![0.5; VIEWS * dim],
+            heading: 0.1,
+            elevation: 0.0,
+            candidates: vec![vln_api::Candidate {
+                view_index: 13,
+                heading: 0.2,
+                elevation: 0.0,
+                viewpoint_id: "vp".into(),
+            }],
+        }
+    }
+
+    fn field_of(e: ServiceError) -> String {
+        match e {
+            ServiceError::InvalidArgument { field, .. } => field,
+            other => panic!("expected InvalidArgument, got {other:?}"),
+        }
+    }
+
+    #[test]
+    fn accepts_a_good_observation() {
+        let (o, ids) = observation(Some(obs(4)), 4).unwrap();
+        assert_eq!(o.candidates[0].view_index, 13);
+        assert_eq!(ids, vec!["vp".to_string()]);
+    }
+
+    #[test]
+    fn names_each_bad_field() {
+        assert_eq!(field_of(observation(None, 4).unwrap_err()), "observation");
+        let mut o = obs(4);
+        o.features.pop();
+        let e = observation(Some(o), 4).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "observation.features: expected 144 floats (36 x 4), got 143"
+        );
+        let mut o = obs(4);
+        o.features[9] = f32::NAN;
+        assert_eq!(
+            field_of(observation(Some(o), 4).unwrap_err()),
+            "observation.features[9]"
+        );
+        let mut o = obs(4);
+        o.heading = f32::INFINITY;
+        assert_eq!(
+            field_of(observation(Some(o), 4).unwrap_err()),
+            "observation.heading"
+        );
+        let mut o = obs(4);
+        o.elevation = f32::NAN;
+        assert_eq!(
+            field_of(observation(Some(o), 4).unwrap_err()),
+            "observation.elevation"
+        );
+        let mut o = obs(4);
+        o.candidates[0].view_index = 36;
+        assert_eq!(
+            field_of(observation(Some(o), 4).unwrap_err()),
+            "observation.candidates[0].view_index"
+        );
+        let mut o = obs(4);
+        o.candidates[0].heading = f32::NAN;
+        assert_eq!(
+            field_of(observation(Some(o), 4).unwrap_err()),
+            "observation.candidates[0].heading"
+        );
+    }
+
+    #[test]
+    fn zero_candidates_is_valid() {
+        let mut o = obs(2);
+        o.candidates.clear();
+        assert!(observation(Some(o), 2).unwrap().0.candidates.is_empty());
+    }
+
+    #[test]
+    fn header_and_body_must_agree() {
+        assert_eq!(
+            resolve_episode_id(Some("a"), "a").unwrap(),
+            Some("a".into())
+        );
+        assert_eq!(resolve_episode_id(Some("a"), "").unwrap(), Some("a".into()));
+        assert_eq!(resolve_episode_id(None, "b").unwrap(), Some("b".into()));
+        assert_eq!(resolve_episode_id(None, "").unwrap(), None);
+        assert!(resolve_episode_id(Some("a"), "b")
+            .unwrap_err()
+            .to_string()
+            .contains("must agree"));
+        assert!(require_episode_id(None, " ").is_err());
+    }
+
+    #[test]
+    fn per_view_sums_by_hand() {
+        // Two candidates in view 3 (0.2 + 0.3), one in view 20 (0.1); STOP 0.4 in no view.
+        let c = |v| CandidateObs {
+            view_index: v,
+            heading: 0.0,
+            elevation: 0.0,
+        };
+        let views = view_probabilities(&[c(3), c(20), c(3)], &[0.2, 0.1, 0.3, 0.4]);
+        assert_eq!(views.len(), 36);
+        assert!((views[3] - 0.5).abs() < 1e-7);
+        assert!((views[20] - 0.1).abs() < 1e-7);
+        assert!((views.iter().sum::<f32>() - 0.6).abs() < 1e-6);
+        assert_eq!(argmax(&[0.2, 0.1, 0.3, 0.4]), 3);
+        assert_eq!(argmax(&[0.5, 0.5]), 0);
+        assert_eq!(argmax(&[1.0]), 0);
+    }
+}
