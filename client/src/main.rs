@@ -6,6 +6,7 @@
 use clap::{Parser, Subcommand};
 
 mod benchmark_cmd;
+mod features_cmd;
 mod score;
 
 /// Command-line client for the Vision-and-Language Navigation service.
@@ -28,6 +29,8 @@ enum Command {
     Load(vln_client::load::LoadArgs),
     /// Generate the learnable benchmark world, or score the reference agents on it.
     Benchmark(benchmark_cmd::BenchmarkArgs),
+    /// Convert a precomputed-feature TSV into a feature store, or describe a store.
+    Features(features_cmd::FeaturesArgs),
 }
 
 /// Runs an async subcommand on a tokio runtime.
@@ -43,5 +46,6 @@ fn main() -> anyhow::Result<()> {
         Command::Episode(args) => block_on(vln_client::episode::run(&args)),
         Command::Load(args) => block_on(vln_client::load::run(&args)),
         Command::Benchmark(args) => benchmark_cmd::run(args),
+        Command::Features(args) => features_cmd::run(&args),
     }
 }

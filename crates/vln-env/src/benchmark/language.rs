@@ -315,6 +315,9 @@ impl<'a> PathFacts<'a> {
                         "from here, ",
                         "starting here, ",
                         "to begin, ",
+                        "to start, ",
+                        "ok, ",
+                        "so, ",
                         "from where you are, ",
                     ],
                 );
@@ -535,14 +538,22 @@ impl<'a> PathFacts<'a> {
             format!("{walk} to the {nth} {door} {on} and go through it"),
         ];
         if ord.passed == 1 {
-            opts.push(format!("{walk} past the first {door} {on} and take the next one"));
+            opts.push(format!(
+                "{walk} past the first {door} {on} and take the next one"
+            ));
             opts.push(format!("skip the first {door} {on} and take the next one"));
-            opts.push(format!("ignore the first {door} {on} and go through the next one"));
+            opts.push(format!(
+                "ignore the first {door} {on} and go through the next one"
+            ));
         } else {
             let count = COUNT[ord.passed];
             opts.push(format!("pass {count} doors {on} and take the next one"));
-            opts.push(format!("{walk} past {count} doors {on} and take the next one"));
-            opts.push(format!("skip {count} doors {on} and go through the next one"));
+            opts.push(format!(
+                "{walk} past {count} doors {on} and take the next one"
+            ));
+            opts.push(format!(
+                "skip {count} doors {on} and go through the next one"
+            ));
         }
         let mut text = pick_owned(rng, opts);
         let to = self.hops[ord.hop].to;
@@ -640,6 +651,8 @@ impl<'a> PathFacts<'a> {
                             "take a step forward",
                             "take one step",
                             "move ahead a little",
+                            "take a couple of steps",
+                            "walk a short distance",
                             "step forward",
                         ],
                     ))
@@ -661,7 +674,10 @@ impl<'a> PathFacts<'a> {
         let mut opts: Vec<(String, f64)> = Vec::new();
         if let Some(obj) = self.landmark_near(self.goal, 1.8) {
             let obj = self.object_words(obj, rng);
-            let stop = pick(rng, &["stop", "stop", "wait", "halt", "stand", "come to a stop"]);
+            let stop = pick(
+                rng,
+                &["stop", "stop", "wait", "halt", "stand", "come to a stop"],
+            );
             let near = pick(
                 rng,
                 &[
@@ -673,6 +689,8 @@ impl<'a> PathFacts<'a> {
                     "close to",
                     "right next to",
                     "right by",
+                    "directly in front of",
+                    "immediately beside",
                     "just in front of",
                 ],
             );
@@ -735,6 +753,13 @@ impl<'a> PathFacts<'a> {
                     ". This is your goal",
                     ". That is it",
                     ". You have reached your destination",
+                    ". Your journey ends here",
+                    ". This is the end of your trip",
+                    ". That is where you should finish",
+                    ". Wait there for further instructions",
+                    ". You made it",
+                    " and remain there",
+                    " and stay there",
                 ],
             );
             text.push_str(&tail);
@@ -776,6 +801,8 @@ fn walk_verb(rng: &mut SplitMix64) -> String {
             "make your way",
             "keep walking",
             "travel",
+            "stroll",
+            "advance",
         ],
     )
 }
@@ -844,7 +871,7 @@ fn capitalise(s: &str) -> String {
 /// stop between clauses.
 fn join(clauses: Vec<String>, stop: String, rng: &mut SplitMix64) -> String {
     // (separator, starts a sentence, weight)
-    const SEPS: [(&str, bool, f64); 15] = [
+    const SEPS: [(&str, bool, f64); 17] = [
         (". ", true, 3.0),
         (". Then ", true, 0.6),
         (". Next, ", true, 0.5),
@@ -853,6 +880,8 @@ fn join(clauses: Vec<String>, stop: String, rng: &mut SplitMix64) -> String {
         (". Now ", true, 0.3),
         (". Afterwards, ", true, 0.2),
         (". Once you do that, ", true, 0.2),
+        (". Following that, ", true, 0.15),
+        (". Subsequently, ", true, 0.1),
         (", then ", false, 2.5),
         (" and ", false, 2.0),
         (" and then ", false, 0.8),
