@@ -3,6 +3,8 @@
 
 pub mod episode;
 pub mod error;
+pub mod ghz_data;
+pub mod health;
 pub mod load;
 pub mod replay;
 pub mod rpc;

@@ -31,6 +31,10 @@ enum Command {
     Benchmark(benchmark_cmd::BenchmarkArgs),
     /// Convert a precomputed-feature TSV into a feature store, or describe a store.
     Features(features_cmd::FeaturesArgs),
+    /// Ask a server's grpc.health.v1 service; exit status 0 only when SERVING.
+    Health(vln_client::health::HealthArgs),
+    /// Write binary call data for ghz (-B) from the benchmark.
+    GhzData(vln_client::ghz_data::GhzDataArgs),
 }
 
 /// Runs an async subcommand on a tokio runtime.
@@ -47,5 +51,7 @@ fn main() -> anyhow::Result<()> {
         Command::Load(args) => block_on(vln_client::load::run(&args)),
         Command::Benchmark(args) => benchmark_cmd::run(args),
         Command::Features(args) => features_cmd::run(&args),
+        Command::Health(args) => block_on(vln_client::health::run(&args)),
+        Command::GhzData(args) => Ok(vln_client::ghz_data::run(&args)?),
     }
 }

@@ -2,7 +2,8 @@
 //! or over the `Episode` stream. Every call carries the episode id in the `x-episode-id`
 //! header too, so proxies can route a whole episode to one replica.
 
-use std::time::{Duration, Instant};
+use std::sync::atomic::{AtomicU64, Ordering};
+use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
@@ -89,8 +90,26 @@ pub struct EpisodeRun {
     pub stopped: bool,
 }
 
+/// A fresh client-chosen episode id: the R2R instruction id (printable, at most 64 bytes)
+/// plus the process id, the time and a counter, so that ids of concurrent clients differ.
+pub fn client_episode_id(instr_id: &str) -> String {
+    static NEXT: AtomicU64 = AtomicU64::new(0);
+    let base: String = instr_id
+        .chars()
+        .map(|c| if c.is_ascii_graphic() { c } else { '_' })
+        .take(64)
+        .collect();
+    let nanos = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos() as u64);
+    let n = NEXT.fetch_add(1, Ordering::Relaxed);
+    format!("{base}-{:x}-{nanos:x}-{n}", std::process::id())
+}
+
 /// Runs `episode` against the server: starts it, steps until STOP or `max_steps`, ends it.
-/// `episode_id` is the client-chosen id (empty: the server assigns one).
+/// `episode_id` is the client-chosen id; empty: over unary calls the client picks one with
+/// [`client_episode_id`] (so a proxy hashing `x-episode-id` routes StartEpisode to the same
+/// replica as the steps), over the stream the server assigns one.
 pub async fn run_episode(
     client: &mut Client,
     world: &World,
@@ -101,10 +120,18 @@ pub async fn run_episode(
     return_attention: bool,
 ) -> Result<EpisodeRun> {
     let mut walker = Walker::start(world, episode)?;
+    let chosen;
+    let episode_id = if episode_id.is_empty() && transport == Transport::Unary {
+        chosen = client_episode_id(&episode.instr_id);
+        chosen.as_str()
+    } else {
+        episode_id
+    };
     let start = StartEpisodeRequest {
         episode_id: episode_id.to_string(),
         instruction: episode.instruction.clone(),
         token_ids: Vec::new(),
+        resume_token: Vec::new(),
     };
     let mut steps = Vec::new();
     let mut latencies = Vec::new();
@@ -246,6 +273,17 @@ pub fn percentile(sorted: &[Duration], q: f64) -> Duration {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn client_chosen_ids_are_valid_and_distinct() {
+        let a = client_episode_id("3000002_0");
+        let b = client_episode_id("3000002_0");
+        assert_ne!(a, b);
+        assert!(a.starts_with("3000002_0-"));
+        let odd = client_episode_id(&format!("has space{}", "x".repeat(200)));
+        assert!(odd.chars().all(|c| c.is_ascii_graphic()), "{odd}");
+        assert!(odd.len() <= 128, "{}", odd.len());
+    }
 
     #[test]
     fn nearest_rank_percentiles_by_hand() {

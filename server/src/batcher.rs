@@ -35,7 +35,7 @@ pub struct CandidateObs {
 }
 
 /// A validated observation.
-#[derive(Debug, Clone, PartialEq)]
+#[derive(Debug, Clone, Default, PartialEq)]
 pub struct ObservationInput {
     /// 36 x D features, view-major.
     pub features: Vec<f32>,

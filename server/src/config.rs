@@ -11,6 +11,9 @@ use crate::sessions::Limits;
 
 /// Default gRPC address.
 pub const DEFAULT_LISTEN: &str = "127.0.0.1:50051";
+/// Default key prefix in the session store.
+pub const DEFAULT_STORE_PREFIX: &str = "vln:";
+
 /// Default metrics address.
 pub const DEFAULT_METRICS_LISTEN: &str = "127.0.0.1:9464";
 
@@ -88,6 +91,28 @@ pub struct ServerConfig {
     /// Log format.
     #[arg(long, env = "VLN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
     pub log_format: LogFormat,
+
+    /// External session store, `redis://[:PASSWORD@]HOST[:PORT][/DB]`: every session is
+    /// mirrored there (tokens at StartEpisode, s_t and the step count after every Step, with
+    /// the idle TTL as expiry) so any replica can continue an episode whose replica was lost.
+    /// Unset: sessions live in this process only. A store outage degrades to memory with a
+    /// warning (metric `vln_session_store_errors_total`), never to wrong answers.
+    #[arg(long, env = "VLN_SESSION_STORE")]
+    pub session_store: Option<String>,
+
+    /// Key prefix in the session store (to share one Redis between deployments).
+    #[arg(long, env = "VLN_SESSION_STORE_PREFIX", default_value = DEFAULT_STORE_PREFIX)]
+    pub session_store_prefix: String,
+
+    /// Longest one session-store call may take, milliseconds; slower calls count as an outage.
+    #[arg(long, env = "VLN_SESSION_STORE_TIMEOUT_MS", default_value_t = 250)]
+    pub session_store_timeout_ms: u64,
+
+    /// Secret that signs resume tokens (HMAC-SHA256). Set: every Step reply carries a
+    /// `resume_token` that StartEpisode on any replica with the same secret and model accepts
+    /// to continue the episode. Unset: no tokens are issued or accepted. Use 32+ random bytes.
+    #[arg(long, env = "VLN_RESUME_SECRET", hide_env_values = true)]
+    pub resume_secret: Option<String>,
 }
 
 impl Default for ServerConfig {
@@ -109,6 +134,10 @@ impl Default for ServerConfig {
             max_message_bytes: 4 * 1024 * 1024,
             shutdown_grace: 30.0,
             log_format: LogFormat::Human,
+            session_store: None,
+            session_store_prefix: DEFAULT_STORE_PREFIX.into(),
+            session_store_timeout_ms: 250,
+            resume_secret: None,
         }
     }
 }
@@ -193,6 +222,32 @@ impl ServerConfig {
         Ok(d)
     }
 
+    /// The resume-token secret, when set (empty counts as unset).
+    pub fn resume_secret(&self) -> Result<Option<&[u8]>, ConfigError> {
+        match self.resume_secret.as_deref() {
+            None | Some("") => Ok(None),
+            Some(s) if s.len() < 16 => Err(ConfigError {
+                flag: "resume-secret",
+                message: format!(
+                    "expected at least 16 bytes (32 random bytes are advised), got {}",
+                    s.len()
+                ),
+            }),
+            Some(s) => Ok(Some(s.as_bytes())),
+        }
+    }
+
+    /// The session-store call timeout.
+    pub fn session_store_timeout(&self) -> Result<Duration, ConfigError> {
+        if self.session_store_timeout_ms == 0 {
+            return Err(ConfigError {
+                flag: "session-store-timeout-ms",
+                message: "must be at least 1".into(),
+            });
+        }
+        Ok(Duration::from_millis(self.session_store_timeout_ms))
+    }
+
     /// The shutdown grace period.
     pub fn shutdown_grace(&self) -> Result<Duration, ConfigError> {
         seconds("shutdown-grace", self.shutdown_grace)
@@ -230,6 +285,14 @@ mod tests {
             .unwrap_err()
             .to_string()
             .starts_with("--metrics-listen"));
+        c.resume_secret = Some("short".into());
+        assert!(c
+            .resume_secret()
+            .unwrap_err()
+            .to_string()
+            .starts_with("--resume-secret"));
+        c.resume_secret = Some(String::new());
+        assert_eq!(c.resume_secret().unwrap(), None);
         c.idle_ttl = -1.0;
         assert!(c
             .limits()

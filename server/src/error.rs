@@ -36,6 +36,15 @@ pub enum ServiceError {
         /// What is in the way.
         message: String,
     },
+    /// A well-formed request that this server cannot honour as it is configured (a resume
+    /// token from another model, resume tokens disabled).
+    #[error("{field}: {message}")]
+    Incompatible {
+        /// The field at fault, e.g. `resume_token`.
+        field: String,
+        /// What does not match and what to do.
+        message: String,
+    },
     /// A capacity limit is reached (sessions, queue, message size).
     #[error("{0}")]
     ResourceExhausted(String),
@@ -62,7 +71,7 @@ impl ServiceError {
             Self::InvalidArgument { .. } => "invalid_argument",
             Self::EpisodeNotFound { .. } => "not_found",
             Self::EpisodeExists { .. } => "already_exists",
-            Self::FailedPrecondition { .. } => "failed_precondition",
+            Self::FailedPrecondition { .. } | Self::Incompatible { .. } => "failed_precondition",
             Self::ResourceExhausted(_) => "resource_exhausted",
             Self::Unavailable(_) => "unavailable",
             Self::Internal(_) => "internal",

@@ -16,7 +16,11 @@ pub mod backend;
 pub mod batcher;
 pub mod config;
 pub mod error;
+pub mod failover;
 pub mod metrics;
+pub mod record;
+pub mod remote;
+pub mod resume;
 pub mod service;
 pub mod sessions;
 pub mod shutdown;
@@ -66,6 +70,9 @@ pub enum ServerError {
     /// Metrics could not be set up.
     #[error("metrics: {0}")]
     Metrics(String),
+    /// The session store URL is unusable.
+    #[error("{0}")]
+    Store(String),
     /// Reflection could not be set up.
     #[error("reflection: {0}")]
     Reflection(String),
@@ -156,6 +163,14 @@ fn model_info(backend: &Backend, config: &ServerConfig) -> vln_api::ModelInfo {
         }),
         active_sessions: 0,
         session_memory_bytes: 0,
+        session_store: config
+            .session_store
+            .as_deref()
+            .map_or_else(|| "memory".to_string(), remote::redact),
+        resume_tokens: config
+            .resume_secret
+            .as_deref()
+            .is_some_and(|s| !s.is_empty()),
     }
 }
 
@@ -170,6 +185,8 @@ pub async fn start_with_backend(
     let reap_interval = config.reap_interval()?;
     let grace = config.shutdown_grace()?;
     let metrics_addr = config.metrics_addr()?;
+    let signer = config.resume_secret()?.map(resume::ResumeSigner::new);
+    let store_timeout = config.session_store_timeout()?;
 
     let d = backend.description();
     tracing::info!(
@@ -195,6 +212,39 @@ pub async fn start_with_backend(
         "limits"
     );
 
+    let remote = match config
+        .session_store
+        .as_deref()
+        .filter(|u| !u.trim().is_empty())
+    {
+        None => None,
+        Some(url) => {
+            let store = remote::RemoteStore::open(
+                url.trim(),
+                &config.session_store_prefix,
+                limits.idle_ttl,
+                store_timeout,
+            )
+            .map_err(ServerError::Store)?;
+            match store.ping().await {
+                Ok(()) => tracing::info!(url = %store.url(), "session store connected"),
+                Err(e) => {
+                    metrics::session_store_error(e.op());
+                    tracing::warn!(
+                        url = %store.url(), error = %e,
+                        "session store unreachable at startup: serving from memory until it answers"
+                    );
+                }
+            }
+            Some(store)
+        }
+    };
+    tracing::info!(
+        session_store = remote.as_ref().map_or("memory", |r| r.url()),
+        resume_tokens = signer.is_some(),
+        "episode failover"
+    );
+
     let (stop_tx, stop_rx) = watch::channel(false);
     let sessions = Arc::new(SessionStore::new(limits));
     let batcher = batcher::Batcher::start(backend.clone(), batch, sessions.active_counter())
@@ -205,6 +255,8 @@ pub async fn start_with_backend(
         batcher,
         info: model_info(&backend, &config),
         stop: stop_rx.clone(),
+        remote,
+        signer,
     });
 
     // Metrics.

@@ -12,6 +12,9 @@
 //! | `vln_batch_size` | histogram | |
 //! | `vln_queue_wait_seconds` | histogram | |
 //! | `vln_compute_seconds` | histogram | |
+//! | `vln_session_store_errors_total` | counter | `op` (create, put, step, load, delete, ping) |
+//! | `vln_sessions_restored_total` | counter | `source` (store, token) |
+//! | `vln_session_store_conflicts_total` | counter | |
 
 use std::net::SocketAddr;
 use std::sync::OnceLock;
@@ -78,6 +81,18 @@ fn describe() {
     metrics::describe_histogram!("vln_batch_size", "Steps per batched model call");
     metrics::describe_histogram!("vln_queue_wait_seconds", "Time a step waited for its batch");
     metrics::describe_histogram!("vln_compute_seconds", "Time of one batched model call");
+    metrics::describe_counter!(
+        "vln_session_store_errors_total",
+        "Session-store calls that failed or timed out (served from memory instead), by op"
+    );
+    metrics::describe_counter!(
+        "vln_sessions_restored_total",
+        "Sessions rebuilt on this replica from the session store or a resume token"
+    );
+    metrics::describe_counter!(
+        "vln_session_store_conflicts_total",
+        "Steps whose local session was stale (another replica had advanced the episode)"
+    );
 }
 
 /// Serves `GET /metrics` (any path, in fact) in the Prometheus text format until `stop`.
@@ -150,4 +165,19 @@ pub fn queue_wait(d: Duration) {
 /// How long a batched model call took.
 pub fn compute_time(d: Duration) {
     histogram!("vln_compute_seconds").record(d.as_secs_f64());
+}
+
+/// A session-store call failed (the request was served from memory).
+pub fn session_store_error(op: &'static str) {
+    counter!("vln_session_store_errors_total", "op" => op).increment(1);
+}
+
+/// A session was rebuilt here from `source` (`store` or `token`).
+pub fn session_restored(source: &'static str) {
+    counter!("vln_sessions_restored_total", "source" => source).increment(1);
+}
+
+/// A local session was found stale at a step write.
+pub fn session_store_conflict() {
+    counter!("vln_session_store_conflicts_total").increment(1);
 }

@@ -22,7 +22,11 @@ use vln_api::{
 use crate::backend::{Backend, Instruction};
 use crate::batcher::{Batcher, StepJob};
 use crate::error::{Result, ServiceError};
-use crate::sessions::{EndReason, SessionStore};
+use crate::failover::Source;
+use crate::record::now_unix_ms;
+use crate::remote::RemoteStore;
+use crate::resume::ResumeSigner;
+use crate::sessions::{EndReason, Resumed, SessionStore};
 use crate::status::code_label;
 use crate::{metrics, validate};
 
@@ -38,6 +42,10 @@ pub struct Shared {
     pub info: ModelInfo,
     /// Turns true when shutdown begins.
     pub stop: watch::Receiver<bool>,
+    /// The external session store, when configured.
+    pub remote: Option<RemoteStore>,
+    /// Signs and checks resume tokens, when a secret is configured.
+    pub signer: Option<ResumeSigner>,
 }
 
 /// The `Navigator` service.
@@ -81,6 +89,9 @@ impl Shared {
         req: StartEpisodeRequest,
         header: Option<&str>,
     ) -> Result<StartEpisodeResponse> {
+        if !req.resume_token.is_empty() {
+            return self.resume_episode(req, header).await;
+        }
         let requested = validate::resolve_episode_id(header, &req.episode_id)?;
         self.sessions.admit(requested.as_deref())?;
         let has_text = !req.instruction.is_empty();
@@ -106,12 +117,32 @@ impl Shared {
         let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
             .await
             .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
-        let episode_id = self.sessions.insert(
-            requested,
+        let episode_id = requested.unwrap_or_else(crate::sessions::new_episode_id);
+        let created_unix_ms = now_unix_ms();
+        let record = self.record(
+            &episode_id,
+            0,
+            created_unix_ms,
+            &encoded.instruction,
+            &encoded.initial_state,
+        );
+        self.mirror_start(&record).await?;
+        let opened = self.sessions.open(
+            Some(episode_id.clone()),
             encoded.instruction,
             encoded.initial_state,
             encoded.memory_bytes,
-        )?;
+            Resumed {
+                steps: 0,
+                created_unix_ms,
+            },
+        );
+        if let Err(e) = opened {
+            if !matches!(e, ServiceError::EpisodeExists { .. }) {
+                self.forget(&episode_id).await;
+            }
+            return Err(e);
+        }
         tracing::Span::current().record("episode_id", episode_id.as_str());
         tracing::debug!(
             tokens = tokens.ids.len(),
@@ -126,11 +157,60 @@ impl Shared {
             model_name: self.info.name.clone(),
             model_version: self.info.version.clone(),
             max_steps: self.sessions.limits().max_steps,
+            resumed_steps: 0,
+            resume_token: self.resume_token(&record),
+        })
+    }
+
+    /// StartEpisode with a resume token: continues the episode where the token left it.
+    async fn resume_episode(
+        &self,
+        req: StartEpisodeRequest,
+        header: Option<&str>,
+    ) -> Result<StartEpisodeResponse> {
+        if !req.instruction.is_empty() || !req.token_ids.is_empty() {
+            return Err(ServiceError::invalid(
+                crate::resume::FIELD,
+                "a resumed episode keeps its instruction: leave instruction and token_ids empty",
+            ));
+        }
+        let record = self.open_token(&req.resume_token)?;
+        if let Some(asked) = validate::resolve_episode_id(header, &req.episode_id)? {
+            if asked != record.episode_id {
+                return Err(ServiceError::invalid(
+                    "episode_id",
+                    format!(
+                        "the resume token is for episode {:?}, the request names {asked:?}; \
+                         leave episode_id empty or send the token's id",
+                        record.episode_id
+                    ),
+                ));
+            }
+        }
+        self.sessions.admit(Some(&record.episode_id))?;
+        tracing::Span::current().record("episode_id", record.episode_id.as_str());
+        let (episode_id, steps, token_ids) = (
+            record.episode_id.clone(),
+            record.steps,
+            record.token_ids.clone(),
+        );
+        self.restore(record.clone(), Source::Token).await?;
+        self.mirror_put(&record).await;
+        Ok(StartEpisodeResponse {
+            episode_id,
+            token_ids,
+            tokens: Vec::new(),
+            truncated: false,
+            model_name: self.info.name.clone(),
+            model_version: self.info.version.clone(),
+            max_steps: self.sessions.limits().max_steps,
+            resumed_steps: steps,
+            resume_token: self.resume_token(&record),
         })
     }
 
     async fn step(
-        &self,
+        self: &Arc<Self>,
         req: StepRequest,
         header: Option<&str>,
         stream_id: Option<&str>,
@@ -149,17 +229,50 @@ impl Shared {
             None => validate::require_episode_id(header, &req.episode_id)?,
         };
         tracing::Span::current().record("episode_id", episode_id.as_str());
-        let (observation, viewpoint_ids) =
+        let (mut observation, viewpoint_ids) =
             validate::observation(req.observation, self.backend.description().feature_size)?;
-        let checkout = self.sessions.checkout(&episode_id)?;
         let candidates = observation.candidates.clone();
-        let job = StepJob {
-            episode_id: episode_id.clone(),
-            instruction: checkout.instruction().clone(),
-            state: checkout.state().to_vec(),
-            observation,
+        let mut checkout = self.checkout_or_restore(&episode_id).await?;
+        // At most one redo: when the store shows that another replica advanced the episode,
+        // the local copy is dropped, rebuilt from the store and the step computed again.
+        let mut redone = false;
+        let (result, record) = loop {
+            let job = StepJob {
+                episode_id: episode_id.clone(),
+                instruction: checkout.instruction().clone(),
+                state: checkout.state().to_vec(),
+                // Keep a copy only while a redo is possible (a session store is configured).
+                observation: if self.remote.is_some() && !redone {
+                    observation.clone()
+                } else {
+                    std::mem::take(&mut observation)
+                },
+            };
+            let result = self.batcher.run(job).await?;
+            if self.remote.is_none() && self.signer.is_none() {
+                break (result, None);
+            }
+            let record = self.record(
+                &episode_id,
+                checkout.step(),
+                checkout.created_unix_ms(),
+                checkout.instruction(),
+                &result.state,
+            );
+            if self.mirror_step(checkout.step() - 1, &record).await {
+                break (result, Some(record));
+            }
+            drop(checkout);
+            self.sessions.discard(&episode_id);
+            if redone {
+                return Err(ServiceError::Unavailable(format!(
+                    "episode {episode_id:?} is being advanced by another replica at the same \
+                     time; send one step at a time"
+                )));
+            }
+            redone = true;
+            checkout = self.checkout_or_restore(&episode_id).await?;
         };
-        let result = self.batcher.run(job).await?;
         if result.probabilities.len() != candidates.len() + 1 {
             return Err(ServiceError::Internal(format!(
                 "the model returned {} probabilities for {} candidates + STOP",
@@ -178,6 +291,7 @@ impl Shared {
             Vec::new()
         };
         checkout.commit(result.state);
+        let resume_token = record.map(|r| self.resume_token(&r)).unwrap_or_default();
         Ok(StepResponse {
             episode_id,
             probabilities: result.probabilities,
@@ -187,21 +301,28 @@ impl Shared {
             language_attention,
             action_viewpoint_id,
             stop,
+            resume_token,
         })
     }
 
-    fn end_episode(
+    async fn end_episode(
         &self,
         req: EndEpisodeRequest,
         header: Option<&str>,
     ) -> Result<EndEpisodeResponse> {
         let episode_id = validate::require_episode_id(header, &req.episode_id)?;
         tracing::Span::current().record("episode_id", episode_id.as_str());
-        let ended = self.sessions.end(&episode_id, EndReason::Ended)?;
-        Ok(EndEpisodeResponse {
-            episode_id,
-            steps: ended.steps,
-        })
+        let steps = match self.sessions.end(&episode_id, EndReason::Ended) {
+            Ok(ended) => {
+                self.forget(&episode_id).await;
+                ended.steps
+            }
+            Err(e @ ServiceError::EpisodeNotFound { .. }) => {
+                self.end_remote(&episode_id, e).await?
+            }
+            Err(e) => return Err(e),
+        };
+        Ok(EndEpisodeResponse { episode_id, steps })
     }
 
     fn model_info(&self) -> ModelInfo {
@@ -292,7 +413,10 @@ impl Shared {
             }
         }
         if let Some(id) = episode {
-            let _ = self.sessions.end(&id, EndReason::StreamClosed);
+            // At shutdown the session stays in the store, so the episode can go on elsewhere.
+            if self.sessions.end(&id, EndReason::StreamClosed).is_ok() && !*self.stop.borrow() {
+                self.forget(&id).await;
+            }
         }
     }
 }
@@ -352,11 +476,14 @@ impl vln_api::navigator_server::Navigator for NavigatorService {
         request: Request<EndEpisodeRequest>,
     ) -> std::result::Result<Response<EndEpisodeResponse>, Status> {
         let started = Instant::now();
-        let _guard = span("EndEpisode").entered();
-        let result = validate::header_episode_id(request.metadata()).and_then(|header| {
+        let result = async {
+            let header = validate::header_episode_id(request.metadata())?;
             self.shared
                 .end_episode(request.into_inner(), header.as_deref())
-        });
+                .await
+        }
+        .instrument(span("EndEpisode"))
+        .await;
         finish("EndEpisode", started, result).map(Response::new)
     }
 

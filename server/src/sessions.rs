@@ -49,6 +49,8 @@ pub enum EndReason {
     Lifetime,
     /// The server shut down.
     Shutdown,
+    /// The local copy was stale (another replica advanced the episode) and was dropped.
+    Stale,
 }
 
 impl EndReason {
@@ -60,6 +62,7 @@ impl EndReason {
             Self::Idle => "idle_ttl",
             Self::Lifetime => "max_lifetime",
             Self::Shutdown => "shutdown",
+            Self::Stale => "stale",
         }
     }
 
@@ -70,6 +73,7 @@ impl EndReason {
             Self::Idle => "it was evicted after the idle TTL",
             Self::Lifetime => "it was evicted after the maximum lifetime",
             Self::Shutdown => "the server is shutting down",
+            Self::Stale => "another replica advanced it",
         }
     }
 }
@@ -79,6 +83,7 @@ struct Entry<I> {
     state: Vec<f32>,
     steps: u32,
     created: Instant,
+    created_unix_ms: u64,
     last_used: Instant,
     in_flight: bool,
     memory_bytes: usize,
@@ -130,6 +135,7 @@ pub struct Checkout<I> {
     instruction: Arc<I>,
     state: Vec<f32>,
     step: u32,
+    created_unix_ms: u64,
     done: bool,
 }
 
@@ -149,6 +155,10 @@ impl<I> Checkout<I> {
     /// The number this step will have once committed (from 1).
     pub fn step(&self) -> u32 {
         self.step
+    }
+    /// When the episode started, Unix milliseconds.
+    pub fn created_unix_ms(&self) -> u64 {
+        self.created_unix_ms
     }
     /// Stores s_{t+1}, counts the step and frees the session for the next one.
     pub fn commit(mut self, new_state: Vec<f32>) {
@@ -172,6 +182,15 @@ impl<I> Drop for Checkout<I> {
             }
         }
     }
+}
+
+/// Where a continued episode stands.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Resumed {
+    /// Steps already taken.
+    pub steps: u32,
+    /// When the episode started, Unix milliseconds.
+    pub created_unix_ms: u64,
 }
 
 /// A session's summary, for EndEpisode and logs.
@@ -275,6 +294,28 @@ impl<I> SessionStore<I> {
         initial_state: Vec<f32>,
         memory_bytes: usize,
     ) -> Result<String> {
+        self.open(
+            episode_id,
+            instruction,
+            initial_state,
+            memory_bytes,
+            Resumed {
+                steps: 0,
+                created_unix_ms: crate::record::now_unix_ms(),
+            },
+        )
+    }
+
+    /// Opens a session that continues an episode begun elsewhere (rebuilt from the session
+    /// store or a resume token): `state` is s_t after `resumed.steps` steps.
+    pub fn open(
+        &self,
+        episode_id: Option<String>,
+        instruction: Arc<I>,
+        initial_state: Vec<f32>,
+        memory_bytes: usize,
+        resumed: Resumed,
+    ) -> Result<String> {
         self.admit(episode_id.as_deref())?;
         let mut inner = self.lock();
         if inner.entries.len() >= self.limits.max_sessions {
@@ -295,6 +336,10 @@ impl<I> SessionStore<I> {
             },
         };
         let now = Instant::now();
+        let age = Duration::from_millis(
+            crate::record::now_unix_ms().saturating_sub(resumed.created_unix_ms),
+        );
+        let created = now.checked_sub(age).unwrap_or(now);
         let memory_bytes = memory_bytes + initial_state.len() * std::mem::size_of::<f32>();
         inner.ended.remove(&id);
         inner.memory_bytes += memory_bytes;
@@ -303,8 +348,9 @@ impl<I> SessionStore<I> {
             Entry {
                 instruction,
                 state: initial_state,
-                steps: 0,
-                created: now,
+                steps: resumed.steps,
+                created,
+                created_unix_ms: resumed.created_unix_ms,
                 last_used: now,
                 in_flight: false,
                 memory_bytes,
@@ -347,8 +393,29 @@ impl<I> SessionStore<I> {
             instruction: entry.instruction.clone(),
             state: entry.state.clone(),
             step: entry.steps + 1,
+            created_unix_ms: entry.created_unix_ms,
             done: false,
         })
+    }
+
+    /// Why this replica ended the episode recently, if it did.
+    pub fn recently_ended(&self, episode_id: &str) -> Option<EndReason> {
+        self.lock().ended.get(episode_id).copied()
+    }
+
+    /// True when the episode is open here.
+    pub fn contains(&self, episode_id: &str) -> bool {
+        self.lock().entries.contains_key(episode_id)
+    }
+
+    /// Drops a stale local copy (another replica advanced the episode); unlike
+    /// [`SessionStore::end`] it is not remembered as ended, so it can be rebuilt.
+    pub fn discard(&self, episode_id: &str) {
+        let mut inner = self.lock();
+        if let Some(entry) = inner.entries.remove(episode_id) {
+            self.finish(&mut inner, episode_id, entry, EndReason::Stale);
+            inner.ended.remove(episode_id);
+        }
     }
 
     /// Closes a session (a step in flight still completes, its result is discarded).
@@ -469,7 +536,8 @@ pub fn validate_episode_id(id: &str) -> Result<()> {
     Ok(())
 }
 
-fn new_episode_id() -> String {
+/// A fresh server-assigned episode id (`ep-` and 32 hex digits).
+pub fn new_episode_id() -> String {
     let v: u128 = rand::rng().random();
     format!("ep-{v:032x}")
 }
@@ -580,6 +648,38 @@ mod tests {
         let evicted = s.reap(Instant::now() + Duration::from_secs(101));
         assert_eq!(evicted[0].1, EndReason::Lifetime);
         assert!(s.is_empty());
+    }
+
+    #[test]
+    fn a_continued_episode_keeps_its_step_count_and_age() {
+        let s = store();
+        let created = crate::record::now_unix_ms() - 50_000;
+        s.open(
+            Some("moved".into()),
+            Arc::new("x"),
+            vec![7.0],
+            0,
+            Resumed {
+                steps: 2,
+                created_unix_ms: created,
+            },
+        )
+        .unwrap();
+        let c = s.checkout("moved").unwrap();
+        assert_eq!(c.step(), 3);
+        assert_eq!(c.state(), &[7.0]);
+        assert_eq!(c.created_unix_ms(), created);
+        drop(c);
+        // 50 s old with a 100 s lifetime: 51 s from now it is past its lifetime.
+        let evicted = s.reap(Instant::now() + Duration::from_secs(51));
+        assert_eq!(evicted[0].1, EndReason::Lifetime);
+        // A stale copy is dropped without being remembered as ended.
+        s.insert(Some("old".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        s.discard("old");
+        assert!(!s.contains("old"));
+        assert_eq!(s.recently_ended("old"), None);
+        assert_eq!(s.recently_ended("moved"), Some(EndReason::Lifetime));
     }
 
     #[test]

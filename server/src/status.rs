@@ -10,7 +10,9 @@ pub fn code(error: &ServiceError) -> Code {
         ServiceError::InvalidArgument { .. } => Code::InvalidArgument,
         ServiceError::EpisodeNotFound { .. } => Code::NotFound,
         ServiceError::EpisodeExists { .. } => Code::AlreadyExists,
-        ServiceError::FailedPrecondition { .. } => Code::FailedPrecondition,
+        ServiceError::FailedPrecondition { .. } | ServiceError::Incompatible { .. } => {
+            Code::FailedPrecondition
+        }
         ServiceError::ResourceExhausted(_) => Code::ResourceExhausted,
         ServiceError::Unavailable(_) => Code::Unavailable,
         ServiceError::Internal(_) => Code::Internal,
@@ -84,6 +86,13 @@ mod tests {
             (
                 ServiceError::Unavailable("closing".into()),
                 Code::Unavailable,
+            ),
+            (
+                ServiceError::Incompatible {
+                    field: "resume_token".into(),
+                    message: "another model".into(),
+                },
+                Code::FailedPrecondition,
             ),
             (ServiceError::Internal("bug".into()), Code::Internal),
         ];

@@ -15,6 +15,7 @@ async fn start(client: &mut Client, id: &str, text: &str) -> Result<String, toni
         episode_id: id.into(),
         instruction: text.into(),
         token_ids: vec![],
+        resume_token: Vec::new(),
     };
     client
         .start_episode(req)
@@ -232,6 +233,7 @@ async fn every_bad_input_gets_its_code_and_leaves_the_session_usable() {
         episode_id: String::new(),
         instruction: String::new(),
         token_ids: vec![101, 999_999, 102],
+        resume_token: Vec::new(),
     };
     let s = client
         .start_episode(req)

@@ -77,9 +77,10 @@ pub struct CrossLayerOutput {
     /// Updated query rows `[B, Q, H]`.
     pub hidden: Tensor,
     /// Scores (scaled, mask added, before softmax) of the queries over the language keys
-    /// `[B, heads, Q, T']`.
+    /// `[B, heads, Q, T']` (no-grad inference path: only the state query, `[B, heads, 1, T']`).
     pub scores_language: Tensor,
-    /// Scores of the queries over the state and candidate keys `[B, heads, Q, Q]`.
+    /// Scores of the queries over the state and candidate keys `[B, heads, Q, Q]` (inference:
+    /// `[B, heads, 1, Q]`).
     pub scores_own: Tensor,
 }
 
@@ -132,7 +133,7 @@ impl BertLayer {
     }
 
     /// Packs every dense layer for the inference kernel (see [`Linear::pack_for_inference`]).
-    pub fn pack_for_inference(&mut self) -> Result<()> {
+    pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
         for l in [
             &mut self.query,
             &mut self.key,
@@ -141,7 +142,7 @@ impl BertLayer {
             &mut self.intermediate,
             &mut self.output,
         ] {
-            l.pack_for_inference()?;
+            l.pack_for_inference_with(precision)?;
         }
         Ok(())
     }
@@ -209,6 +210,9 @@ impl BertLayer {
         language_mask: &Tensor,
         mode: Mode,
     ) -> Result<CrossLayerOutput> {
+        if !mode.differentiable && !mode.dropout && hidden.device().is_cpu() {
+            return self.forward_cross_fused(hidden, own_mask, language, language_mask);
+        }
         let q = self.split_heads(&self.query.forward(hidden)?)?;
         let k = self.split_heads(&self.key.forward(hidden)?)?;
         let v = self.split_heads(&self.value.forward(hidden)?)?;
@@ -234,6 +238,65 @@ impl BertLayer {
     }
 }
 
+impl BertLayer {
+    /// No-grad step-pass layer with the fused attention of [`crate::attention`]. Its
+    /// `scores_*` outputs hold only the state query's row (`Q` dimension 1).
+    fn forward_cross_fused(
+        &self,
+        hidden: &Tensor,
+        own_mask: &Tensor,
+        language: &LayerKv,
+        language_mask: &Tensor,
+    ) -> Result<CrossLayerOutput> {
+        use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
+        let (b, nq, h_all) = hidden.dims3()?;
+        let nt = language.values.dim(2)?;
+        let q = self.query.forward(hidden)?.contiguous()?;
+        let k = self.key.forward(hidden)?.contiguous()?;
+        let v = self.value.forward(hidden)?.contiguous()?;
+        let kt = language.keys_t.contiguous()?;
+        let vl = language.values.contiguous()?;
+        let lm = language_mask.contiguous()?;
+        let om = own_mask.contiguous()?;
+        let shapes = CrossShapes {
+            batch: b,
+            queries: nq,
+            language: nt,
+            heads: self.heads,
+            head_size: self.head_size,
+        };
+        let scale = self.scale() as f32;
+        let (ctx, scores) = {
+            let (gq, lq) = q.storage_and_layout();
+            let (gk, lk) = k.storage_and_layout();
+            let (gv, lv) = v.storage_and_layout();
+            let (gkt, lkt) = kt.storage_and_layout();
+            let (gvl, lvl) = vl.storage_and_layout();
+            let (glm, llm) = lm.storage_and_layout();
+            let (gom, lom) = om.storage_and_layout();
+            let inputs = CrossInputs {
+                q: f32_slice(&gq, lq)?,
+                k: f32_slice(&gk, lk)?,
+                v: f32_slice(&gv, lv)?,
+                keys_t: f32_slice(&gkt, lkt)?,
+                values: f32_slice(&gvl, lvl)?,
+                language_mask: f32_slice(&glm, llm)?,
+                own_mask: f32_slice(&gom, lom)?,
+            };
+            cross_attention(&inputs, shapes, scale)
+        };
+        let dev = hidden.device();
+        let context = Tensor::from_vec(ctx, (b, nq, h_all), dev)?;
+        let scores = Tensor::from_vec(scores, (b, self.heads, 1, nt + nq), dev)?;
+        let hidden = self.finish(&context, hidden, Mode::INFERENCE)?;
+        Ok(CrossLayerOutput {
+            hidden,
+            scores_language: scores.narrow(3, 0, nt)?,
+            scores_own: scores.narrow(3, nt, nq)?,
+        })
+    }
+}
+
 /// BERT pooler: `tanh(W x + b)` (`pooler.dense`).
 #[derive(Clone, Debug)]
 pub struct BertPooler {
@@ -254,8 +317,8 @@ impl BertPooler {
     }
 
     /// Packs the dense layer for the inference kernel.
-    pub fn pack_for_inference(&mut self) -> Result<()> {
-        self.dense.pack_for_inference()
+    pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
+        self.dense.pack_for_inference_with(precision)
     }
 }
 

@@ -149,13 +149,13 @@ impl ModelConfig {
                 )));
             }
         }
-        if self.hidden_size % self.num_attention_heads != 0 {
+        if !self.hidden_size.is_multiple_of(self.num_attention_heads) {
             return Err(ModelError::Config(format!(
                 "hidden_size {} is not divisible by num_attention_heads {}",
                 self.hidden_size, self.num_attention_heads
             )));
         }
-        if self.angle_feature_size % 4 != 0 {
+        if !self.angle_feature_size.is_multiple_of(4) {
             return Err(ModelError::Config(format!(
                 "angle_feature_size: expected a multiple of 4, got {}",
                 self.angle_feature_size

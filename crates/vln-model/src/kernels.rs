@@ -21,8 +21,26 @@ const MR: usize = 8;
 pub struct PackedLinear {
     k: usize,
     n: usize,
-    panels: Vec<f32>,
+    panels: Panels,
     bias: Vec<f32>,
+}
+
+/// Packed weight storage: f32, or f16 (half the bytes to stream; widened to f32 in registers,
+/// products and sums stay f32).
+#[derive(Debug)]
+enum Panels {
+    F32(Vec<f32>),
+    F16(Vec<u16>),
+}
+
+/// Precision of packed weights.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum PackedPrecision {
+    /// f32 weights (exact).
+    #[default]
+    F32,
+    /// f16 weights, f32 arithmetic (weights rounded to f16).
+    F16,
 }
 
 impl PackedLinear {
@@ -40,6 +58,17 @@ impl PackedLinear {
 
     /// Packs a PyTorch-layout weight `[n, k]` (row-major) and an optional bias `[n]`.
     pub fn pack(weight: &[f32], bias: Option<&[f32]>, n: usize, k: usize) -> Self {
+        Self::pack_with(weight, bias, n, k, PackedPrecision::F32)
+    }
+
+    /// Packs with a chosen weight precision.
+    pub fn pack_with(
+        weight: &[f32],
+        bias: Option<&[f32]>,
+        n: usize,
+        k: usize,
+        precision: PackedPrecision,
+    ) -> Self {
         let panels_n = n.div_ceil(NR);
         let mut panels = vec![0f32; panels_n * k * NR];
         for p in 0..panels_n {
@@ -55,6 +84,15 @@ impl PackedLinear {
         if let Some(bias) = bias {
             b[..n].copy_from_slice(bias);
         }
+        let panels = match precision {
+            PackedPrecision::F32 => Panels::F32(panels),
+            PackedPrecision::F16 => Panels::F16(
+                panels
+                    .into_iter()
+                    .map(|v| half::f16::from_f32(v).to_bits())
+                    .collect(),
+            ),
+        };
         PackedLinear {
             k,
             n,
@@ -85,7 +123,7 @@ impl PackedLinear {
         (0..panels_n.div_ceil(chunk)).into_par_iter().for_each(|c| {
             let out_ptr = &out_ptr;
             for p in c * chunk..((c + 1) * chunk).min(panels_n) {
-                let panel = &self.panels[p * self.k * NR..(p + 1) * self.k * NR];
+                let range = p * self.k * NR..(p + 1) * self.k * NR;
                 let bias = &self.bias[p * NR..(p + 1) * NR];
                 let cols = NR.min(self.n - p * NR);
                 let mut m0 = 0;
@@ -95,16 +133,30 @@ impl PackedLinear {
                     // (see `Linear::pack_for_inference`); tiles write disjoint (row, panel)
                     // blocks of `out`, which outlives the parallel loop.
                     unsafe {
-                        kernel(
-                            &x[m0 * self.k..(m0 + rows) * self.k],
-                            self.k,
-                            rows,
-                            panel,
-                            bias,
-                            out_ptr.0.add(m0 * self.n + p * NR),
-                            self.n,
-                            cols,
-                        );
+                        let xs = &x[m0 * self.k..(m0 + rows) * self.k];
+                        let o = out_ptr.0.add(m0 * self.n + p * NR);
+                        match &self.panels {
+                            Panels::F32(w) => kernel::<false>(
+                                xs,
+                                self.k,
+                                rows,
+                                w[range.clone()].as_ptr().cast(),
+                                bias,
+                                o,
+                                self.n,
+                                cols,
+                            ),
+                            Panels::F16(w) => kernel::<true>(
+                                xs,
+                                self.k,
+                                rows,
+                                w[range.clone()].as_ptr().cast(),
+                                bias,
+                                o,
+                                self.n,
+                                cols,
+                            ),
+                        }
                     }
                     m0 += rows;
                 }
@@ -121,11 +173,11 @@ unsafe impl Send for SendPtr {}
 #[cfg(target_arch = "x86_64")]
 #[allow(clippy::too_many_arguments)]
 #[target_feature(enable = "avx512f")]
-unsafe fn kernel(
+unsafe fn kernel<const HALF: bool>(
     x: &[f32],
     k: usize,
     rows: usize,
-    panel: &[f32],
+    panel: *const u8,
     bias: &[f32],
     out: *mut f32,
     ldo: usize,
@@ -140,12 +192,21 @@ unsafe fn kernel(
         a[1] = b1;
     }
     let xp = x.as_ptr();
-    let pp = panel.as_ptr();
+    // Loads 16 weights at element offset `i` of the panel.
+    macro_rules! load {
+        ($i:expr) => {
+            if HALF {
+                _mm512_cvtph_ps(_mm256_loadu_si256(panel.cast::<u16>().add($i).cast()))
+            } else {
+                _mm512_loadu_ps(panel.cast::<f32>().add($i))
+            }
+        };
+    }
     macro_rules! tile {
         ($r:expr) => {{
             for kk in 0..k {
-                let w0 = _mm512_loadu_ps(pp.add(kk * NR));
-                let w1 = _mm512_loadu_ps(pp.add(kk * NR + 16));
+                let w0 = load!(kk * NR);
+                let w1 = load!(kk * NR + 16);
                 for r in 0..$r {
                     let xv = _mm512_set1_ps(*xp.add(r * k + kk));
                     acc[r][0] = _mm512_fmadd_ps(xv, w0, acc[r][0]);
@@ -164,8 +225,18 @@ unsafe fn kernel(
         2 => tile!(2),
         _ => tile!(1),
     }
-    let lo = if cols >= 16 { 0xffffu16 } else { (1u32 << cols) as u16 - 1 };
-    let hi = if cols >= 32 { 0xffffu16 } else if cols > 16 { (1u32 << (cols - 16)) as u16 - 1 } else { 0 };
+    let lo = if cols >= 16 {
+        0xffffu16
+    } else {
+        (1u32 << cols) as u16 - 1
+    };
+    let hi = if cols >= 32 {
+        0xffffu16
+    } else if cols > 16 {
+        (1u32 << (cols - 16)) as u16 - 1
+    } else {
+        0
+    };
     for (r, a) in acc.iter().enumerate().take(rows) {
         let o = out.add(r * ldo);
         _mm512_mask_storeu_ps(o, lo, a[0]);
@@ -177,11 +248,11 @@ unsafe fn kernel(
 
 #[cfg(not(target_arch = "x86_64"))]
 #[allow(clippy::too_many_arguments)]
-unsafe fn kernel(
+unsafe fn kernel<const HALF: bool>(
     _x: &[f32],
     _k: usize,
     _rows: usize,
-    _panel: &[f32],
+    _panel: *const u8,
     _bias: &[f32],
     _out: *mut f32,
     _ldo: usize,

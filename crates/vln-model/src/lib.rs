@@ -12,6 +12,7 @@
 //! differentiable: build it over a `VarMap`-backed `VarBuilder` and run it with [`Mode::TRAIN`]
 //! to train; [`Navigator`] wraps the same code with [`Mode::INFERENCE`].
 
+pub mod attention;
 pub mod bert;
 pub mod config;
 pub mod error;
@@ -28,7 +29,9 @@ pub mod weights;
 pub use config::{ModelConfig, StateUpdate};
 pub use error::{ModelError, Result};
 pub use model::{GrvlnBert, LanguageBatch, StepBatch, StepBatchOutput};
-pub use navigator::{CandidateInput, InstructionCache, Navigator, StepInput, StepOutput};
+pub use navigator::{
+    CandidateInput, InferenceOptions, InstructionCache, Navigator, StepInput, StepOutput,
+};
 pub use nn::{angle_feature, Mode};
 pub use tokenizer::{InstructionTokenizer, Tokenized};
 pub use weights::{ModelMetadata, StoragePrecision};

@@ -205,18 +205,24 @@ impl GrvlnBert {
     /// (a no-op on CPUs without AVX-512). The packed model is not differentiable and does not
     /// see later weight updates: call this only for no-grad inference ([`crate::Navigator`]
     /// does).
-    pub fn pack_for_inference(&mut self) -> Result<()> {
+    pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
         for l in &mut self.layers {
-            l.pack_for_inference()?;
+            l.pack_for_inference(precision)?;
         }
-        self.pooler.pack_for_inference()?;
-        self.action_state_project.pack_for_inference()?;
-        self.img_projection.pack_for_inference()?;
-        self.state_proj.pack_for_inference()?;
+        self.pooler.pack_for_inference(precision)?;
+        self.action_state_project
+            .pack_for_inference_with(precision)?;
+        self.img_projection.pack_for_inference_with(precision)?;
+        self.state_proj.pack_for_inference_with(precision)?;
         if let Some(g) = &mut self.gru {
-            g.pack_for_inference()?;
+            g.pack_for_inference(precision)?;
         }
         Ok(())
+    }
+
+    /// True when the dense layers use the packed inference kernel.
+    pub fn is_packed(&self) -> bool {
+        self.img_projection.is_packed()
     }
 
     /// Embedding output followed by every layer's output of the language pass (`L + 1` tensors
@@ -379,4 +385,44 @@ pub fn angle_tensor(pairs: &[(f32, f32)], size: usize, device: &Device) -> Resul
         data.extend(crate::nn::angle_feature(h, e, size));
     }
     Tensor::from_vec(data, (pairs.len(), size), device)
+}
+
+/// Builds the padded candidate inputs of a batch: `[B, C, D + A]` rows `[f_c ; angle_c]`, then an
+/// all-zero STOP row, then zero padding (`C` = most candidates + 1), and the `[B, C]` validity
+/// mask (1 for candidates and STOP). Feature lengths must be `visual_size` (checked).
+pub fn candidate_tensors(
+    episodes: &[&[crate::navigator::CandidateInput<'_>]],
+    visual_size: usize,
+    angle_size: usize,
+    device: &Device,
+) -> Result<(Tensor, Tensor)> {
+    let b = episodes.len();
+    let c_max = episodes.iter().map(|c| c.len()).max().unwrap_or(0) + 1;
+    let width = visual_size + angle_size;
+    let mut cand = vec![0f32; b * c_max * width];
+    let mut valid = vec![0f32; b * c_max];
+    for (i, list) in episodes.iter().enumerate() {
+        for (j, c) in list.iter().enumerate() {
+            if c.feature.len() != visual_size {
+                candle_core::bail!(
+                    "episode {i} candidates[{j}].feature: expected {visual_size} floats, got {}",
+                    c.feature.len()
+                );
+            }
+            let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
+            row[..visual_size].copy_from_slice(c.feature);
+            row[visual_size..].copy_from_slice(&crate::nn::angle_feature(
+                c.heading,
+                c.elevation,
+                angle_size,
+            ));
+        }
+        for v in &mut valid[i * c_max..i * c_max + list.len() + 1] {
+            *v = 1.0;
+        }
+    }
+    Ok((
+        Tensor::from_vec(cand, (b, c_max, width), device)?,
+        Tensor::from_vec(valid, (b, c_max), device)?,
+    ))
 }

@@ -7,7 +7,8 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::config::ModelConfig;
 use crate::error::{ModelError, Result};
-use crate::model::{angle_tensor, GrvlnBert, LanguageBatch, StepBatch};
+use crate::kernels::PackedPrecision;
+use crate::model::{angle_tensor, candidate_tensors, GrvlnBert, LanguageBatch, StepBatch};
 use crate::nn::Mode;
 use crate::tokenizer::InstructionTokenizer;
 use crate::weights::{
@@ -94,6 +95,32 @@ pub struct StepOutput {
     pub language_attention: Vec<f32>,
 }
 
+/// How [`Navigator`] runs its dense layers.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub struct InferenceOptions {
+    /// Use the packed AVX-512 kernel where the CPU has it (default true;
+    /// `VLN_MODEL_PLAIN_MATMUL=1` turns it off).
+    pub packed: bool,
+    /// Weight precision of the packed kernel (default f32; `VLN_MODEL_F16_WEIGHTS=1` selects f16,
+    /// which halves the weight bytes streamed per step; arithmetic stays f32).
+    pub weights: PackedPrecision,
+}
+
+impl InferenceOptions {
+    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL` and `VLN_MODEL_F16_WEIGHTS`.
+    pub fn from_env() -> Self {
+        let on = |name: &str| std::env::var_os(name).is_some_and(|v| !v.is_empty() && v != "0");
+        InferenceOptions {
+            packed: !on("VLN_MODEL_PLAIN_MATMUL"),
+            weights: if on("VLN_MODEL_F16_WEIGHTS") {
+                PackedPrecision::F16
+            } else {
+                PackedPrecision::F32
+            },
+        }
+    }
+}
+
 /// A loaded GRVLN-BERT model for no-grad inference. `Send + Sync`: share it behind an `Arc`.
 #[derive(Debug)]
 pub struct Navigator {
@@ -164,8 +191,12 @@ impl Navigator {
         checksum: String,
     ) -> Result<Self> {
         let device = Device::Cpu;
-        let model =
+        let mut model =
             weights::model_from_tensors(Path::new(WEIGHTS_FILE), &tensors, &config, &device)?;
+        let options = InferenceOptions::from_env();
+        if options.packed {
+            model.pack_for_inference(options.weights)?;
+        }
         Ok(Navigator {
             model,
             tensors,
@@ -328,30 +359,17 @@ impl Navigator {
             cfg.angle_feature_size,
         );
         let b = batch.len();
-        let c_max = batch.iter().map(|x| x.candidates.len()).max().unwrap_or(0) + 1;
-        let width = d + a;
-        let mut cand = vec![0f32; b * c_max * width];
-        let mut valid = vec![0f32; b * c_max];
         let mut state = Vec::with_capacity(b * h);
         let mut agent = Vec::with_capacity(b);
-        for (i, input) in batch.iter().enumerate() {
+        for input in batch {
             state.extend_from_slice(input.state);
             agent.push((input.heading, input.elevation));
-            for (j, c) in input.candidates.iter().enumerate() {
-                let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
-                row[..d].copy_from_slice(c.feature);
-                row[d..].copy_from_slice(&crate::nn::angle_feature(c.heading, c.elevation, a));
-            }
-            // Candidates and STOP (row `len`, all zero) are valid.
-            for v in &mut valid[i * c_max..i * c_max + input.candidates.len() + 1] {
-                *v = 1.0;
-            }
         }
         let dev = &self.device;
         let state = Tensor::from_vec(state, (b, h), dev)?;
         let agent_angle = angle_tensor(&agent, a, dev)?;
-        let candidates = Tensor::from_vec(cand, (b, c_max, width), dev)?;
-        let candidate_valid = Tensor::from_vec(valid, (b, c_max), dev)?;
+        let lists: Vec<&[CandidateInput<'_>]> = batch.iter().map(|x| x.candidates).collect();
+        let (candidates, candidate_valid) = candidate_tensors(&lists, d, a, dev)?;
         let parts: Vec<&LanguageBatch> = batch.iter().map(|x| &x.instruction.language).collect();
         let language = LanguageBatch::concat(&parts)?;
         let out = self.model.step(

@@ -86,21 +86,31 @@ impl Linear {
     /// otherwise). A packed layer is no longer differentiable and ignores later changes to the
     /// weight tensor: use it for no-grad inference only.
     pub fn pack_for_inference(&mut self) -> Result<()> {
+        self.pack_for_inference_with(crate::kernels::PackedPrecision::F32)
+    }
+
+    /// [`Linear::pack_for_inference`] with a chosen weight precision (f16 halves the bytes
+    /// streamed per product; arithmetic stays f32).
+    pub fn pack_for_inference_with(
+        &mut self,
+        precision: crate::kernels::PackedPrecision,
+    ) -> Result<()> {
         if !crate::kernels::PackedLinear::supported() || !self.weight.device().is_cpu() {
             return Ok(());
         }
         let (n, k) = self.weight.dims2()?;
-        let w = self.weight.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+        let w = self
+            .weight
+            .to_dtype(candle_core::DType::F32)?
+            .flatten_all()?
+            .to_vec1::<f32>()?;
         let b = match &self.bias {
             Some(b) => Some(b.to_dtype(candle_core::DType::F32)?.to_vec1::<f32>()?),
             None => None,
         };
-        self.packed = Some(std::sync::Arc::new(crate::kernels::PackedLinear::pack(
-            &w,
-            b.as_deref(),
-            n,
-            k,
-        )));
+        self.packed = Some(std::sync::Arc::new(
+            crate::kernels::PackedLinear::pack_with(&w, b.as_deref(), n, k, precision),
+        ));
         Ok(())
     }
 

@@ -36,9 +36,9 @@ impl GruCell {
     }
 
     /// Packs both products for the inference kernel.
-    pub fn pack_for_inference(&mut self) -> Result<()> {
-        self.input.pack_for_inference()?;
-        self.hidden.pack_for_inference()
+    pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
+        self.input.pack_for_inference_with(precision)?;
+        self.hidden.pack_for_inference_with(precision)
     }
 
     /// `x`, `h`: `[B, H]` -> `h'`: `[B, H]`.

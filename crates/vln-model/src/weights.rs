@@ -119,6 +119,13 @@ pub fn save_tensors(
         converted.insert(k.clone(), t);
     }
     candle_core::safetensors::save(&converted, path).map_err(|e| ModelError::weights(path, e))?;
+    #[cfg(unix)]
+    {
+        // Readable like the other files of the directory (the writer creates it private).
+        use std::os::unix::fs::PermissionsExt;
+        std::fs::set_permissions(path, std::fs::Permissions::from_mode(0o644))
+            .map_err(|e| ModelError::io(path, e))?;
+    }
     let bytes = std::fs::read(path).map_err(|e| ModelError::io(path, e))?;
     Ok(sha256_hex(&bytes))
 }

@@ -469,3 +469,72 @@ fn bundled_default_model_loads_and_steps() {
     assert_eq!(out[0].probabilities.len(), 2);
     assert_eq!(out[0].language_attention.len(), tok.ids.len());
 }
+
+#[test]
+fn navigator_and_cache_are_send_and_sync() {
+    fn assert_send_sync<T: Send + Sync>() {}
+    assert_send_sync::<Navigator>();
+    assert_send_sync::<InstructionCache>();
+}
+
+#[test]
+fn f16_packed_weights_keep_logits_within_1e_2() {
+    if !vln_model::kernels::PackedLinear::supported() {
+        eprintln!("SKIPPED: no AVX-512 on this CPU");
+        return;
+    }
+    let cfg = tiny_config(StateUpdate::Gru);
+    let tensors = random_weights(&cfg, 7);
+    let vb = candle_nn::VarBuilder::from_tensors(tensors, candle_core::DType::F32, &Device::Cpu);
+    let mut f32_model = vln_model::GrvlnBert::load(vb, &cfg).unwrap();
+    let mut f16_model = f32_model.clone();
+    f32_model
+        .pack_for_inference(vln_model::kernels::PackedPrecision::F32)
+        .unwrap();
+    f16_model
+        .pack_for_inference(vln_model::kernels::PackedPrecision::F16)
+        .unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(12);
+    let ep = episode(&mut rng, 10, 5, &cfg);
+    let ids = Tensor::from_slice(&ep.ids, (1, ep.ids.len()), &Device::Cpu).unwrap();
+    let cands = cand_inputs(&ep);
+    let (cand, valid) = vln_model::model::candidate_tensors(
+        &[&cands],
+        cfg.visual_feature_size,
+        cfg.angle_feature_size,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let angle = vln_model::model::angle_tensor(
+        &[(ep.heading, ep.elevation)],
+        cfg.angle_feature_size,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |m: &vln_model::GrvlnBert| {
+        let lang = m
+            .encode_language(&ids, None, vln_model::Mode::INFERENCE)
+            .unwrap();
+        let out = m
+            .step(
+                &vln_model::StepBatch {
+                    language: &lang,
+                    state: &lang.initial_state,
+                    agent_angle: &angle,
+                    candidates: &cand,
+                    candidate_valid: &valid,
+                },
+                vln_model::Mode::INFERENCE,
+            )
+            .unwrap();
+        out.logits.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    };
+    let (a, b) = (run(&f32_model), run(&f16_model));
+    let d = a
+        .iter()
+        .zip(&b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0f32, f32::max);
+    assert!(d <= 1e-2, "f16 weights move logits by {d}");
+    assert!(d > 0.0, "f16 packing had no effect");
+}

@@ -239,17 +239,61 @@ pub fn load_checkpoint(dir: &Path, expected: Option<&ModelConfig>) -> Result<Loa
 /// dropout rates are training settings and may differ.
 pub fn config_difference(a: &ModelConfig, b: &ModelConfig) -> Option<String> {
     let fields: [(&str, String, String); 11] = [
-        ("hidden_size", a.hidden_size.to_string(), b.hidden_size.to_string()),
-        ("num_attention_heads", a.num_attention_heads.to_string(), b.num_attention_heads.to_string()),
-        ("num_hidden_layers", a.num_hidden_layers.to_string(), b.num_hidden_layers.to_string()),
-        ("intermediate_size", a.intermediate_size.to_string(), b.intermediate_size.to_string()),
-        ("vocab_size", a.vocab_size.to_string(), b.vocab_size.to_string()),
-        ("max_position_embeddings", a.max_position_embeddings.to_string(), b.max_position_embeddings.to_string()),
-        ("visual_feature_size", a.visual_feature_size.to_string(), b.visual_feature_size.to_string()),
-        ("angle_feature_size", a.angle_feature_size.to_string(), b.angle_feature_size.to_string()),
-        ("max_instruction_tokens", a.max_instruction_tokens.to_string(), b.max_instruction_tokens.to_string()),
-        ("state_update", format!("{:?}", a.state_update), format!("{:?}", b.state_update)),
-        ("critic_hidden_size", a.critic_hidden_size.to_string(), b.critic_hidden_size.to_string()),
+        (
+            "hidden_size",
+            a.hidden_size.to_string(),
+            b.hidden_size.to_string(),
+        ),
+        (
+            "num_attention_heads",
+            a.num_attention_heads.to_string(),
+            b.num_attention_heads.to_string(),
+        ),
+        (
+            "num_hidden_layers",
+            a.num_hidden_layers.to_string(),
+            b.num_hidden_layers.to_string(),
+        ),
+        (
+            "intermediate_size",
+            a.intermediate_size.to_string(),
+            b.intermediate_size.to_string(),
+        ),
+        (
+            "vocab_size",
+            a.vocab_size.to_string(),
+            b.vocab_size.to_string(),
+        ),
+        (
+            "max_position_embeddings",
+            a.max_position_embeddings.to_string(),
+            b.max_position_embeddings.to_string(),
+        ),
+        (
+            "visual_feature_size",
+            a.visual_feature_size.to_string(),
+            b.visual_feature_size.to_string(),
+        ),
+        (
+            "angle_feature_size",
+            a.angle_feature_size.to_string(),
+            b.angle_feature_size.to_string(),
+        ),
+        (
+            "max_instruction_tokens",
+            a.max_instruction_tokens.to_string(),
+            b.max_instruction_tokens.to_string(),
+        ),
+        (
+            "state_update",
+            format!("{:?}", a.state_update),
+            format!("{:?}", b.state_update),
+        ),
+        (
+            "critic_hidden_size",
+            a.critic_hidden_size.to_string(),
+            b.critic_hidden_size.to_string(),
+        ),
     ];
     fields
         .into_iter()

@@ -32,6 +32,9 @@ pub struct CurvePoint {
     pub train_sr: Option<f64>,
     /// Training episodes per second since the last point.
     pub episodes_per_second: f64,
+    /// Mean global gradient norm (before clipping) since the last point.
+    #[serde(default)]
+    pub grad_norm: Option<f64>,
     /// val_seen SR (evaluation points only).
     pub val_seen_sr: Option<f64>,
     /// val_seen SPL.
@@ -42,7 +45,7 @@ pub struct CurvePoint {
     pub val_unseen_spl: Option<f64>,
 }
 
-const CSV_HEADER: &str = "iteration,episodes,learning_rate,loss,il_loss,rl_loss,train_sr,episodes_per_second,val_seen_sr,val_seen_spl,val_unseen_sr,val_unseen_spl";
+const CSV_HEADER: &str = "iteration,episodes,learning_rate,loss,il_loss,rl_loss,train_sr,episodes_per_second,grad_norm,val_seen_sr,val_seen_spl,val_unseen_sr,val_unseen_spl";
 
 fn opt(v: Option<f64>) -> String {
     v.map(|x| format!("{x}")).unwrap_or_default()
@@ -52,7 +55,7 @@ impl CurvePoint {
     /// The point as a CSV row (empty cells for missing values).
     pub fn csv_row(&self) -> String {
         format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
             self.iteration,
             self.episodes,
             self.learning_rate,
@@ -61,6 +64,7 @@ impl CurvePoint {
             opt(self.rl_loss),
             opt(self.train_sr),
             self.episodes_per_second,
+            opt(self.grad_norm),
             opt(self.val_seen_sr),
             opt(self.val_seen_spl),
             opt(self.val_unseen_sr),
@@ -87,9 +91,8 @@ pub fn read_jsonl(path: &Path) -> Result<Vec<CurvePoint>> {
         .filter(|l| !l.trim().is_empty())
         .enumerate()
         .map(|(i, l)| {
-            serde_json::from_str(l).map_err(|e| {
-                TrainError::Curves(format!("{} line {}: {e}", path.display(), i + 1))
-            })
+            serde_json::from_str(l)
+                .map_err(|e| TrainError::Curves(format!("{} line {}: {e}", path.display(), i + 1)))
         })
         .collect()
 }
@@ -108,7 +111,10 @@ pub fn write_csv(path: &Path, points: &[CurvePoint]) -> Result<()> {
 fn series(points: &[CurvePoint], f: impl Fn(&CurvePoint) -> Option<f64>) -> Vec<(f64, f64)> {
     points
         .iter()
-        .filter_map(|p| f(p).filter(|v| v.is_finite()).map(|v| (p.iteration as f64, v)))
+        .filter_map(|p| {
+            f(p).filter(|v| v.is_finite())
+                .map(|v| (p.iteration as f64, v))
+        })
         .collect()
 }
 
@@ -207,7 +213,7 @@ mod tests {
         append_jsonl(&path, &b).unwrap();
         let back = read_jsonl(&path).unwrap();
         assert_eq!(back, vec![a.clone(), b]);
-        assert_eq!(a.csv_row(), "1,0,0,2.5,2.5,,,0,,,,");
+        assert_eq!(a.csv_row(), "1,0,0,2.5,2.5,,,0,,,,,");
         let png = dir.path().join("c.png");
         plot_png(&png, &back).unwrap();
         assert!(std::fs::metadata(&png).unwrap().len() > 1000);

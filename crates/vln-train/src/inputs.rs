@@ -39,7 +39,7 @@ pub fn select_language(lang: &LanguageBatch, index: &[usize]) -> Result<Language
     }
     let idx: Vec<u32> = index.iter().map(|&i| i as u32).collect();
     let idx = Tensor::from_vec(idx, index.len(), lang.rows.device())?;
-    let sel = |t: &Tensor| t.index_select(&idx, 0);
+    let sel = |t: &Tensor| t.contiguous()?.index_select(&idx, 0);
     let kv = lang
         .kv
         .iter()
@@ -114,7 +114,11 @@ pub fn step_tensors(
                 vln_env::VIEWS * dim
             )));
         }
-        agent.extend(angle_feature(o.heading as f32, o.elevation as f32, angle_size));
+        agent.extend(angle_feature(
+            o.heading as f32,
+            o.elevation as f32,
+            angle_size,
+        ));
         for (j, c) in o.candidates.iter().enumerate() {
             let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
             let view = &o.panorama[c.view_index * dim..(c.view_index + 1) * dim];
@@ -122,7 +126,11 @@ pub fn step_tensors(
                 Some((rng, p)) if *p > 0.0 => {
                     let keep = 1.0 / (1.0 - *p) as f32;
                     for (dst, &src) in row[..dim].iter_mut().zip(view) {
-                        *dst = if rng.random::<f64>() < *p { 0.0 } else { src * keep };
+                        *dst = if rng.random::<f64>() < *p {
+                            0.0
+                        } else {
+                            src * keep
+                        };
                     }
                 }
                 _ => row[..dim].copy_from_slice(view),

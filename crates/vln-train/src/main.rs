@@ -1,1 +1,501 @@
-fn main() {}
+//! `vln-train`: train GRVLN-BERT (imitation, PPO/A2C, or both) and evaluate checkpoints.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::{bail, Context, Result};
+use clap::{Args, Parser, Subcommand};
+use vln_model::{InstructionTokenizer, ModelConfig, Navigator, StateUpdate, StoragePrecision};
+use vln_train::checkpoint::load_checkpoint;
+use vln_train::curves::{plot_png, read_jsonl, write_csv};
+use vln_train::data::{default_tokenizer, DataSource, Dataset};
+use vln_train::eval::{evaluate, format_summary};
+use vln_train::trainer::{prepare, train, write_evaluations, Init, RunOptions};
+use vln_train::{Algorithm, Feedback, Schedule, TrainConfig, TrainMode};
+
+/// Train GRVLN-BERT on R2R-format episodes with panorama features, and evaluate checkpoints.
+#[derive(Debug, Parser)]
+#[command(name = "vln-train", version, about)]
+struct Cli {
+    /// Compute threads (sets RAYON_NUM_THREADS when it is not set). One thread is usually the
+    /// fastest for this model's small matrices on a shared machine.
+    #[arg(long, global = true, env = "VLN_TRAIN_THREADS", default_value_t = 1)]
+    threads: usize,
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+enum Command {
+    /// Train a model; the best checkpoint (by val_unseen SPL) is a model directory the server loads.
+    Train(Box<TrainArgs>),
+    /// Evaluate a model directory on a split: TL NE OSR SR SPL nDTW SDTW, trajectories as JSON.
+    Eval(EvalArgs),
+    /// Print a Markdown table of finished runs (their evaluations.json): SR/SPL on val_seen and
+    /// val_unseen, and SR on the history-dependent episodes.
+    Table {
+        /// Run folders.
+        run_dirs: Vec<PathBuf>,
+    },
+    /// Redraw curves.csv and curves.png from a run folder's curves.jsonl.
+    Plot {
+        /// The run folder.
+        #[arg(long)]
+        run_dir: PathBuf,
+    },
+}
+
+/// Where the episodes and features come from (default: the full benchmark world).
+#[derive(Debug, Args, Clone)]
+struct DataArgs {
+    /// Use the small benchmark world (6 scans, D = 64) used by tests and CI.
+    #[arg(long, env = "VLN_TRAIN_SMALL")]
+    small: bool,
+    /// Use (or generate) the benchmark world in this folder instead of the cache.
+    #[arg(long, env = "VLN_TRAIN_BENCHMARK_DIR")]
+    benchmark_dir: Option<PathBuf>,
+    /// Train on real R2R files `R2R_<split>.json[.gz]` in this folder (needs --features).
+    #[arg(long, env = "VLN_TRAIN_R2R_DIR", requires = "features")]
+    r2r_dir: Option<PathBuf>,
+    /// Feature store (.store) or precomputed ResNet-152 TSV (.tsv) for --r2r-dir.
+    #[arg(long, env = "VLN_TRAIN_FEATURES")]
+    features: Option<PathBuf>,
+}
+
+impl DataArgs {
+    fn source(&self) -> Result<DataSource> {
+        match (&self.r2r_dir, &self.features) {
+            (Some(dir), Some(features)) => Ok(DataSource::R2r {
+                dir: dir.clone(),
+                features: features.clone(),
+            }),
+            (None, Some(_)) => bail!("--features is for --r2r-dir; the benchmark has its own"),
+            _ => Ok(DataSource::Benchmark {
+                small: self.small,
+                dir: self.benchmark_dir.clone(),
+            }),
+        }
+    }
+}
+
+/// Model shape flags (default: the bundled compact configuration; the visual feature size
+/// follows the data).
+#[derive(Debug, Args, Clone)]
+struct ModelArgs {
+    /// Hidden size H.
+    #[arg(long)]
+    hidden_size: Option<usize>,
+    /// Number of layers.
+    #[arg(long)]
+    layers: Option<usize>,
+    /// Attention heads.
+    #[arg(long)]
+    heads: Option<usize>,
+    /// Feed-forward width.
+    #[arg(long)]
+    intermediate_size: Option<usize>,
+    /// State update: gru, direct or none.
+    #[arg(long)]
+    state_update: Option<String>,
+    /// Visual feature size D (default: the data's).
+    #[arg(long)]
+    visual_feature_size: Option<usize>,
+    /// Longest instruction in tokens, [CLS] and [SEP] included.
+    #[arg(long)]
+    max_instruction_tokens: Option<usize>,
+}
+
+impl ModelArgs {
+    fn any(&self) -> bool {
+        self.hidden_size.is_some()
+            || self.layers.is_some()
+            || self.heads.is_some()
+            || self.intermediate_size.is_some()
+            || self.state_update.is_some()
+            || self.visual_feature_size.is_some()
+            || self.max_instruction_tokens.is_some()
+    }
+
+    fn apply(&self, mut c: ModelConfig, data_dim: usize) -> Result<ModelConfig> {
+        if let Some(v) = self.hidden_size {
+            c.hidden_size = v;
+        }
+        if let Some(v) = self.layers {
+            c.num_hidden_layers = v;
+        }
+        if let Some(v) = self.heads {
+            c.num_attention_heads = v;
+        }
+        if let Some(v) = self.intermediate_size {
+            c.intermediate_size = v;
+        }
+        if let Some(v) = &self.state_update {
+            c.state_update = v.parse::<StateUpdate>()?;
+        }
+        c.visual_feature_size = self.visual_feature_size.unwrap_or(data_dim);
+        if let Some(v) = self.max_instruction_tokens {
+            c.max_instruction_tokens = v;
+        }
+        c.validate()?;
+        Ok(c)
+    }
+}
+
+#[derive(Debug, Args)]
+struct TrainArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    #[command(flatten)]
+    model: ModelArgs,
+    /// Where the best checkpoint is written (a model directory).
+    #[arg(long, env = "VLN_TRAIN_OUT", default_value = "models/trained")]
+    out: PathBuf,
+    /// Run folder: curves.jsonl/csv/png, last/ checkpoint, evaluations.json (default: <out>/../.. /.cache/runs/<out name>).
+    #[arg(long, env = "VLN_TRAIN_RUN_DIR")]
+    run_dir: Option<PathBuf>,
+    /// Continue from a checkpoint directory (a run's last/ or any model directory).
+    #[arg(long, conflicts_with = "init_language")]
+    resume: Option<PathBuf>,
+    /// Initialise the language stream from a Hugging Face BERT directory (config.json,
+    /// model.safetensors, tokenizer.json), e.g. all-MiniLM-L6-v2; sets the shape of the model.
+    #[arg(long, env = "VLN_TRAIN_INIT_LANGUAGE")]
+    init_language: Option<PathBuf>,
+    /// il, rl or il+rl.
+    #[arg(long, default_value = "il")]
+    mode: String,
+    /// ppo or a2c (the RL part).
+    #[arg(long, default_value = "ppo")]
+    rl_algorithm: String,
+    /// Imitation feedback: teacher, sample or mixed (alternating).
+    #[arg(long, default_value = "mixed")]
+    il_feedback: String,
+    /// Weight of the imitation loss in il+rl mode.
+    #[arg(long, default_value_t = 0.2)]
+    il_lambda: f64,
+    /// Optimiser updates (one batch each).
+    #[arg(long, default_value_t = 1000)]
+    iterations: usize,
+    /// Episodes per batch.
+    #[arg(long, default_value_t = 32)]
+    batch_size: usize,
+    /// Peak learning rate (AdamW).
+    #[arg(long, default_value_t = 3e-4)]
+    lr: f64,
+    /// Linear warm-up iterations.
+    #[arg(long, default_value_t = 50)]
+    warmup: usize,
+    /// Schedule after warm-up: constant, linear or cosine.
+    #[arg(long, default_value = "cosine")]
+    schedule: String,
+    /// AdamW weight decay.
+    #[arg(long, default_value_t = 0.01)]
+    weight_decay: f64,
+    /// Clip the global gradient norm (0: off).
+    #[arg(long, default_value_t = 5.0)]
+    grad_clip: f64,
+    /// Most actions per episode.
+    #[arg(long, default_value_t = 15)]
+    max_steps: usize,
+    /// Feature dropout on the visual part (seeded).
+    #[arg(long, default_value_t = 0.4)]
+    feature_dropout: f64,
+    /// Also use the model's hidden/attention dropout (not bit-for-bit reproducible).
+    #[arg(long)]
+    model_dropout: bool,
+    /// Seed of everything random in the run.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Share of the training paths to use (data-scarcity ablation).
+    #[arg(long, default_value_t = 1.0)]
+    train_fraction: f64,
+    /// RL discount.
+    #[arg(long, default_value_t = 0.9)]
+    gamma: f64,
+    /// GAE lambda.
+    #[arg(long, default_value_t = 0.95)]
+    gae_lambda: f64,
+    /// PPO clip epsilon.
+    #[arg(long, default_value_t = 0.2)]
+    ppo_clip: f64,
+    /// PPO epochs per batch.
+    #[arg(long, default_value_t = 2)]
+    ppo_epochs: usize,
+    /// Critic loss weight.
+    #[arg(long, default_value_t = 0.5)]
+    value_coef: f64,
+    /// Entropy bonus weight.
+    #[arg(long, default_value_t = 0.01)]
+    entropy_coef: f64,
+    /// Add nDTW shaping to the reward.
+    #[arg(long)]
+    ndtw_reward: bool,
+    /// Evaluate every this many iterations (0: only at the end).
+    #[arg(long, default_value_t = 200)]
+    eval_every: usize,
+    /// Episodes per validation split in the periodic evaluations (0: all).
+    #[arg(long, default_value_t = 0)]
+    eval_episodes: usize,
+    /// Log a curve point every this many iterations.
+    #[arg(long, default_value_t = 20)]
+    log_every: usize,
+    /// Store the weights in f32 instead of f16.
+    #[arg(long)]
+    f32: bool,
+    /// Hide the progress bar.
+    #[arg(long, env = "VLN_TRAIN_NO_PROGRESS")]
+    no_progress: bool,
+    /// Model name in metadata.json.
+    #[arg(long, default_value = "grvln-bert")]
+    name: String,
+}
+
+#[derive(Debug, Args)]
+struct EvalArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// The model directory.
+    #[arg(long, default_value = "models/trained")]
+    model: PathBuf,
+    /// The split: val_seen, val_unseen, train, ...
+    #[arg(long, default_value = "val_unseen")]
+    split: String,
+    /// Write the trajectories in R2R submission format.
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Episodes per rollout batch.
+    #[arg(long, default_value_t = 64)]
+    batch_size: usize,
+    /// Most actions per episode.
+    #[arg(long, default_value_t = 15)]
+    max_steps: usize,
+    /// Evaluate only the first N episodes (0: all).
+    #[arg(long, default_value_t = 0)]
+    limit: usize,
+    /// Print the summary as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
+fn parse<T: std::str::FromStr<Err = vln_train::TrainError>>(s: &str) -> Result<T> {
+    Ok(s.parse::<T>()?)
+}
+
+fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
+    let cfg = TrainConfig {
+        mode: parse::<TrainMode>(&a.mode)?,
+        algorithm: parse::<Algorithm>(&a.rl_algorithm)?,
+        il_feedback: parse::<Feedback>(&a.il_feedback)?,
+        il_lambda: a.il_lambda,
+        iterations: a.iterations,
+        batch_size: a.batch_size,
+        learning_rate: a.lr,
+        warmup: a.warmup,
+        schedule: parse::<Schedule>(&a.schedule)?,
+        weight_decay: a.weight_decay,
+        grad_clip: a.grad_clip,
+        max_steps: a.max_steps,
+        feature_dropout: a.feature_dropout,
+        model_dropout: a.model_dropout,
+        seed: a.seed,
+        train_fraction: a.train_fraction,
+        gamma: a.gamma,
+        gae_lambda: a.gae_lambda,
+        ppo_clip: a.ppo_clip,
+        ppo_epochs: a.ppo_epochs,
+        value_coef: a.value_coef,
+        entropy_coef: a.entropy_coef,
+        ndtw_reward: a.ndtw_reward,
+        eval_every: a.eval_every,
+        eval_episodes: a.eval_episodes,
+    };
+    cfg.validate()?;
+    Ok(cfg)
+}
+
+/// The tokenizer the run will save with its model (needed before the data is tokenized).
+fn tokenizer_for(a: &TrainArgs) -> Result<InstructionTokenizer> {
+    let max = a
+        .model
+        .max_instruction_tokens
+        .unwrap_or(ModelConfig::default().max_instruction_tokens);
+    if let Some(dir) = &a.resume {
+        let cfg = ModelConfig::load(&dir.join("config.json"))
+            .with_context(|| format!("--resume {}", dir.display()))?;
+        return Ok(InstructionTokenizer::from_file(
+            &dir.join("tokenizer.json"),
+            cfg.max_instruction_tokens,
+        )?);
+    }
+    if let Some(dir) = &a.init_language {
+        return InstructionTokenizer::from_file(&dir.join("tokenizer.json"), max)
+            .with_context(|| format!("--init-language {}", dir.display()));
+    }
+    Ok(default_tokenizer(max)?)
+}
+
+fn default_run_dir(out: &Path) -> PathBuf {
+    let name = out
+        .file_name()
+        .map(|s| s.to_string_lossy().into_owned())
+        .unwrap_or_else(|| "run".into());
+    vln_env::benchmark::cache_dir().join("runs").join(name)
+}
+
+fn run_train(a: &TrainArgs) -> Result<()> {
+    let cfg = train_config(a)?;
+    let source = a.data.source()?;
+    let tokenizer = tokenizer_for(a)?;
+    eprintln!("loading {} ...", source.describe());
+    let data = Dataset::load(&source, &tokenizer)?;
+    eprintln!(
+        "{}: {}",
+        data.description,
+        data.splits
+            .iter()
+            .map(|(k, v)| format!("{k} {}", v.len()))
+            .collect::<Vec<_>>()
+            .join(", ")
+    );
+    let base = a.model.apply(ModelConfig::default(), data.features.dim())?;
+    let init = match (&a.resume, &a.init_language) {
+        (Some(dir), _) => Init::Resume(dir.clone(), a.model.any().then(|| base.clone())),
+        (None, Some(dir)) => Init::Language(dir.clone()),
+        (None, None) => Init::Random,
+    };
+    let prepared = prepare(&init, &base, cfg.seed)?;
+    let c = &prepared.trainable.config;
+    eprintln!(
+        "model: hidden {} x {} layers, {} heads, state update {:?}, D = {}; {}",
+        c.hidden_size,
+        c.num_hidden_layers,
+        c.num_attention_heads,
+        c.state_update,
+        c.visual_feature_size,
+        prepared.initialisation
+    );
+    let run_dir = a.run_dir.clone().unwrap_or_else(|| default_run_dir(&a.out));
+    std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
+    let text = serde_json::to_string_pretty(&cfg)?;
+    std::fs::write(run_dir.join("training.json"), text + "\n")?;
+    let opts = RunOptions {
+        out: a.out.clone(),
+        run_dir: run_dir.clone(),
+        precision: if a.f32 {
+            StoragePrecision::F32
+        } else {
+            StoragePrecision::F16
+        },
+        progress: !a.no_progress && std::io::IsTerminal::is_terminal(&std::io::stderr()),
+        log_every: a.log_every,
+        name: a.name.clone(),
+        eval_batch_size: 64,
+    };
+    let report = train(prepared, &data, &cfg, &opts)?;
+    write_evaluations(&run_dir.join("evaluations.json"), &report.best_evaluations)?;
+    println!(
+        "trained {} iterations ({} episodes) at {:.2} episodes/s; loss {:.4} -> {:.4}",
+        report.iterations,
+        report.episodes,
+        report.episodes_per_second,
+        report.first_loss,
+        report.last_loss
+    );
+    println!("time: {}", report.timings.breakdown());
+    println!(
+        "best checkpoint (iteration {}, selection SPL {:.3}) in {}:",
+        report.best_iteration,
+        report.best_spl,
+        a.out.display()
+    );
+    for e in &report.best_evaluations {
+        println!("  {:<10} {}", e.split, format_summary(&e.summary));
+        if let Some(m) = &e.memory {
+            println!(
+                "  {:<10} {} [history-dependent only]",
+                e.split,
+                format_summary(m)
+            );
+        }
+    }
+    println!("curves: {}", run_dir.join("curves.png").display());
+    Ok(())
+}
+
+fn run_eval(a: &EvalArgs) -> Result<()> {
+    let ck = load_checkpoint(&a.model, None)?;
+    let navigator = Navigator::load(&a.model)
+        .with_context(|| format!("loading the model {}", a.model.display()))?;
+    let data = Dataset::load(&a.data.source()?, &ck.tokenizer)?;
+    data.check_feature_dim(ck.config.visual_feature_size)?;
+    let ev = evaluate(
+        navigator.model(),
+        &data,
+        &a.split,
+        a.batch_size,
+        a.max_steps,
+        a.limit,
+    )?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&ev)?);
+    } else {
+        println!("{} {}", a.split, format_summary(&ev.summary));
+        if let Some(m) = &ev.memory {
+            println!("{} {} [history-dependent only]", a.split, format_summary(m));
+        }
+    }
+    if let Some(out) = &a.out {
+        vln_env::write_submission(out, &ev.trajectories)?;
+        eprintln!("trajectories: {}", out.display());
+    }
+    Ok(())
+}
+
+fn print_table(run_dirs: &[PathBuf]) -> Result<()> {
+    println!("| run | val_seen SR | val_seen SPL | val_unseen SR | val_unseen SPL | val_seen SR (history) | val_unseen SR (history) |");
+    println!("|---|---|---|---|---|---|---|");
+    for dir in run_dirs {
+        let path = dir.join("evaluations.json");
+        let text = std::fs::read_to_string(&path)
+            .with_context(|| format!("reading {}", path.display()))?;
+        let v: serde_json::Value =
+            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
+        let get = |split: &str, part: &str, metric: &str| {
+            v[split][part][metric]
+                .as_f64()
+                .map_or_else(|| "-".to_string(), |x| format!("{x:.3}"))
+        };
+        let name = dir
+            .file_name()
+            .map(|s| s.to_string_lossy().into_owned())
+            .unwrap_or_default();
+        println!(
+            "| {name} | {} | {} | {} | {} | {} | {} |",
+            get("val_seen", "summary", "sr"),
+            get("val_seen", "summary", "spl"),
+            get("val_unseen", "summary", "sr"),
+            get("val_unseen", "summary", "spl"),
+            get("val_seen", "memory", "sr"),
+            get("val_unseen", "memory", "sr"),
+        );
+    }
+    Ok(())
+}
+
+fn main() -> Result<()> {
+    let cli = Cli::parse();
+    if std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // Before any compute thread pool exists.
+        std::env::set_var("RAYON_NUM_THREADS", cli.threads.max(1).to_string());
+    }
+    match &cli.command {
+        Command::Train(a) => run_train(a),
+        Command::Eval(a) => run_eval(a),
+        Command::Table { run_dirs } => print_table(run_dirs),
+        Command::Plot { run_dir } => {
+            let points = read_jsonl(&run_dir.join("curves.jsonl"))?;
+            write_csv(&run_dir.join("curves.csv"), &points)?;
+            plot_png(&run_dir.join("curves.png"), &points)?;
+            println!("{}", run_dir.join("curves.png").display());
+            Ok(())
+        }
+    }
+}

@@ -10,7 +10,11 @@ pub fn global_norm(vars: &[Var], grads: &GradStore) -> Result<f64> {
     let mut sum = 0f64;
     for v in vars {
         if let Some(g) = grads.get(v.as_tensor()) {
-            sum += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            sum += g
+                .sqr()?
+                .sum_all()?
+                .to_dtype(candle_core::DType::F64)?
+                .to_scalar::<f64>()?;
         }
     }
     Ok(sum.sqrt())

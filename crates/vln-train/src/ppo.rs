@@ -14,7 +14,7 @@ use crate::data::{Dataset, EpisodeData};
 use crate::error::Result;
 use crate::imitation::{log_probs, pick};
 use crate::reward::{episode_rewards, gae};
-use crate::rollout::{rollout, Driver, RolloutOptions};
+use crate::rollout::{rollout, Driver, RolloutOptions, RolloutTiming};
 
 /// A sampled batch with everything the updates need, per agent and decision.
 #[derive(Clone, Debug)]
@@ -52,7 +52,9 @@ pub fn collect(
     let mut values: Vec<Vec<f64>> = vec![Vec::new(); b];
     for step in &ro.steps {
         let logp = pick(&log_probs(step)?, &step.actions)?.to_vec1::<f32>()?;
-        let v = model.critic(&step.state, Mode::INFERENCE)?.to_vec1::<f32>()?;
+        let v = model
+            .critic(&step.state, Mode::INFERENCE)?
+            .to_vec1::<f32>()?;
         for (k, &i) in step.agents.iter().enumerate() {
             old[i].push(logp[k] as f64);
             values[i].push(v[k] as f64);
@@ -115,6 +117,8 @@ pub struct RlLoss {
     pub entropy: f64,
     /// Share of decisions whose ratio was clipped (PPO).
     pub clip_fraction: f64,
+    /// Time of the replayed rollout.
+    pub timing: RolloutTiming,
 }
 
 /// Replays a collected batch through the differentiable network and returns the PPO (or A2C)
@@ -197,5 +201,6 @@ pub fn rl_loss(
         value: value.to_scalar::<f32>()? as f64,
         entropy: entropy.to_scalar::<f32>()? as f64,
         clip_fraction: clipped as f64 / n,
+        timing: ro.timing,
     })
 }

@@ -93,7 +93,12 @@ mod tests {
     fn line() -> ScanGraph {
         let json = connectivity_json(
             &["a", "b", "c", "d"],
-            &[[0.0, 0.0, 0.0], [2.0, 0.0, 0.0], [4.0, 0.0, 0.0], [6.0, 0.0, 0.0]],
+            &[
+                [0.0, 0.0, 0.0],
+                [2.0, 0.0, 0.0],
+                [4.0, 0.0, 0.0],
+                [6.0, 0.0, 0.0],
+            ],
             &[(0, 1), (1, 2), (2, 3)],
         );
         ScanGraph::from_connectivity_json("line", &json).unwrap()

@@ -172,7 +172,12 @@ impl Rollout {
 
 /// The expert action at `at`: the candidate holding the next hop of a shortest path to the
 /// goal, STOP (= `cands.len()`) at the goal or when the goal cannot be reached.
-pub fn expert_action(graph: &vln_env::ScanGraph, at: usize, goal: usize, cands: &[Candidate]) -> usize {
+pub fn expert_action(
+    graph: &vln_env::ScanGraph,
+    at: usize,
+    goal: usize,
+    cands: &[Candidate],
+) -> usize {
     match graph.next_hop(at, goal) {
         Some(hop) => cands
             .iter()
@@ -259,7 +264,8 @@ pub fn rollout(
                 elevation: agents[i].elevation,
             })
             .collect();
-        let dropout = (options.feature_dropout > 0.0).then_some((&mut *rng, options.feature_dropout));
+        let dropout =
+            (options.feature_dropout > 0.0).then_some((&mut *rng, options.feature_dropout));
         let inputs = step_tensors(&obs, dim, cfg.angle_feature_size, dropout, &device)?;
         drop(obs);
         drop(panoramas);

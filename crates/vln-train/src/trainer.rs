@@ -14,7 +14,7 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use serde_json::json;
 use vln_model::weights::random_tensors;
-use vln_model::{hf, InstructionTokenizer, ModelConfig, ModelMetadata, Mode, StoragePrecision};
+use vln_model::{hf, InstructionTokenizer, Mode, ModelConfig, ModelMetadata, StoragePrecision};
 
 use crate::checkpoint::{load_checkpoint, Trainable, TrainerState};
 use crate::config::{Algorithm, Feedback, TrainConfig, TrainMode};
@@ -126,6 +126,8 @@ pub struct Timings {
     pub observe: f64,
     /// Step passes (forward).
     pub step: f64,
+    /// PPO/A2C collection rollouts (sampling without gradients, rewards, GAE).
+    pub collect: f64,
     /// Losses (log-softmax, critic, bookkeeping).
     pub loss: f64,
     /// Backward passes.
@@ -145,17 +147,24 @@ impl Timings {
 
     /// Training time without evaluation.
     pub fn training(&self) -> f64 {
-        self.language + self.observe + self.step + self.loss + self.backward + self.optimizer
+        self.language
+            + self.observe
+            + self.step
+            + self.collect
+            + self.loss
+            + self.backward
+            + self.optimizer
     }
 
     /// A one-line breakdown in percent of training time.
     pub fn breakdown(&self) -> String {
         let t = self.training().max(1e-9);
         format!(
-            "language {:.0}%  observe {:.0}%  step {:.0}%  loss {:.0}%  backward {:.0}%  optimizer {:.0}%  (training {:.1} s, evaluation {:.1} s)",
+            "language {:.0}%  observe {:.0}%  step {:.0}%  collect {:.0}%  loss {:.0}%  backward {:.0}%  optimizer {:.0}%  (training {:.1} s, evaluation {:.1} s)",
             100.0 * self.language / t,
             100.0 * self.observe / t,
             100.0 * self.step / t,
+            100.0 * self.collect / t,
             100.0 * self.loss / t,
             100.0 * self.backward / t,
             100.0 * self.optimizer / t,
@@ -250,6 +259,7 @@ struct Window {
     sr_n: usize,
     episodes: usize,
     seconds: f64,
+    grad_norm: f64,
 }
 
 impl Window {
@@ -265,6 +275,7 @@ impl Window {
             sr_n: 0,
             episodes: 0,
             seconds: 0.0,
+            grad_norm: 0.0,
         }
     }
     fn mean(sum: f64, n: usize) -> Option<f64> {
@@ -445,7 +456,7 @@ pub fn train(
         let collected = if cfg.mode.uses_rl() {
             let clock = Instant::now();
             let c = collect(&t.frozen, data, &batch, cfg, &mut rng)?;
-            timings.step += clock.elapsed().as_secs_f64();
+            timings.collect += clock.elapsed().as_secs_f64();
             window.sr += c.success_rate;
             window.sr_n += 1;
             last_sr = Some(c.success_rate);
@@ -455,19 +466,18 @@ pub fn train(
         };
         for _ in 0..updates {
             let clock = Instant::now();
+            let mut rollout_time = RolloutTiming::default();
             let mut total: Option<Tensor> = None;
             if cfg.mode.uses_il() {
                 let ro = rollout(&t.model, data, &batch, driver_il, il_options, &mut rng)?;
-                timings.add_rollout(&ro.timing);
+                rollout_time.add(&ro.timing);
                 if matches!(driver_il, Driver::Sample) && !cfg.mode.uses_rl() {
                     let sr = ro.success_rate(data, &batch)?;
                     window.sr += sr;
                     window.sr_n += 1;
                     last_sr = Some(sr);
                 }
-                let c2 = Instant::now();
                 let (il, _) = il_loss(&ro)?;
-                timings.loss += c2.elapsed().as_secs_f64();
                 window.il += scalar(&il)?;
                 window.il_n += 1;
                 let weight = if cfg.mode == TrainMode::IlRl {
@@ -479,6 +489,7 @@ pub fn train(
             }
             if let Some(c) = &collected {
                 let rl = rl_loss(&t.model, data, &batch, c, cfg, train_mode, &mut rng)?;
+                rollout_time.add(&rl.timing);
                 window.rl += scalar(&rl.total)?;
                 window.rl_n += 1;
                 total = Some(match total {
@@ -491,8 +502,10 @@ pub fn train(
             };
             let value = scalar(&loss)?;
             let forward = clock.elapsed().as_secs_f64();
-            // Rollout parts were already counted; the rest of the forward is loss time.
-            let _ = forward;
+            timings.add_rollout(&rollout_time);
+            timings.loss +=
+                (forward - rollout_time.language - rollout_time.observe - rollout_time.step)
+                    .max(0.0);
             if !value.is_finite() {
                 return Err(TrainError::NonFinite {
                     iteration: it,
@@ -514,6 +527,7 @@ pub fn train(
                     value: norm,
                 });
             }
+            window.grad_norm += norm;
             opt.step(&grads)?;
             timings.optimizer += clock.elapsed().as_secs_f64();
         }
@@ -542,6 +556,7 @@ pub fn train(
                 rl_loss: Window::mean(window.rl, window.rl_n),
                 train_sr: Window::mean(window.sr, window.sr_n),
                 episodes_per_second: eps,
+                grad_norm: Window::mean(window.grad_norm, window.n),
                 ..CurvePoint::default()
             };
             if first_loss.is_nan() {
@@ -557,7 +572,12 @@ pub fn train(
                     .iter()
                     .map(|e| format!("{}: {}", e.split, format_summary(&e.summary)))
                     .collect();
-                bar.println(format!("iteration {} | {}", state.iteration, line.join(" | ")));
+                let msg = format!("iteration {} | {}", state.iteration, line.join(" | "));
+                if opts.progress {
+                    bar.println(msg);
+                } else {
+                    eprintln!("{msg}");
+                }
                 if spl > state.best_spl || !state.best_spl.is_finite() {
                     state.best_spl = spl;
                     state.best_iteration = state.iteration;
@@ -566,14 +586,19 @@ pub fn train(
                     best_evals = evals.clone();
                 }
                 let meta = metadata(opts, data, cfg, &initialisation, &state, &evals);
-                t.save(&opts.run_dir.join("last"), &meta, StoragePrecision::F32, Some(&state))?;
+                t.save(
+                    &opts.run_dir.join("last"),
+                    &meta,
+                    StoragePrecision::F32,
+                    Some(&state),
+                )?;
                 timings.evaluation += clock.elapsed().as_secs_f64();
                 last_eval_iteration = Some(state.iteration);
             }
             append_jsonl(&curves_path, &point)?;
             if !opts.progress {
                 eprintln!(
-                    "iteration {}/{} loss {:.4} il {} rl {} train SR {} lr {:.2e} {:.1} ep/s",
+                    "iteration {}/{} loss {:.4} il {} rl {} train SR {} lr {:.2e} grad norm {} {:.1} ep/s",
                     state.iteration,
                     cfg.iterations,
                     point.loss,
@@ -581,6 +606,7 @@ pub fn train(
                     point.rl_loss.map_or("-".into(), |v| format!("{v:.4}")),
                     point.train_sr.map_or("-".into(), |v| format!("{v:.3}")),
                     lr,
+                    point.grad_norm.map_or("-".into(), |v| format!("{v:.2}")),
                     eps
                 );
             }
@@ -597,7 +623,9 @@ pub fn train(
     if let Err(e) = plot_png(&opts.run_dir.join("curves.png"), &points) {
         eprintln!("warning: {e}");
     }
-    let trained = state.episodes.saturating_sub(start_iteration * cfg.batch_size);
+    let trained = state
+        .episodes
+        .saturating_sub(start_iteration * cfg.batch_size);
     Ok(TrainReport {
         iterations: state.iteration,
         episodes: state.episodes,

@@ -3,8 +3,9 @@
 //! GFLOP/s, next to the f32 matmul peak (2048^3) and the memory bandwidth measured with candle
 //! in the same run.
 //!
-//! `cargo bench -p vln-model --bench step [-- default|bert-base] [--batches 1,8] [--seconds S]
-//! [--no-baseline]` (`--no-baseline` skips the matmul/bandwidth measurements, e.g. for profiling).
+//! `cargo bench -p vln-model --bench throughput [-- default|bert-base] [--batches 1,8] [--seconds S]
+//! [--no-baseline] [--linear] [--steps-only]` (`--linear` adds single dense layers, candle matmul vs the packed
+//! kernel; `--steps-only` times the language pass only once; `--no-baseline` skips the matmul/bandwidth measurements, e.g. for profiling).
 
 use std::time::{Duration, Instant};
 
@@ -108,6 +109,7 @@ fn bench_config(
     budget: Duration,
     peak: f64,
     bw: f64,
+    steps_only: bool,
 ) {
     let nav = navigator(cfg);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
@@ -120,7 +122,7 @@ fn bench_config(
             v
         })
         .collect();
-    let lang_t = time(budget, || {
+    let lang_t = time(if steps_only { Duration::ZERO } else { budget }, || {
         nav.encode_instruction(&ids[0]).unwrap();
     });
     let caches: Vec<_> = ids
@@ -154,6 +156,14 @@ fn bench_config(
         wbytes / 1e6,
         wbytes / (bw * 1e9) * 1e3
     );
+    println!(
+        "dense layers: {}",
+        if nav.model().is_packed() {
+            "packed AVX-512 kernel"
+        } else {
+            "candle matmul"
+        }
+    );
     println!("| batch | step time (ms) | steps/s | GFLOP/s | % of matmul peak |");
     println!("|---:|---:|---:|---:|---:|");
     for &b in batches {
@@ -180,12 +190,45 @@ fn bench_config(
     }
 }
 
+/// One dense layer `[m, k] x [k, n]`: candle's matmul against the packed kernel (GFLOP/s).
+fn bench_linear(m: usize, k: usize, n: usize, budget: Duration) {
+    let w = Tensor::randn(0f32, 0.02, (n, k), &Device::Cpu).unwrap();
+    let b = Tensor::zeros(n, DType::F32, &Device::Cpu).unwrap();
+    let x = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu).unwrap();
+    let flops = 2.0 * (m * k * n) as f64;
+    let plain = vln_model::nn::Linear::new(w.clone(), Some(b.clone()));
+    let t_plain = time(budget, || {
+        plain.forward(&x).unwrap();
+    });
+    let mut packed = vln_model::nn::Linear::new(w, Some(b));
+    packed.pack_for_inference().unwrap();
+    let t_packed = time(budget, || {
+        packed.forward(&x).unwrap();
+    });
+    println!(
+        "| {m} x {k} @ {k} x {n} | {:.3} ms ({:.1} GFLOP/s) | {} |",
+        t_plain * 1e3,
+        flops / t_plain / 1e9,
+        if packed.is_packed() {
+            format!(
+                "{:.3} ms ({:.1} GFLOP/s)",
+                t_packed * 1e3,
+                flops / t_packed / 1e9
+            )
+        } else {
+            "no AVX-512".to_string()
+        }
+    );
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut which = Vec::new();
     let mut batches = vec![1usize, 8, 32, 64];
     let mut seconds = 2.0f64;
     let mut baseline = true;
+    let mut linear = false;
+    let mut steps_only = false;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -196,6 +239,8 @@ fn main() {
                     .unwrap_or(batches)
             }
             "--no-baseline" => baseline = false,
+            "--linear" => linear = true,
+            "--steps-only" => steps_only = true,
             "--seconds" => seconds = it.next().and_then(|s| s.parse().ok()).unwrap_or(seconds),
             "default" | "bert-base" => which.push(a.clone()),
             _ => {} // cargo passes --bench
@@ -211,12 +256,24 @@ fn main() {
         (f64::NAN, f64::NAN)
     };
     println!("candle f32 matmul 2048^3: {peak:.1} GFLOP/s; memory read bandwidth (sum of 512 MiB): {bw:.1} GB/s");
+    if linear {
+        println!("\n| dense layer | candle matmul | packed kernel |\n|---|---:|---:|");
+        for &(m, k, n) in &[
+            (16, 768, 768),
+            (16, 768, 3072),
+            (16, 3072, 768),
+            (512, 768, 3072),
+            (1024, 768, 768),
+        ] {
+            bench_linear(m, k, n, budget);
+        }
+    }
     for w in which {
         let cfg = if w == "default" {
             ModelConfig::default()
         } else {
             ModelConfig::bert_base()
         };
-        bench_config(&w, &cfg, &batches, budget, peak, bw);
+        bench_config(&w, &cfg, &batches, budget, peak, bw, steps_only);
     }
 }

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# The paper's ablations on the small benchmark world (6 scans, D = 64) with a small model, so
+# that the whole set runs on a laptop CPU. Usage: crates/vln-train/scripts/ablations.sh [GROUP...]
+# with GROUP among state, training, init (default: all). Results: .cache/ablations/<run>/,
+# and a Markdown table printed at the end (vln-train table).
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+BIN=target/release/vln-train
+cargo build --release -p vln-train >/dev/null
+OUT=.cache/ablations
+ITER=${ABLATION_ITERATIONS:-300}
+SEED=${ABLATION_SEED:-0}
+MINILM=${VLN_MINILM_DIR:-.cache/all-MiniLM-L6-v2}
+COMMON=(--small --iterations "$ITER" --batch-size 16 --lr 1e-3 --warmup 20 --eval-every 50
+        --seed "$SEED" --no-progress --log-every 25)
+SMALL_MODEL=(--hidden-size 64 --layers 2 --heads 2 --intermediate-size 128)
+# The MiniLM shape (hidden 384, 6 layers, 12 heads), for init vs scratch at equal size.
+MINILM_SHAPE=(--hidden-size 384 --layers 6 --heads 12 --intermediate-size 1536)
+groups=("$@"); [ ${#groups[@]} -eq 0 ] && groups=(state training init)
+runs=()
+train() { # name, flags...
+  local name=$1; shift
+  echo "== $name: $BIN train $* ${COMMON[*]}" >&2
+  "$BIN" train --out "$OUT/$name/model" --run-dir "$OUT/$name" "${COMMON[@]}" "$@" \
+    > "$OUT/$name.log" 2>&1
+  runs+=("$OUT/$name")
+}
+mkdir -p "$OUT"
+for g in "${groups[@]}"; do
+  case $g in
+    state)
+      for s in gru direct none; do train "state-$s" "${SMALL_MODEL[@]}" --state-update "$s"; done ;;
+    training)
+      for m in il rl il+rl; do train "mode-${m/+/-}" "${SMALL_MODEL[@]}" --mode "$m"; done ;;
+    init)
+      for f in 1.0 0.1; do
+        train "init-minilm-$f" --init-language "$MINILM" --train-fraction "$f"
+        train "scratch-minilm-shape-$f" "${MINILM_SHAPE[@]}" --train-fraction "$f"
+      done ;;
+    *) echo "unknown group $g (state, training, init)" >&2; exit 2 ;;
+  esac
+done
+"$BIN" table "${runs[@]}"

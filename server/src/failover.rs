@@ -1,0 +1,293 @@
+//! Episodes that outlive their replica: mirroring sessions to the session store, rebuilding a
+//! session this replica does not hold (from the store on a Step miss, or from a resume token
+//! in StartEpisode), and issuing resume tokens.
+//!
+//! A rebuilt session is the lost one exactly: the instruction is re-encoded from its token ids
+//! (the language pass is deterministic) and s_t is restored bit for bit, so the next step's
+//! probabilities are those the lost replica would have given. A record from another model
+//! (its weights checksum differs) is refused, never used.
+
+use std::sync::Arc;
+
+use crate::backend::Instruction;
+use crate::error::{Result, ServiceError};
+use crate::metrics;
+use crate::record::{now_unix_ms, SessionRecord};
+use crate::remote::{StepWrite, StoreError};
+use crate::service::Shared;
+use crate::sessions::{Checkout, EndReason, Resumed};
+
+/// Where a rebuilt session came from (a metrics label).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Source {
+    /// The Redis session store.
+    Store,
+    /// A resume token.
+    Token,
+}
+
+impl Source {
+    fn label(self) -> &'static str {
+        match self {
+            Self::Store => "store",
+            Self::Token => "token",
+        }
+    }
+}
+
+fn store_warning(e: &StoreError, episode_id: &str) {
+    metrics::session_store_error(e.op());
+    tracing::warn!(
+        episode_id,
+        error = %e,
+        "session store unavailable: serving from memory only (this episode cannot fail over \
+         until the store answers again)"
+    );
+}
+
+impl Shared {
+    /// The portable record of a session after `steps` steps with state `state`.
+    pub(crate) fn record(
+        &self,
+        episode_id: &str,
+        steps: u32,
+        created_unix_ms: u64,
+        instruction: &Instruction,
+        state: &[f32],
+    ) -> SessionRecord {
+        SessionRecord {
+            model_checksum: self.backend.description().checksum.clone(),
+            episode_id: episode_id.to_string(),
+            steps,
+            created_unix_ms,
+            token_ids: instruction.token_ids().to_vec(),
+            state: state.to_vec(),
+        }
+    }
+
+    /// A resume token for `record`, when resume tokens are enabled.
+    pub(crate) fn resume_token(&self, record: &SessionRecord) -> Vec<u8> {
+        self.signer
+            .as_ref()
+            .map(|s| s.sign(record))
+            .unwrap_or_default()
+    }
+
+    /// Mirrors a new episode to the store. Refuses an id the store already holds.
+    pub(crate) async fn mirror_start(&self, record: &SessionRecord) -> Result<()> {
+        let Some(remote) = &self.remote else {
+            return Ok(());
+        };
+        match remote.create(record).await {
+            Ok(true) => Ok(()),
+            Ok(false) => Err(ServiceError::EpisodeExists {
+                episode_id: record.episode_id.clone(),
+            }),
+            Err(e) => {
+                store_warning(&e, &record.episode_id);
+                Ok(())
+            }
+        }
+    }
+
+    /// Mirrors a continued episode to the store, overwriting what is there.
+    pub(crate) async fn mirror_put(&self, record: &SessionRecord) {
+        if let Some(remote) = &self.remote {
+            if let Err(e) = remote.put(record).await {
+                store_warning(&e, &record.episode_id);
+            }
+        }
+    }
+
+    /// Mirrors a step (before its reply is sent). `false` only when the store holds other
+    /// progress than this replica: the local copy was stale and the step must be redone.
+    pub(crate) async fn mirror_step(&self, previous_steps: u32, record: &SessionRecord) -> bool {
+        let Some(remote) = &self.remote else {
+            return true;
+        };
+        match remote.step(previous_steps, record).await {
+            Ok(StepWrite::Written) => true,
+            Ok(StepWrite::Conflict { stored_steps }) => {
+                metrics::session_store_conflict();
+                tracing::warn!(
+                    episode_id = %record.episode_id,
+                    local_steps = previous_steps,
+                    stored_steps,
+                    "stale local session: another replica advanced this episode; rebuilding it \
+                     from the session store"
+                );
+                false
+            }
+            Err(e) => {
+                store_warning(&e, &record.episode_id);
+                true
+            }
+        }
+    }
+
+    /// Forgets an ended episode in the store.
+    pub(crate) async fn forget(&self, episode_id: &str) {
+        if let Some(remote) = &self.remote {
+            if let Err(e) = remote.delete(episode_id).await {
+                store_warning(&e, episode_id);
+            }
+        }
+    }
+
+    /// Ends an episode that this replica does not hold but the store does (it moved here only
+    /// to be ended). Returns its step count, or the local NOT_FOUND.
+    pub(crate) async fn end_remote(
+        &self,
+        episode_id: &str,
+        not_found: ServiceError,
+    ) -> Result<u32> {
+        let Some(remote) = &self.remote else {
+            return Err(not_found);
+        };
+        match remote.load(episode_id).await {
+            Ok(Some(record)) => {
+                self.forget(episode_id).await;
+                Ok(record.steps)
+            }
+            Ok(None) => Err(not_found),
+            Err(e) => {
+                store_warning(&e, episode_id);
+                Err(not_found)
+            }
+        }
+    }
+
+    /// Checks that a record can continue here: same model, sane state and tokens, within
+    /// its lifetime.
+    fn check_record(&self, record: &SessionRecord, field: &str) -> Result<()> {
+        let d = self.backend.description();
+        if record.model_checksum != d.checksum {
+            return Err(ServiceError::Incompatible {
+                field: field.to_string(),
+                message: format!(
+                    "episode {:?} was run by the model with weights checksum {}, but this \
+                     replica serves {}; continue it on a replica with that model, or start it \
+                     again",
+                    record.episode_id, record.model_checksum, d.checksum
+                ),
+            });
+        }
+        if record.state.len() != d.hidden_size || record.state.iter().any(|x| !x.is_finite()) {
+            return Err(ServiceError::invalid(
+                field,
+                format!(
+                    "expected a finite state of {} floats, got {}",
+                    d.hidden_size,
+                    record.state.len()
+                ),
+            ));
+        }
+        crate::sessions::validate_episode_id(&record.episode_id)?;
+        self.backend
+            .check_token_ids(&record.token_ids)
+            .map_err(|e| ServiceError::invalid(field, e.to_string()))?;
+        let age_ms = now_unix_ms().saturating_sub(record.created_unix_ms);
+        if age_ms as f64 / 1e3 > self.sessions.limits().max_lifetime.as_secs_f64() {
+            return Err(ServiceError::EpisodeNotFound {
+                episode_id: record.episode_id.clone(),
+                reason: format!(
+                    "it started {:.0} s ago, past the maximum lifetime of {:.0} s",
+                    age_ms as f64 / 1e3,
+                    self.sessions.limits().max_lifetime.as_secs_f64()
+                ),
+            });
+        }
+        Ok(())
+    }
+
+    /// Rebuilds a session from its record: re-encodes the instruction, restores s_t.
+    pub(crate) async fn restore(&self, record: SessionRecord, source: Source) -> Result<()> {
+        let field = match source {
+            Source::Store => "session store record",
+            Source::Token => crate::resume::FIELD,
+        };
+        self.check_record(&record, field)?;
+        let backend = self.backend.clone();
+        let ids = record.token_ids.clone();
+        let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
+            .await
+            .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
+        let opened = self.sessions.open(
+            Some(record.episode_id.clone()),
+            encoded.instruction,
+            record.state,
+            encoded.memory_bytes,
+            Resumed {
+                steps: record.steps,
+                created_unix_ms: record.created_unix_ms,
+            },
+        );
+        match opened {
+            Ok(_) => {}
+            // A concurrent call rebuilt it first: use that one.
+            Err(ServiceError::EpisodeExists { .. }) if source == Source::Store => {}
+            Err(e) => return Err(e),
+        }
+        metrics::session_restored(source.label());
+        tracing::info!(
+            episode_id = %record.episode_id,
+            steps = record.steps,
+            source = source.label(),
+            "session rebuilt on this replica"
+        );
+        Ok(())
+    }
+
+    /// Checks out a session; on a miss, rebuilds it from the session store when there is one.
+    pub(crate) async fn checkout_or_restore(
+        self: &Arc<Self>,
+        episode_id: &str,
+    ) -> Result<Checkout<Instruction>> {
+        let not_found = match self.sessions.checkout(episode_id) {
+            Ok(c) => return Ok(c),
+            Err(e @ ServiceError::EpisodeNotFound { .. }) => e,
+            Err(e) => return Err(e),
+        };
+        let Some(remote) = &self.remote else {
+            return Err(not_found);
+        };
+        // Ended here on purpose: never bring it back.
+        if matches!(
+            self.sessions.recently_ended(episode_id),
+            Some(EndReason::Ended | EndReason::StreamClosed | EndReason::Lifetime)
+        ) {
+            return Err(not_found);
+        }
+        match remote.load(episode_id).await {
+            Ok(Some(record)) => {
+                self.restore(record, Source::Store).await?;
+                self.sessions.checkout(episode_id)
+            }
+            Ok(None) => Err(not_found),
+            Err(e) => {
+                store_warning(&e, episode_id);
+                Err(ServiceError::EpisodeNotFound {
+                    episode_id: episode_id.to_string(),
+                    reason: format!(
+                        "it is not open on this replica and the session store could not be \
+                         asked ({e}); retry"
+                    ),
+                })
+            }
+        }
+    }
+
+    /// Verifies a resume token: integrity first, then that it fits this replica.
+    pub(crate) fn open_token(&self, token: &[u8]) -> Result<SessionRecord> {
+        let Some(signer) = &self.signer else {
+            return Err(ServiceError::Incompatible {
+                field: crate::resume::FIELD.into(),
+                message: "this server has no --resume-secret, so it accepts no resume tokens; \
+                          configure the same secret on every replica"
+                    .into(),
+            });
+        };
+        let (record, _issued) = signer.verify(token)?;
+        Ok(record)
+    }
+}

@@ -1,0 +1,323 @@
+//! Failover with Redis and two real `vln-server` processes: episodes start on replica A, A is
+//! killed (SIGKILL, no drain) mid-episode, and the episodes go on on replica B, which rebuilds
+//! each session from the store. The remaining steps' probabilities must equal those of an
+//! uninterrupted run (<= 1e-5) and no episode may be lost.
+//!
+//! Needs a Redis server: set `VLN_TEST_REDIS_URL` (e.g. `redis://127.0.0.1:6379`); `.ci/run`
+//! starts one. Without it the test says so and passes without running.
+
+use std::borrow::Cow;
+use std::io::{BufRead, BufReader};
+use std::net::SocketAddr;
+use std::process::{Child, Command, Stdio};
+use std::sync::{mpsc, Arc};
+use std::time::Duration;
+
+use tonic::Code;
+use vln_api::{EndEpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
+use vln_client::rpc::{self, with_episode_header, Client};
+use vln_client::sim::{Walker, World};
+use vln_env::{EnvError, Episode, FeatureSource};
+
+/// Steps taken on replica A before it is killed.
+const STEPS_BEFORE_KILL: usize = 3;
+/// Steps per episode in all.
+const STEPS: usize = 7;
+/// Episodes run at the same time.
+const EPISODES: usize = 4;
+
+fn redis_url() -> Option<String> {
+    match std::env::var("VLN_TEST_REDIS_URL") {
+        Ok(u) if !u.trim().is_empty() => Some(u),
+        _ => {
+            eprintln!(
+                "SKIPPED: VLN_TEST_REDIS_URL is not set, so the Redis failover test did not run \
+                 (CI sets it; locally: redis-server --port 6379 and \
+                 VLN_TEST_REDIS_URL=redis://127.0.0.1:6379)"
+            );
+            None
+        }
+    }
+}
+
+/// A `vln-server` child process, killed when dropped.
+struct Replica {
+    child: Child,
+    url: String,
+}
+
+impl Replica {
+    fn spawn(redis: &str, prefix: &str) -> Self {
+        let mut child = Command::new(env!("CARGO_BIN_EXE_vln-server"))
+            .args(["--listen", "127.0.0.1:0", "--metrics-listen", "off"])
+            .args(["--log-format", "json", "--session-store", redis])
+            .args(["--session-store-prefix", prefix])
+            .args(["--session-store-timeout-ms", "2000"])
+            .env_remove("VLN_RESUME_SECRET")
+            .env("RUST_LOG", "info")
+            .stdout(Stdio::piped())
+            .stderr(Stdio::inherit())
+            .spawn()
+            .expect("vln-server starts");
+        let stdout = child.stdout.take().expect("piped stdout");
+        let (tx, rx) = mpsc::channel::<SocketAddr>();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
+                let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else {
+                    continue;
+                };
+                let fields = &v["fields"];
+                if fields["message"]
+                    .as_str()
+                    .is_some_and(|m| m.starts_with("serving vln.v1.Navigator"))
+                {
+                    if let Some(addr) = fields["addr"].as_str().and_then(|a| a.parse().ok()) {
+                        let _ = tx.send(addr);
+                    }
+                }
+                if fields["message"]
+                    .as_str()
+                    .is_some_and(|m| m.starts_with("session store unreachable"))
+                {
+                    eprintln!("replica log: {line}");
+                }
+            }
+        });
+        let addr = rx
+            .recv_timeout(Duration::from_secs(120))
+            .expect("the replica logs its address");
+        Self {
+            child,
+            url: format!("http://{addr}"),
+        }
+    }
+
+    /// SIGKILL: the process dies at once, nothing is drained or flushed.
+    fn kill(&mut self) {
+        self.child.kill().expect("kill the replica");
+        self.child.wait().expect("reap the replica");
+    }
+}
+
+impl Drop for Replica {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// Deterministic pseudo-random features per (scan, viewpoint).
+struct HashFeatures(usize);
+
+impl FeatureSource for HashFeatures {
+    fn dim(&self) -> usize {
+        self.0
+    }
+    fn view_features(&self, scan: &str, viewpoint: &str) -> Result<Cow<'_, [f32]>, EnvError> {
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in scan.bytes().chain([b'/']).chain(viewpoint.bytes()) {
+            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
+        }
+        Ok(Cow::Owned(
+            (0..36 * self.0)
+                .map(|_| {
+                    h ^= h << 13;
+                    h ^= h >> 7;
+                    h ^= h << 17;
+                    (h >> 40) as f32 / (1u64 << 24) as f32
+                })
+                .collect(),
+        ))
+    }
+}
+
+/// `STEPS` observations per episode, walking to the first candidate each time (so the walk
+/// does not depend on the model).
+fn observations(dim: usize) -> Vec<(Episode, Vec<Observation>)> {
+    let data = vln_env::repo_data_dir().join("r2r");
+    let text = vln_env::read_maybe_gz(&data.join("R2R_val_seen.json")).expect("val_seen");
+    let all = vln_env::Connectivity::load_bundled().expect("graphs");
+    let episodes = vln_env::parse_r2r("R2R_val_seen.json", &text, &all).expect("parse");
+    let world = World {
+        connectivity: Arc::new(all),
+        features: Arc::new(HashFeatures(dim)),
+    };
+    episodes
+        .into_iter()
+        .step_by(131)
+        .take(EPISODES)
+        .map(|ep| {
+            let mut walker = Walker::start(&world, &ep).expect("walker");
+            let mut obs = Vec::new();
+            while obs.len() < STEPS {
+                let o = walker.observation().expect("observation");
+                let stop = o.candidates.is_empty();
+                obs.push(o);
+                if stop || walker.apply(0).expect("move") {
+                    break;
+                }
+            }
+            (ep, obs)
+        })
+        .collect()
+}
+
+async fn start(client: &mut Client, id: &str, text: &str) -> Result<(), tonic::Status> {
+    let req = StartEpisodeRequest {
+        episode_id: id.into(),
+        instruction: text.into(),
+        ..Default::default()
+    };
+    client.start_episode(with_episode_header(req, id)).await?;
+    Ok(())
+}
+
+async fn step(
+    client: &mut Client,
+    id: &str,
+    obs: &Observation,
+) -> Result<vln_api::StepResponse, tonic::Status> {
+    let req = StepRequest {
+        episode_id: id.into(),
+        observation: Some(obs.clone()),
+        return_attention: false,
+    };
+    Ok(client
+        .step(with_episode_header(req, id))
+        .await?
+        .into_inner())
+}
+
+async fn end(client: &mut Client, id: &str) -> Result<u32, tonic::Status> {
+    let req = EndEpisodeRequest {
+        episode_id: id.into(),
+    };
+    Ok(client
+        .end_episode(with_episode_header(req, id))
+        .await?
+        .into_inner()
+        .steps)
+}
+
+fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn episodes_survive_a_killed_replica_through_redis() {
+    let Some(redis) = redis_url() else {
+        return;
+    };
+    let run = format!(
+        "vln-test-{}-{}:",
+        std::process::id(),
+        vln_server::record::now_unix_ms()
+    );
+    let mut a = Replica::spawn(&redis, &run);
+    let b = Replica::spawn(&redis, &run);
+    let mut ca = rpc::connect(&a.url).await.expect("connect A");
+    let mut cb = rpc::connect(&b.url).await.expect("connect B");
+    let dim = rpc::model_info(&mut ca).await.expect("info").feature_size as usize;
+    let info_b = rpc::model_info(&mut cb).await.expect("info");
+    assert!(
+        info_b.session_store.starts_with("redis://"),
+        "{}",
+        info_b.session_store
+    );
+    let work = observations(dim);
+    assert!(work.iter().all(|(_, o)| o.len() > STEPS_BEFORE_KILL + 1));
+
+    // Uninterrupted reference runs (on B, which stays up).
+    let mut reference = Vec::new();
+    for (k, (ep, obs)) in work.iter().enumerate() {
+        let id = format!("ref-{k}");
+        start(&mut cb, &id, &ep.instruction)
+            .await
+            .expect("start ref");
+        let mut probs = Vec::new();
+        for o in obs {
+            probs.push(step(&mut cb, &id, o).await.expect("ref step").probabilities);
+        }
+        assert_eq!(
+            end(&mut cb, &id).await.expect("end ref") as usize,
+            obs.len()
+        );
+        reference.push(probs);
+    }
+
+    // The same episodes, begun on A.
+    for (k, (ep, obs)) in work.iter().enumerate() {
+        let id = format!("moved-{k}");
+        start(&mut ca, &id, &ep.instruction)
+            .await
+            .expect("start on A");
+        for (t, o) in obs.iter().take(STEPS_BEFORE_KILL).enumerate() {
+            let r = step(&mut ca, &id, o).await.expect("step on A");
+            assert_eq!(r.step as usize, t + 1);
+            let d = max_abs_diff(&r.probabilities, &reference[k][t]);
+            assert!(d <= 1e-5, "episode {k} step {} on A: {d}", t + 1);
+        }
+    }
+    // A client-chosen id in use on A is refused on B as well.
+    let s = start(&mut cb, "moved-0", &work[0].0.instruction)
+        .await
+        .expect_err("duplicate across replicas");
+    assert_eq!(s.code(), Code::AlreadyExists);
+
+    a.kill();
+    assert!(
+        rpc::model_info(&mut ca).await.is_err(),
+        "A should be gone after the kill"
+    );
+
+    // Every episode goes on on B, concurrently, as if nothing happened.
+    let tasks: Vec<_> = work
+        .iter()
+        .enumerate()
+        .map(|(k, (_, obs))| {
+            let mut cb = cb.clone();
+            let obs = obs.clone();
+            let expected = reference[k].clone();
+            tokio::spawn(async move {
+                let id = format!("moved-{k}");
+                for (t, o) in obs.iter().enumerate().skip(STEPS_BEFORE_KILL) {
+                    let r = step(&mut cb, &id, o)
+                        .await
+                        .expect("step on B after the kill");
+                    assert_eq!(r.step as usize, t + 1, "episode {k}: step number continues");
+                    let d = max_abs_diff(&r.probabilities, &expected[t]);
+                    assert!(d <= 1e-5, "episode {k} step {} on B: {d}", t + 1);
+                }
+                assert_eq!(
+                    end(&mut cb, &id).await.expect("end on B") as usize,
+                    obs.len()
+                );
+                // Ended means gone, here and in the store.
+                let s = step(&mut cb, &id, &obs[0]).await.expect_err("ended");
+                assert_eq!(s.code(), Code::NotFound);
+            })
+        })
+        .collect();
+    for t in tasks {
+        t.await.expect("episode task");
+    }
+    let info = rpc::model_info(&mut cb).await.expect("info");
+    assert_eq!(info.active_sessions, 0, "no episode left open on B");
+
+    // Nothing of this run is left in Redis.
+    let client = redis::Client::open(redis.as_str()).expect("redis url");
+    let mut conn = client
+        .get_multiplexed_async_connection()
+        .await
+        .expect("redis connects");
+    let keys: Vec<String> = redis::cmd("KEYS")
+        .arg(format!("{run}*"))
+        .query_async(&mut conn)
+        .await
+        .expect("KEYS");
+    assert!(keys.is_empty(), "left in the store: {keys:?}");
+}
