@@ -17,6 +17,17 @@ use crate::remote::{StepWrite, StoreError};
 use crate::service::Shared;
 use crate::sessions::{Checkout, EndReason, Resumed};
 
+/// The outcome of mirroring a step.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Mirrored {
+    /// Stored (or no store, or the store is unreachable: the step stands on memory).
+    Stored,
+    /// The local copy was stale: another replica advanced the episode.
+    Stale,
+    /// The episode was ended on another replica.
+    Ended,
+}
+
 /// Where a rebuilt session came from (a metrics label).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Source {
@@ -99,14 +110,20 @@ impl Shared {
         }
     }
 
-    /// Mirrors a step (before its reply is sent). `false` only when the store holds other
-    /// progress than this replica: the local copy was stale and the step must be redone.
-    pub(crate) async fn mirror_step(&self, previous_steps: u32, record: &SessionRecord) -> bool {
+    /// Mirrors a step (before its reply is sent). [`Mirrored::Stale`] when the store holds
+    /// other progress than this replica (the step must be redone from the store),
+    /// [`Mirrored::Ended`] when the episode was ended elsewhere.
+    pub(crate) async fn mirror_step(
+        &self,
+        previous_steps: u32,
+        record: &SessionRecord,
+    ) -> Mirrored {
         let Some(remote) = &self.remote else {
-            return true;
+            return Mirrored::Stored;
         };
         match remote.step(previous_steps, record).await {
-            Ok(StepWrite::Written) => true,
+            Ok(StepWrite::Written) => Mirrored::Stored,
+            Ok(StepWrite::Ended) => Mirrored::Ended,
             Ok(StepWrite::Conflict { stored_steps }) => {
                 metrics::session_store_conflict();
                 tracing::warn!(
@@ -116,11 +133,11 @@ impl Shared {
                     "stale local session: another replica advanced this episode; rebuilding it \
                      from the session store"
                 );
-                false
+                Mirrored::Stale
             }
             Err(e) => {
                 store_warning(&e, &record.episode_id);
-                true
+                Mirrored::Stored
             }
         }
     }

@@ -4,10 +4,15 @@
 //! a proxy sent the episode elsewhere).
 //!
 //! Keys are hashes `<prefix>episode:<id>` with fields `steps` (decimal) and `record` (the
-//! encoded record). Writes are small Lua scripts so that they are atomic:
-//! - start: only when the key does not exist (a client-chosen id in use elsewhere is refused);
-//! - step: only when the stored step count is the one this step started from, so a replica
-//!   holding a stale copy finds out instead of overwriting newer progress.
+//! encoded record); an ended episode leaves a tombstone (field `ended`) for one idle TTL, so a
+//! replica still holding a copy learns that it ended instead of bringing it back. Writes are
+//! small Lua scripts so that they are atomic:
+//! - start: only when the key does not exist or is a tombstone (a client-chosen id in use
+//!   elsewhere is refused);
+//! - step: unless the store is ahead of the step count this step started from, so a replica
+//!   holding a stale copy finds out instead of overwriting newer progress; never over a
+//!   tombstone. A store that is behind (it missed writes during an outage) or lost the key
+//!   (expired, or the store lost its data) is written afresh.
 //!
 //! Every call is bounded by `--session-store-timeout-ms`. Errors never fail a request by
 //! themselves: the caller logs a warning, counts `vln_session_store_errors_total{op}` and
@@ -20,15 +25,26 @@ use redis::aio::{ConnectionManager, ConnectionManagerConfig};
 use crate::record::SessionRecord;
 
 const START_SCRIPT: &str = r"
-if redis.call('EXISTS', KEYS[1]) == 1 then return 0 end
+if redis.call('EXISTS', KEYS[1]) == 1 and redis.call('HEXISTS', KEYS[1], 'ended') == 0 then
+  return 0
+end
+redis.call('DEL', KEYS[1])
 redis.call('HSET', KEYS[1], 'steps', ARGV[1], 'record', ARGV[2])
 redis.call('PEXPIRE', KEYS[1], ARGV[3])
 return 1
 ";
 
+const END_SCRIPT: &str = r"
+redis.call('DEL', KEYS[1])
+redis.call('HSET', KEYS[1], 'ended', '1')
+redis.call('PEXPIRE', KEYS[1], ARGV[1])
+return 1
+";
+
 const STEP_SCRIPT: &str = r"
+if redis.call('HEXISTS', KEYS[1], 'ended') == 1 then return -2 end
 local cur = redis.call('HGET', KEYS[1], 'steps')
-if cur and tonumber(cur) ~= tonumber(ARGV[1]) then return tonumber(cur) end
+if cur and tonumber(cur) > tonumber(ARGV[1]) then return tonumber(cur) end
 redis.call('HSET', KEYS[1], 'steps', ARGV[2], 'record', ARGV[3])
 redis.call('PEXPIRE', KEYS[1], ARGV[4])
 return -1
@@ -84,6 +100,8 @@ pub enum StepWrite {
         /// Steps in the store.
         stored_steps: u32,
     },
+    /// Not stored: the episode was ended (on another replica).
+    Ended,
 }
 
 /// A Redis-backed mirror of the sessions.
@@ -224,7 +242,7 @@ impl RemoteStore {
     }
 
     /// Stores the state after a step that started from `previous_steps` steps, unless the
-    /// store holds another count (then nothing is written).
+    /// store already holds more steps (then nothing is written) or a tombstone.
     pub async fn step(
         &self,
         previous_steps: u32,
@@ -239,7 +257,9 @@ impl RemoteStore {
             .arg(record.encode())
             .arg(self.ttl_ms());
         let v = self.run::<i64>("step", cmd).await?;
-        Ok(if v < 0 {
+        Ok(if v == -2 {
+            StepWrite::Ended
+        } else if v < 0 {
             StepWrite::Written
         } else {
             StepWrite::Conflict {
@@ -248,7 +268,7 @@ impl RemoteStore {
         })
     }
 
-    /// The stored record of an episode, if any.
+    /// The stored record of an episode; `None` when there is none or it ended.
     pub async fn load(&self, episode_id: &str) -> Result<Option<SessionRecord>, StoreError> {
         let key = self.key(episode_id);
         let mut cmd = redis::cmd("HGET");
@@ -265,10 +285,13 @@ impl RemoteStore {
             .transpose()
     }
 
-    /// Forgets an episode (it ended).
+    /// Forgets an episode (it ended), leaving a tombstone for one idle TTL.
     pub async fn delete(&self, episode_id: &str) -> Result<(), StoreError> {
-        let mut cmd = redis::cmd("DEL");
-        cmd.arg(self.key(episode_id));
+        let mut cmd = redis::cmd("EVAL");
+        cmd.arg(END_SCRIPT)
+            .arg(1)
+            .arg(self.key(episode_id))
+            .arg(self.ttl_ms());
         self.run::<i64>("delete", cmd).await.map(|_| ())
     }
 }

@@ -22,7 +22,7 @@ use vln_api::{
 use crate::backend::{Backend, Instruction};
 use crate::batcher::{Batcher, StepJob};
 use crate::error::{Result, ServiceError};
-use crate::failover::Source;
+use crate::failover::{Mirrored, Source};
 use crate::record::now_unix_ms;
 use crate::remote::RemoteStore;
 use crate::resume::ResumeSigner;
@@ -249,6 +249,13 @@ impl Shared {
                 },
             };
             let result = self.batcher.run(job).await?;
+            if result.probabilities.len() != candidates.len() + 1 {
+                return Err(ServiceError::Internal(format!(
+                    "the model returned {} probabilities for {} candidates + STOP",
+                    result.probabilities.len(),
+                    candidates.len()
+                )));
+            }
             if self.remote.is_none() && self.signer.is_none() {
                 break (result, None);
             }
@@ -259,8 +266,17 @@ impl Shared {
                 checkout.instruction(),
                 &result.state,
             );
-            if self.mirror_step(checkout.step() - 1, &record).await {
-                break (result, Some(record));
+            match self.mirror_step(checkout.step() - 1, &record).await {
+                Mirrored::Stored => break (result, Some(record)),
+                Mirrored::Ended => {
+                    drop(checkout);
+                    self.sessions.discard(&episode_id);
+                    return Err(ServiceError::EpisodeNotFound {
+                        episode_id,
+                        reason: "it was ended on another replica".into(),
+                    });
+                }
+                Mirrored::Stale => {}
             }
             drop(checkout);
             self.sessions.discard(&episode_id);
@@ -273,13 +289,6 @@ impl Shared {
             redone = true;
             checkout = self.checkout_or_restore(&episode_id).await?;
         };
-        if result.probabilities.len() != candidates.len() + 1 {
-            return Err(ServiceError::Internal(format!(
-                "the model returned {} probabilities for {} candidates + STOP",
-                result.probabilities.len(),
-                candidates.len()
-            )));
-        }
         let action = validate::argmax(&result.probabilities);
         let step = checkout.step();
         let view_probabilities = validate::view_probabilities(&candidates, &result.probabilities);

@@ -268,6 +268,77 @@ async fn episodes_survive_a_killed_replica_through_redis() {
         .expect_err("duplicate across replicas");
     assert_eq!(s.code(), Code::AlreadyExists);
 
+    // A store that fell behind (as after an outage: it missed step 2) is brought up to date by
+    // the replica that holds the newer copy, which keeps answering from it.
+    let store = redis::Client::open(redis.as_str()).expect("redis url");
+    let mut conn = store
+        .get_multiplexed_async_connection()
+        .await
+        .expect("redis connects");
+    let key = format!("{run}episode:behind");
+    start(&mut cb, "behind", &work[0].0.instruction)
+        .await
+        .expect("start behind");
+    step(&mut cb, "behind", &work[0].1[0])
+        .await
+        .expect("step 1");
+    let after_one: Vec<u8> = redis::cmd("HGET")
+        .arg(&key)
+        .arg("record")
+        .query_async(&mut conn)
+        .await
+        .expect("HGET");
+    step(&mut cb, "behind", &work[0].1[1])
+        .await
+        .expect("step 2");
+    let () = redis::cmd("HSET")
+        .arg(&key)
+        .arg("steps")
+        .arg(1)
+        .arg("record")
+        .arg(after_one)
+        .query_async(&mut conn)
+        .await
+        .expect("HSET");
+    let r = step(&mut cb, "behind", &work[0].1[2])
+        .await
+        .expect("step 3");
+    assert_eq!(r.step, 3);
+    assert!(max_abs_diff(&r.probabilities, &reference[0][2]) <= 1e-5);
+    let stored: u32 = redis::cmd("HGET")
+        .arg(&key)
+        .arg("steps")
+        .query_async(&mut conn)
+        .await
+        .expect("HGET");
+    assert_eq!(stored, 3);
+    end(&mut cb, "behind").await.expect("end behind");
+
+    // An episode that bounces between live replicas (a proxy lost its affinity): A's copy is
+    // stale when the episode comes back, the store says so, and A rebuilds before answering.
+    let (ep, obs) = &work[0];
+    start(&mut ca, "bounce", &ep.instruction)
+        .await
+        .expect("start bounce");
+    for (t, on_a) in [true, false, false, true].into_iter().enumerate() {
+        let client = if on_a { &mut ca } else { &mut cb };
+        let r = step(client, "bounce", &obs[t]).await.expect("bounce step");
+        assert_eq!(r.step as usize, t + 1, "bounce step number");
+        let d = max_abs_diff(&r.probabilities, &reference[0][t]);
+        assert!(d <= 1e-5, "bounce step {}: {d}", t + 1);
+    }
+    assert_eq!(end(&mut ca, "bounce").await.expect("end bounce"), 4);
+    // B still holds a copy from step 3; the store's tombstone tells it the episode ended.
+    let s = step(&mut cb, "bounce", &obs[4])
+        .await
+        .expect_err("ended elsewhere");
+    assert_eq!(s.code(), Code::NotFound);
+    assert!(
+        s.message().contains("ended on another replica"),
+        "{}",
+        s.message()
+    );
+
     a.kill();
     assert!(
         rpc::model_info(&mut ca).await.is_err(),
@@ -308,16 +379,19 @@ async fn episodes_survive_a_killed_replica_through_redis() {
     let info = rpc::model_info(&mut cb).await.expect("info");
     assert_eq!(info.active_sessions, 0, "no episode left open on B");
 
-    // Nothing of this run is left in Redis.
-    let client = redis::Client::open(redis.as_str()).expect("redis url");
-    let mut conn = client
-        .get_multiplexed_async_connection()
-        .await
-        .expect("redis connects");
+    // Nothing of this run is left in Redis but tombstones of ended episodes.
     let keys: Vec<String> = redis::cmd("KEYS")
         .arg(format!("{run}*"))
         .query_async(&mut conn)
         .await
         .expect("KEYS");
-    assert!(keys.is_empty(), "left in the store: {keys:?}");
+    assert_eq!(keys.len(), 2 * EPISODES + 2, "{keys:?}");
+    for key in &keys {
+        let fields: Vec<String> = redis::cmd("HKEYS")
+            .arg(key)
+            .query_async(&mut conn)
+            .await
+            .expect("HKEYS");
+        assert_eq!(fields, ["ended"], "{key} still holds a session");
+    }
 }

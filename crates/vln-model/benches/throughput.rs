@@ -4,16 +4,21 @@
 //! in the same run.
 //!
 //! `cargo bench -p vln-model --bench throughput [-- default|bert-base] [--batches 1,8] [--seconds S]
-//! [--no-baseline] [--linear] [--steps-only]` (`--linear` adds single dense layers, candle matmul vs the packed
-//! kernel; `--steps-only` times the language pass only once; `--no-baseline` skips the matmul/bandwidth measurements, e.g. for profiling).
+//! [--no-baseline] [--linear] [--kernels] [--steps-only] [--paths amx-bf16,avx512-f32]`
+//! (`--linear` adds single dense layers, candle matmul vs the packed kernel; `--kernels` the
+//! packed f32 / bf16 kernels on 2048^3 and the step's skinny products; `--steps-only` times the
+//! language pass only once; `--no-baseline` skips the matmul/bandwidth measurements, e.g. for
+//! profiling; `--paths` picks the compute paths, default the f32 kernel and every bf16 kernel).
 
 use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
+use vln_model::kernels::{Bf16Kernel, PackedLinear, PackedPrecision};
 use vln_model::weights::{random_tensors, StoragePrecision};
 use vln_model::{
-    CandidateInput, InstructionTokenizer, ModelConfig, ModelMetadata, Navigator, StepInput,
+    CandidateInput, ComputePath, InferenceOptions, InstructionTokenizer, ModelConfig,
+    ModelMetadata, Navigator, StepInput,
 };
 
 const TOKENS: usize = 80;
@@ -88,7 +93,7 @@ fn step_weight_bytes(cfg: &ModelConfig) -> f64 {
     floats * 4.0
 }
 
-fn navigator(cfg: &ModelConfig) -> Navigator {
+fn navigator(cfg: &ModelConfig, path: ComputePath) -> Navigator {
     let vocab = std::path::Path::new(env!("CARGO_MANIFEST_DIR"))
         .join("../../data/r2r/bert-base-uncased-vocab.txt.gz");
     let tok = InstructionTokenizer::from_vocab(&vocab, cfg.max_instruction_tokens).unwrap();
@@ -99,9 +104,18 @@ fn navigator(cfg: &ModelConfig) -> Navigator {
         extra: Default::default(),
     };
     let tensors = random_tensors(cfg, 1, StoragePrecision::F32).unwrap();
-    Navigator::from_parts(cfg.clone(), tok, meta, tensors, String::new()).unwrap()
+    Navigator::from_parts_with_options(
+        cfg.clone(),
+        tok,
+        meta,
+        tensors,
+        String::new(),
+        InferenceOptions::for_path(path),
+    )
+    .unwrap()
 }
 
+#[allow(clippy::too_many_arguments)]
 fn bench_config(
     name: &str,
     cfg: &ModelConfig,
@@ -110,8 +124,25 @@ fn bench_config(
     peak: f64,
     bw: f64,
     steps_only: bool,
+    paths: &[ComputePath],
 ) {
-    let nav = navigator(cfg);
+    for &path in paths {
+        bench_path(name, cfg, batches, budget, peak, bw, steps_only, path);
+    }
+}
+
+#[allow(clippy::too_many_arguments)]
+fn bench_path(
+    name: &str,
+    cfg: &ModelConfig,
+    batches: &[usize],
+    budget: Duration,
+    peak: f64,
+    bw: f64,
+    steps_only: bool,
+    path: ComputePath,
+) {
+    let nav = navigator(cfg, path);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let max_b = batches.iter().copied().max().unwrap_or(1);
     let ids: Vec<Vec<u32>> = (0..max_b.min(16))
@@ -144,9 +175,9 @@ fn bench_config(
         .collect();
     let states: Vec<Vec<f32>> = caches.iter().map(|c| c.initial_state()).collect();
     let flops = step_flops(cfg, TOKENS, CANDIDATES);
-    let wbytes = step_weight_bytes(cfg);
+    let wbytes = step_weight_bytes(cfg) / if path.is_bf16() { 2.0 } else { 1.0 };
     println!(
-        "\n## {name}: hidden {}, {} layers, {} heads, intermediate {}; {TOKENS} tokens, {CANDIDATES} candidates + STOP",
+        "\n## {name} [{path}]: hidden {}, {} layers, {} heads, intermediate {}; {TOKENS} tokens, {CANDIDATES} candidates + STOP",
         cfg.hidden_size, cfg.num_hidden_layers, cfg.num_attention_heads, cfg.intermediate_size
     );
     println!(
@@ -156,14 +187,7 @@ fn bench_config(
         wbytes / 1e6,
         wbytes / (bw * 1e9) * 1e3
     );
-    println!(
-        "dense layers: {}",
-        if nav.model().is_packed() {
-            "packed AVX-512 kernel"
-        } else {
-            "candle matmul"
-        }
-    );
+    println!("dense layers: {}", nav.compute_path());
     println!("| batch | step time (ms) | steps/s | GFLOP/s | % of matmul peak |");
     println!("|---:|---:|---:|---:|---:|");
     for &b in batches {
@@ -221,6 +245,68 @@ fn bench_linear(m: usize, k: usize, n: usize, budget: Duration) {
     );
 }
 
+/// Packed-kernel throughput on `[m, k] x [k, n]` (GFLOP/s).
+fn packed_gflops(
+    m: usize,
+    k: usize,
+    n: usize,
+    precision: PackedPrecision,
+    budget: Duration,
+) -> Option<(f64, &'static str)> {
+    if !PackedLinear::supported() {
+        return None;
+    }
+    let w: Vec<f32> = (0..n * k)
+        .map(|i| ((i % 251) as f32 - 125.0) * 1e-3)
+        .collect();
+    let x: Vec<f32> = (0..m * k)
+        .map(|i| ((i % 241) as f32 - 120.0) * 1e-2)
+        .collect();
+    let p = PackedLinear::pack_with(&w, None, n, k, precision);
+    let mut out = vec![0f32; m * n];
+    let t = time(budget, || p.forward(&x, m, &mut out));
+    Some((2.0 * (m * k * n) as f64 / t / 1e9, p.kernel_name()))
+}
+
+/// The packed kernels' rates on 2048^3 and on the step's skinny products.
+fn bench_kernels(budget: Duration) {
+    let mut kinds = vec![PackedPrecision::F32];
+    for k in [Bf16Kernel::Amx, Bf16Kernel::Avx512] {
+        if k.available() {
+            kinds.push(PackedPrecision::Bf16(k));
+        }
+    }
+    let shapes = [
+        (2048, 2048, 2048),
+        (16, 768, 3072),
+        (16, 3072, 768),
+        (37, 768, 3072),
+        (512, 768, 3072),
+        (80, 768, 768),
+    ];
+    println!(
+        "\n| packed kernel, GFLOP/s | {} |",
+        shapes
+            .map(|(m, k, n)| format!("{m}x{k} @ {k}x{n}"))
+            .join(" | ")
+    );
+    println!("|---|{}", "---:|".repeat(shapes.len()));
+    for kind in kinds {
+        let mut row = Vec::new();
+        let mut name = "";
+        for &(m, k, n) in &shapes {
+            match packed_gflops(m, k, n, kind, budget) {
+                Some((g, nm)) => {
+                    name = nm;
+                    row.push(format!("{g:.1}"));
+                }
+                None => row.push("-".into()),
+            }
+        }
+        println!("| {name} | {} |", row.join(" | "));
+    }
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     let mut which = Vec::new();
@@ -229,6 +315,8 @@ fn main() {
     let mut baseline = true;
     let mut linear = false;
     let mut steps_only = false;
+    let mut kernels = false;
+    let mut paths: Option<Vec<ComputePath>> = None;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -241,6 +329,15 @@ fn main() {
             "--no-baseline" => baseline = false,
             "--linear" => linear = true,
             "--steps-only" => steps_only = true,
+            "--kernels" => kernels = true,
+            "--paths" => {
+                let all = ComputePath::available();
+                paths = it.next().map(|s| {
+                    s.split(',')
+                        .filter_map(|x| all.iter().copied().find(|p| p.name() == x))
+                        .collect()
+                })
+            }
             "--seconds" => seconds = it.next().and_then(|s| s.parse().ok()).unwrap_or(seconds),
             "default" | "bert-base" => which.push(a.clone()),
             _ => {} // cargo passes --bench
@@ -268,12 +365,27 @@ fn main() {
             bench_linear(m, k, n, budget);
         }
     }
+    if kernels {
+        bench_kernels(budget);
+    }
+    // Default: the f32 kernel and the best bf16 kernel (and AVX512-BF16 beside AMX).
+    let paths = paths.unwrap_or_else(|| {
+        ComputePath::available()
+            .into_iter()
+            .filter(|p| {
+                matches!(
+                    p,
+                    ComputePath::Avx512F32 | ComputePath::AmxBf16 | ComputePath::Avx512Bf16
+                )
+            })
+            .collect()
+    });
     for w in which {
         let cfg = if w == "default" {
             ModelConfig::default()
         } else {
             ModelConfig::bert_base()
         };
-        bench_config(&w, &cfg, &batches, budget, peak, bw, steps_only);
+        bench_config(&w, &cfg, &batches, budget, peak, bw, steps_only, &paths);
     }
 }

@@ -7,9 +7,18 @@
 //! accumulators, broadcast-FMA over K) on as many threads as rayon has. The kernel is selected at
 //! run time with `is_x86_feature_detected!("avx512f")`; without AVX-512 [`PackedLinear::supported`]
 //! is false and callers keep the plain candle matmul.
+//!
+//! With [`PackedPrecision::Bf16`] the weights are packed as bf16 instead and multiplied by the
+//! AMX or the AVX512-BF16 micro-kernel ([`bf16`], [`amx`]): activations are converted to bf16
+//! per call, products are accumulated in f32.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
 use rayon::prelude::*;
+
+mod amx;
+pub mod bf16;
+
+pub use bf16::Bf16Kernel;
 
 /// Columns per panel (two 16-lane vectors).
 const NR: usize = 32;
@@ -31,6 +40,7 @@ pub struct PackedLinear {
 enum Panels {
     F32(Vec<f32>),
     F16(Vec<u16>),
+    Bf16(bf16::Bf16Panels),
 }
 
 /// Precision of packed weights.
@@ -41,6 +51,10 @@ pub enum PackedPrecision {
     F32,
     /// f16 weights, f32 arithmetic (weights rounded to f16).
     F16,
+    /// bf16 weights and activations, f32 accumulation, on the given kernel. Where the kernel is
+    /// not available, packing falls back to the next one (AMX -> AVX512-BF16 -> f32); see
+    /// [`PackedLinear::kernel_name`].
+    Bf16(Bf16Kernel),
 }
 
 impl PackedLinear {
@@ -70,6 +84,21 @@ impl PackedLinear {
         precision: PackedPrecision,
     ) -> Self {
         let panels_n = n.div_ceil(NR);
+        let mut b = vec![0f32; panels_n * NR];
+        if let Some(bias) = bias {
+            b[..n].copy_from_slice(bias);
+        }
+        if let PackedPrecision::Bf16(kernel) = precision {
+            if let Some(kernel) = kernel.or_fallback() {
+                return PackedLinear {
+                    k,
+                    n,
+                    panels: Panels::Bf16(bf16::Bf16Panels::pack(weight, n, k, kernel)),
+                    bias: b,
+                };
+            }
+            tracing::warn!("bf16 requested but this CPU has no bf16 kernel: packing f32");
+        }
         let mut panels = vec![0f32; panels_n * k * NR];
         for p in 0..panels_n {
             let base = p * k * NR;
@@ -80,12 +109,8 @@ impl PackedLinear {
                 }
             }
         }
-        let mut b = vec![0f32; panels_n * NR];
-        if let Some(bias) = bias {
-            b[..n].copy_from_slice(bias);
-        }
         let panels = match precision {
-            PackedPrecision::F32 => Panels::F32(panels),
+            PackedPrecision::F32 | PackedPrecision::Bf16(_) => Panels::F32(panels),
             PackedPrecision::F16 => Panels::F16(
                 panels
                     .into_iter()
@@ -111,10 +136,23 @@ impl PackedLinear {
         self.n
     }
 
+    /// The kernel this layer runs: `amx-bf16`, `avx512-bf16`, `avx512-f32` or `avx512-f16w`
+    /// (f16 weights, f32 arithmetic).
+    pub fn kernel_name(&self) -> &'static str {
+        match &self.panels {
+            Panels::F32(_) => "avx512-f32",
+            Panels::F16(_) => "avx512-f16w",
+            Panels::Bf16(p) => p.kernel.name(),
+        }
+    }
+
     /// `out[m, n] = x[m, k] W^T + b`; `x` row-major `[m, k]`, `out` `[m, n]`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32]) {
         assert_eq!(x.len(), m * self.k, "packed linear: input size");
         assert_eq!(out.len(), m * self.n, "packed linear: output size");
+        if let Panels::Bf16(p) = &self.panels {
+            return bf16::forward(p, &self.bias, x, m, self.k, self.n, out);
+        }
         let panels_n = self.n.div_ceil(NR);
         let threads = rayon::current_num_threads().max(1);
         // A few chunks per thread for balance; each chunk owns whole column panels.
@@ -156,6 +194,7 @@ impl PackedLinear {
                                 self.n,
                                 cols,
                             ),
+                            Panels::Bf16(_) => unreachable!("handled above"),
                         }
                     }
                     m0 += rows;

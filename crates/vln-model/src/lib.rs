@@ -15,6 +15,7 @@
 pub mod attention;
 pub mod bert;
 pub mod config;
+pub mod cpu_features;
 pub mod error;
 pub mod hf;
 pub mod import;
@@ -22,16 +23,19 @@ pub mod kernels;
 pub mod model;
 pub mod navigator;
 pub mod nn;
+pub mod precision;
 pub mod state;
 pub mod tokenizer;
 pub mod weights;
 
 pub use config::{ModelConfig, StateUpdate};
 pub use error::{ModelError, Result};
+pub use kernels::Bf16Kernel;
 pub use model::{GrvlnBert, LanguageBatch, StepBatch, StepBatchOutput};
 pub use navigator::{
     CandidateInput, InferenceOptions, InstructionCache, Navigator, StepInput, StepOutput,
 };
 pub use nn::{angle_feature, Mode};
+pub use precision::{ComputePath, Precision};
 pub use tokenizer::{InstructionTokenizer, Tokenized};
 pub use weights::{ModelMetadata, StoragePrecision};

@@ -6,10 +6,12 @@ use std::path::{Path, PathBuf};
 use candle_core::{DType, Device, Tensor};
 
 use crate::config::ModelConfig;
+use crate::cpu_features::CpuFeatures;
 use crate::error::{ModelError, Result};
-use crate::kernels::PackedPrecision;
+use crate::kernels::{Bf16Kernel, PackedPrecision};
 use crate::model::{angle_tensor, candidate_tensors, GrvlnBert, LanguageBatch, StepBatch};
 use crate::nn::Mode;
+use crate::precision::{self, ComputePath, Precision};
 use crate::tokenizer::InstructionTokenizer;
 use crate::weights::{
     self, ModelMetadata, StoragePrecision, CONFIG_FILE, METADATA_FILE, TOKENIZER_FILE, WEIGHTS_FILE,
@@ -98,26 +100,130 @@ pub struct StepOutput {
 /// How [`Navigator`] runs its dense layers.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub struct InferenceOptions {
-    /// Use the packed AVX-512 kernel where the CPU has it (default true;
+    /// Use the packed AVX-512 kernels where the CPU has them (default true;
     /// `VLN_MODEL_PLAIN_MATMUL=1` turns it off).
     pub packed: bool,
-    /// Weight precision of the packed kernel (default f32; `VLN_MODEL_F16_WEIGHTS=1` selects f16,
-    /// which halves the weight bytes streamed per step; arithmetic stays f32).
+    /// Weight precision of the packed f32 kernel (default f32; `VLN_MODEL_F16_WEIGHTS=1` selects
+    /// f16, which halves the weight bytes streamed per step; arithmetic stays f32). Used when the
+    /// precision resolves to f32.
     pub weights: PackedPrecision,
+    /// Requested precision (default f32; `VLN_PRECISION=f32|bf16|auto`).
+    pub precision: Precision,
+    /// Forces one bf16 kernel (falling back where it is missing); `None` picks the best
+    /// (`VLN_BF16_KERNEL=amx|avx512`).
+    pub bf16_kernel: Option<Bf16Kernel>,
+}
+
+impl Default for InferenceOptions {
+    fn default() -> Self {
+        InferenceOptions {
+            packed: true,
+            weights: PackedPrecision::F32,
+            precision: Precision::F32,
+            bf16_kernel: None,
+        }
+    }
 }
 
 impl InferenceOptions {
-    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL` and `VLN_MODEL_F16_WEIGHTS`.
-    pub fn from_env() -> Self {
-        let on = |name: &str| std::env::var_os(name).is_some_and(|v| !v.is_empty() && v != "0");
+    /// Defaults with the given precision.
+    pub fn with_precision(precision: Precision) -> Self {
         InferenceOptions {
+            precision,
+            ..Default::default()
+        }
+    }
+
+    /// Options that run exactly `path` (for tests and benchmarks; a path this CPU lacks falls
+    /// back as [`InferenceOptions::resolve`] does).
+    pub fn for_path(path: ComputePath) -> Self {
+        let base = InferenceOptions::default();
+        match path {
+            ComputePath::AmxBf16 => InferenceOptions {
+                precision: Precision::Bf16,
+                bf16_kernel: Some(Bf16Kernel::Amx),
+                ..base
+            },
+            ComputePath::Avx512Bf16 => InferenceOptions {
+                precision: Precision::Bf16,
+                bf16_kernel: Some(Bf16Kernel::Avx512),
+                ..base
+            },
+            ComputePath::Avx512F32 => base,
+            ComputePath::Avx512F16Weights => InferenceOptions {
+                weights: PackedPrecision::F16,
+                ..base
+            },
+            ComputePath::CandleF32 => InferenceOptions {
+                packed: false,
+                ..base
+            },
+        }
+    }
+
+    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL`, `VLN_MODEL_F16_WEIGHTS`,
+    /// `VLN_PRECISION` and `VLN_BF16_KERNEL` (an unknown value is logged and ignored; use
+    /// [`InferenceOptions::try_from_env`] to get the error).
+    pub fn from_env() -> Self {
+        Self::try_from_env().unwrap_or_else(|e| {
+            tracing::warn!("{e}; using f32");
+            let mut o = Self::try_from_env_parts(false).unwrap_or_default();
+            o.precision = Precision::F32;
+            o
+        })
+    }
+
+    /// [`InferenceOptions::from_env`], failing on an unknown `VLN_PRECISION` or
+    /// `VLN_BF16_KERNEL`.
+    pub fn try_from_env() -> Result<Self> {
+        Self::try_from_env_parts(true)
+    }
+
+    fn try_from_env_parts(with_precision: bool) -> Result<Self> {
+        let var = |name: &str| std::env::var(name).ok().filter(|v| !v.is_empty());
+        let on = |name: &str| var(name).is_some_and(|v| v != "0");
+        let mut o = InferenceOptions {
             packed: !on("VLN_MODEL_PLAIN_MATMUL"),
             weights: if on("VLN_MODEL_F16_WEIGHTS") {
                 PackedPrecision::F16
             } else {
                 PackedPrecision::F32
             },
+            ..Default::default()
+        };
+        if !with_precision {
+            return Ok(o);
         }
+        if let Some(p) = var("VLN_PRECISION") {
+            o.precision = p.parse().map_err(|_| ModelError::InvalidInput {
+                field: "VLN_PRECISION".into(),
+                message: format!("expected f32, bf16 or auto, got {p:?}"),
+            })?;
+        }
+        if let Some(k) = var("VLN_BF16_KERNEL") {
+            o.bf16_kernel = Some(match k.trim().to_ascii_lowercase().as_str() {
+                "amx" => Bf16Kernel::Amx,
+                "avx512" => Bf16Kernel::Avx512,
+                other => {
+                    return Err(ModelError::InvalidInput {
+                        field: "VLN_BF16_KERNEL".into(),
+                        message: format!("expected amx or avx512, got {other:?}"),
+                    })
+                }
+            });
+        }
+        Ok(o)
+    }
+
+    /// The kernel these options give on this CPU.
+    pub fn resolve(&self) -> ComputePath {
+        precision::resolve(
+            CpuFeatures::get(),
+            self.packed,
+            self.precision,
+            self.weights == PackedPrecision::F16,
+            self.bf16_kernel,
+        )
     }
 }
 
@@ -131,6 +237,8 @@ pub struct Navigator {
     metadata: ModelMetadata,
     checksum: String,
     device: Device,
+    compute: ComputePath,
+    options: InferenceOptions,
 }
 
 fn check_finite(field: &str, values: &[f32]) -> Result<()> {
@@ -157,8 +265,13 @@ fn check_angle(field: &str, v: f32) -> Result<()> {
 
 impl Navigator {
     /// Loads a model directory: `config.json`, `model.safetensors`, `tokenizer.json`,
-    /// `metadata.json`.
+    /// `metadata.json`, with [`InferenceOptions::from_env`].
     pub fn load(dir: &Path) -> Result<Self> {
+        Self::load_with_options(dir, InferenceOptions::from_env())
+    }
+
+    /// [`Navigator::load`] with explicit options (e.g. the server's `--precision`).
+    pub fn load_with_options(dir: &Path, options: InferenceOptions) -> Result<Self> {
         let config = ModelConfig::load(&dir.join(CONFIG_FILE))?;
         let tokenizer = InstructionTokenizer::from_file(
             &dir.join(TOKENIZER_FILE),
@@ -179,10 +292,11 @@ impl Navigator {
         let device = Device::Cpu;
         let tensors = weights::tensors_from_safetensors(&path, &bytes, &device)?;
         drop(bytes);
-        Self::from_parts(config, tokenizer, metadata, tensors, checksum)
+        Self::from_parts_with_options(config, tokenizer, metadata, tensors, checksum, options)
     }
 
-    /// Builds a navigator from in-memory parts (`checksum` is reported as given).
+    /// Builds a navigator from in-memory parts (`checksum` is reported as given), with
+    /// [`InferenceOptions::from_env`].
     pub fn from_parts(
         config: ModelConfig,
         tokenizer: InstructionTokenizer,
@@ -190,14 +304,38 @@ impl Navigator {
         tensors: HashMap<String, Tensor>,
         checksum: String,
     ) -> Result<Self> {
+        let options = InferenceOptions::from_env();
+        Self::from_parts_with_options(config, tokenizer, metadata, tensors, checksum, options)
+    }
+
+    /// [`Navigator::from_parts`] with explicit options.
+    pub fn from_parts_with_options(
+        config: ModelConfig,
+        tokenizer: InstructionTokenizer,
+        metadata: ModelMetadata,
+        tensors: HashMap<String, Tensor>,
+        checksum: String,
+        options: InferenceOptions,
+    ) -> Result<Self> {
         let device = Device::Cpu;
         let mut model =
             weights::model_from_tensors(Path::new(WEIGHTS_FILE), &tensors, &config, &device)?;
-        let options = InferenceOptions::from_env();
-        if options.packed {
-            model.pack_for_inference(options.weights)?;
+        let compute = options.resolve();
+        if let Some(packing) = compute.packing() {
+            model.pack_for_inference(packing)?;
         }
+        let f = CpuFeatures::get();
+        tracing::info!(
+            compute_path = compute.name(),
+            precision = %options.precision,
+            avx512f = f.avx512f,
+            avx512bf16 = f.avx512bf16,
+            amx_bf16 = f.amx_bf16,
+            "dense-layer kernel chosen"
+        );
         Ok(Navigator {
+            compute,
+            options,
             model,
             tensors,
             config,
@@ -247,6 +385,22 @@ impl Navigator {
     /// Hex sha256 of `model.safetensors`.
     pub fn checksum(&self) -> &str {
         &self.checksum
+    }
+
+    /// The dense-layer kernel in use: `amx-bf16`, `avx512-bf16`, `avx512-f32`, `avx512-f16w`
+    /// or `candle-f32` (see [`ComputePath`]).
+    pub fn compute_path(&self) -> &'static str {
+        self.compute.name()
+    }
+
+    /// The dense-layer kernel in use.
+    pub fn compute(&self) -> ComputePath {
+        self.compute
+    }
+
+    /// The options the navigator was built with (the requested precision).
+    pub fn options(&self) -> InferenceOptions {
+        self.options
     }
 
     /// The underlying network (tensor-level API).

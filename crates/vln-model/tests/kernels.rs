@@ -1,7 +1,9 @@
 //! The packed AVX-512 linear kernel against a plain triple loop, on odd sizes (partial row tiles
-//! and partial column panels).
+//! and partial column panels); the bf16 kernels (AMX, AVX512-BF16) against a scalar bf16-multiply /
+//! f32-accumulate reference.
 
-use vln_model::kernels::PackedLinear;
+use rand::SeedableRng;
+use vln_model::kernels::{Bf16Kernel, PackedLinear, PackedPrecision};
 
 #[test]
 fn packed_linear_matches_naive_product() {
@@ -58,6 +60,139 @@ fn packed_f16_weights_match_the_rounded_product() {
                 .map(|i| x[r * k + i] as f64 * half::f16::from_f32(w[c * k + i]).to_f64())
                 .sum();
             assert!((out[r * n + c] as f64 - want).abs() <= 1e-4, "[{r}][{c}]");
+        }
+    }
+}
+
+/// The bf16 kernels available on this CPU (none: the bf16 tests only check the fallback).
+fn bf16_kernels() -> Vec<Bf16Kernel> {
+    [Bf16Kernel::Amx, Bf16Kernel::Avx512]
+        .into_iter()
+        .filter(|k| k.available())
+        .collect()
+}
+
+fn bf16(v: f32) -> f32 {
+    half::bf16::from_f32(v).to_f32()
+}
+
+/// Scalar reference of the bf16 kernels: inputs rounded to bf16 (round-to-nearest-even), each
+/// product exact in f32, added into an f32 accumulator pair by pair of k in the order of the
+/// `vdpbf16ps` definition (`k = 2p + 1` then `k = 2p`, k zero-padded), the bias added last.
+/// The AVX512-BF16 kernel must equal it bit for bit; the AMX unit sums in its own order, so it
+/// is held to the summation error bound of [`bf16_bound_holds`] (as is AVX512-BF16).
+fn bf16_reference(x: &[f32], w: &[f32], b: &[f32], m: usize, k: usize, n: usize) -> Vec<f32> {
+    let mut out = vec![0f32; m * n];
+    for r in 0..m {
+        for c in 0..n {
+            let mut acc = 0f32;
+            let term = |i: usize| {
+                if i < k {
+                    bf16(x[r * k + i]) * bf16(w[c * k + i])
+                } else {
+                    0.0
+                }
+            };
+            for p in 0..k.div_ceil(2) {
+                acc += term(2 * p + 1);
+                acc += term(2 * p);
+            }
+            out[r * n + c] = acc + b[c];
+        }
+    }
+    out
+}
+
+/// Error bound of an f32 sum of `k` exact products plus a bias against the exact (f64) sum:
+/// `(k + 1) u sum |terms|`, `u = 2^-24` (standard recursive-summation bound, first order).
+fn bf16_bound_holds(got: f32, x: &[f32], w: &[f32], b: f32) -> (bool, f64) {
+    let mut exact = b as f64;
+    let mut abs = (b as f64).abs();
+    for (a, c) in x.iter().zip(w) {
+        let p = bf16(*a) as f64 * bf16(*c) as f64;
+        exact += p;
+        abs += p.abs();
+    }
+    let bound = (x.len() as f64 + 1.0) * 2f64.powi(-24) * abs * 1.01;
+    (
+        (got as f64 - exact).abs() <= bound,
+        (got as f64 - exact).abs(),
+    )
+}
+
+#[test]
+fn bf16_kernels_match_the_scalar_reference() {
+    let kernels = bf16_kernels();
+    if kernels.is_empty() {
+        eprintln!("SKIPPED: no AVX512-BF16 / AMX on this CPU (the f32 kernel is used instead)");
+        return;
+    }
+    use rand::Rng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    // Partial row tiles (1, 7, 17, 40, 70 rows), odd k (padding to 32) and partial panels.
+    for &(m, k, n) in &[
+        (1, 7, 5),
+        (7, 37, 45),
+        (17, 64, 96),
+        (40, 100, 70),
+        (70, 768, 33),
+    ] {
+        let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let want = bf16_reference(&x, &w, &b, m, k, n);
+        for &kernel in &kernels {
+            let p = PackedLinear::pack_with(&w, Some(&b), n, k, PackedPrecision::Bf16(kernel));
+            assert_eq!(p.kernel_name(), kernel.name());
+            let mut out = vec![f32::NAN; m * n];
+            p.forward(&x, m, &mut out);
+            let mut exact = 0usize;
+            for r in 0..m {
+                for c in 0..n {
+                    let got = out[r * n + c];
+                    let (ok, err) =
+                        bf16_bound_holds(got, &x[r * k..(r + 1) * k], &w[c * k..(c + 1) * k], b[c]);
+                    assert!(
+                        ok,
+                        "{kernel:?} ({m},{k},{n}) [{r}][{c}]: {got}, error {err}"
+                    );
+                    exact += (got.to_bits() == want[r * n + c].to_bits()) as usize;
+                }
+            }
+            eprintln!(
+                "{kernel:?} ({m},{k},{n}): {exact}/{} bit-identical to the sequential scalar sum",
+                m * n
+            );
+            if kernel == Bf16Kernel::Avx512 {
+                assert_eq!(exact, m * n, "AVX512-BF16 must be bit-exact ({m},{k},{n})");
+            }
+        }
+    }
+}
+
+#[test]
+fn bf16_request_without_a_bf16_kernel_falls_back_cleanly() {
+    // Packing for a kernel this CPU lacks must never run its instructions: it falls back to
+    // the next kernel down and still computes the product.
+    let (m, k, n) = (3, 40, 20);
+    let w: Vec<f32> = (0..n * k).map(|i| ((i % 13) as f32 - 6.0) / 8.0).collect();
+    let x: Vec<f32> = (0..m * k).map(|i| ((i % 7) as f32 - 3.0) / 4.0).collect();
+    if !PackedLinear::supported() {
+        eprintln!("SKIPPED: no AVX-512 (packing is not used at all)");
+        return;
+    }
+    let p = PackedLinear::pack_with(&w, None, n, k, PackedPrecision::Bf16(Bf16Kernel::Amx));
+    let expected = match Bf16Kernel::Amx.or_fallback() {
+        Some(kernel) => kernel.name(),
+        None => "avx512-f32",
+    };
+    assert_eq!(p.kernel_name(), expected);
+    let mut out = vec![0f32; m * n];
+    p.forward(&x, m, &mut out);
+    for r in 0..m {
+        for c in 0..n {
+            let want: f32 = (0..k).map(|i| x[r * k + i] * w[c * k + i]).sum();
+            assert!((out[r * n + c] - want).abs() <= 2e-2, "[{r}][{c}]");
         }
     }
 }

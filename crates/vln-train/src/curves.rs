@@ -1,9 +1,10 @@
 //! Training curves: one JSON object per line (`curves.jsonl`), the same as CSV (`curves.csv`)
 //! and a PNG drawn at the end (`curves.png`: losses on top, validation SR/SPL below).
 //!
-//! The PNG is drawn without text (the pure-Rust bitmap backend has no font); the colours are:
-//! top panel — total loss black, IL loss blue, RL loss red; bottom panel — val_seen SR green,
-//! val_seen SPL light green, val_unseen SR orange, val_unseen SPL brown, train SR grey.
+//! The PNG is drawn without text (the pure-Rust bitmap backend has no font); x is the
+//! iteration. Top panel, from 0 to the largest loss: total loss black, IL loss blue, RL loss
+//! red. Bottom panel, 0 to 1 with grey lines every 0.2: val_seen SR green, val_seen SPL light
+//! green, val_unseen SR orange, val_unseen SPL brown, train SR grey.
 
 use std::io::Write;
 use std::path::Path;
@@ -171,6 +172,16 @@ pub fn plot_png(path: &Path, points: &[CurvePoint]) -> Result<()> {
         .y_labels(0)
         .draw()
         .map_err(plot_err)?;
+    // Grid lines at SR/SPL = 0.2, 0.4, 0.6, 0.8 and a frame (no text backend for labels).
+    for k in 1..5 {
+        let y = k as f64 * 0.2;
+        chart
+            .draw_series(LineSeries::new(
+                [(0.0, y), (x_max, y)],
+                RGBColor(225, 225, 225).stroke_width(1),
+            ))
+            .map_err(plot_err)?;
+    }
     let metrics = [
         (series(points, |p| p.val_seen_sr), RGBColor(0, 150, 0)),
         (series(points, |p| p.val_seen_spl), RGBColor(120, 210, 120)),
@@ -184,6 +195,14 @@ pub fn plot_png(path: &Path, points: &[CurvePoint]) -> Result<()> {
                 .draw_series(LineSeries::new(s, colour.stroke_width(2)))
                 .map_err(plot_err)?;
         }
+    }
+    for area in [&top, &bottom] {
+        let (w, h) = area.dim_in_pixel();
+        area.draw(&Rectangle::new(
+            [(14, 14), (w as i32 - 15, h as i32 - 15)],
+            BLACK.stroke_width(1),
+        ))
+        .map_err(plot_err)?;
     }
     root.present().map_err(plot_err)?;
     Ok(())

@@ -32,7 +32,11 @@ fn language_stream_starts_from_minilm_and_trains() {
     .unwrap();
     let cfg = &prepared.trainable.config;
     assert_eq!(
-        (cfg.hidden_size, cfg.num_hidden_layers, cfg.num_attention_heads),
+        (
+            cfg.hidden_size,
+            cfg.num_hidden_layers,
+            cfg.num_attention_heads
+        ),
         (384, 6, 12)
     );
     // The visual side keeps the run's settings.
@@ -41,8 +45,16 @@ fn language_stream_starts_from_minilm_and_trains() {
     let src = vln_model::hf::load_language_tensors(&dir, &candle_core::Device::Cpu).unwrap();
     let ours = prepared.trainable.tensors().unwrap();
     let name = "embeddings.word_embeddings.weight";
-    let a = ours[name].narrow(0, 1000, 2).unwrap().to_vec2::<f32>().unwrap();
-    let b = src[name].narrow(0, 1000, 2).unwrap().to_vec2::<f32>().unwrap();
+    let a = ours[name]
+        .narrow(0, 1000, 2)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let b = src[name]
+        .narrow(0, 1000, 2)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
     assert_eq!(a, b);
     // Two iterations run with MiniLM's own tokenizer.
     let data = Dataset::load(

@@ -1,0 +1,295 @@
+//! bf16 dense products: weights packed once as bf16 "VNNI pairs", activations converted to bf16
+//! per call, products accumulated in f32, by the AVX512-BF16 (`vdpbf16ps`) or the AMX
+//! (`tdpbf16ps`, see [`super::amx`]) micro-kernel.
+//!
+//! Layout. `K` is zero-padded to a multiple of 32 (`kpad`) and `N` to whole 32-column panels.
+//! A panel holds `kpad / 2` rows of 64 bf16: row `kp` is `[w(2kp, j), w(2kp+1, j)]` for the
+//! columns `j = 0..16`, then the same for `j = 16..32`. A 64-byte half-row is one zmm operand of
+//! `vdpbf16ps`, and 16 consecutive rows at a 128-byte stride are one AMX B tile (16 pairs x 16
+//! columns), so both kernels read the same packed weights. Activations are `[m_pad, kpad]` bf16,
+//! row-major, `m_pad` a multiple of 16 (zero rows), so a 16-row block is one AMX A tile.
+//!
+//! Numerics. Every product of two bf16 is exact in f32; each lane adds the products into an f32
+//! accumulator with round-to-nearest-even, and the bias is added after the last product.
+//! Subnormal inputs and outputs of the bf16 instructions are flushed to zero.
+
+use rayon::prelude::*;
+
+use crate::cpu_features::CpuFeatures;
+
+/// Columns per panel.
+pub(crate) const NR: usize = 32;
+/// `K` is padded to a multiple of this (one AMX tile row of bf16).
+pub(crate) const K_ALIGN: usize = 32;
+/// Rows per AVX512-BF16 register tile.
+const MR: usize = 8;
+
+/// A bf16 micro-kernel.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Bf16Kernel {
+    /// AMX tiles (`tdpbf16ps`), 32 x 32 blocks.
+    Amx,
+    /// AVX512-BF16 dot products (`vdpbf16ps`), 8 x 32 register tiles.
+    Avx512,
+}
+
+impl Bf16Kernel {
+    /// True when this machine can run the kernel (CPUID, and for AMX the OS permission).
+    pub fn available(self) -> bool {
+        let f = CpuFeatures::get();
+        match self {
+            Bf16Kernel::Amx => f.amx_bf16,
+            Bf16Kernel::Avx512 => f.avx512bf16,
+        }
+    }
+
+    /// The fastest bf16 kernel this machine has, if any.
+    pub fn best() -> Option<Bf16Kernel> {
+        [Bf16Kernel::Amx, Bf16Kernel::Avx512]
+            .into_iter()
+            .find(|k| k.available())
+    }
+
+    /// `self` where available, else the next one down (AMX -> AVX512-BF16), else `None`.
+    pub fn or_fallback(self) -> Option<Bf16Kernel> {
+        match self {
+            Bf16Kernel::Amx if Bf16Kernel::Amx.available() => Some(Bf16Kernel::Amx),
+            _ if Bf16Kernel::Avx512.available() => Some(Bf16Kernel::Avx512),
+            _ => None,
+        }
+    }
+
+    /// Name as shown by the service: `amx-bf16` or `avx512-bf16`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Bf16Kernel::Amx => "amx-bf16",
+            Bf16Kernel::Avx512 => "avx512-bf16",
+        }
+    }
+}
+
+/// Round-to-nearest-even f32 -> bf16 bits (NaN stays NaN), as the weights are packed.
+pub fn to_bf16_bits(v: f32) -> u16 {
+    half::bf16::from_f32(v).to_bits()
+}
+
+/// Packed bf16 weights of one layer.
+#[derive(Debug)]
+pub(crate) struct Bf16Panels {
+    pub data: Vec<u16>,
+    pub kpad: usize,
+    pub kernel: Bf16Kernel,
+}
+
+impl Bf16Panels {
+    /// Packs a row-major `[n, k]` weight (PyTorch layout). `kernel` must be available.
+    pub fn pack(weight: &[f32], n: usize, k: usize, kernel: Bf16Kernel) -> Self {
+        let kpad = k.div_ceil(K_ALIGN) * K_ALIGN;
+        let panels_n = n.div_ceil(NR);
+        let mut data = vec![0u16; panels_n * kpad * NR];
+        for col in 0..n {
+            let (p, j) = (col / NR, col % NR);
+            let base = p * kpad * NR + (j / 16) * 32 + (j % 16) * 2;
+            for (kk, w) in weight[col * k..(col + 1) * k].iter().enumerate() {
+                data[base + (kk / 2) * 64 + kk % 2] = to_bf16_bits(*w);
+            }
+        }
+        Bf16Panels { data, kpad, kernel }
+    }
+}
+
+struct SendPtr<T>(*mut T);
+// SAFETY: used only to write disjoint blocks from the parallel tasks below.
+unsafe impl<T> Sync for SendPtr<T> {}
+unsafe impl<T> Send for SendPtr<T> {}
+
+/// Converts `x` `[m, k]` to bf16 `[m_pad, kpad]` (zero padding), rows in parallel.
+///
+/// # Safety
+/// The CPU must have AVX512-BF16.
+#[cfg(target_arch = "x86_64")]
+unsafe fn convert_activations(
+    x: &[f32],
+    m: usize,
+    k: usize,
+    kpad: usize,
+    m_pad: usize,
+) -> Vec<u16> {
+    let mut xb = vec![0u16; m_pad * kpad];
+    xb.par_chunks_mut(kpad)
+        .take(m)
+        .enumerate()
+        .with_min_len(8)
+        .for_each(|(r, dst)| {
+            // SAFETY: the caller checked AVX512-BF16.
+            unsafe { convert_row(&x[r * k..(r + 1) * k], dst) }
+        });
+    xb
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let k = src.len();
+    let mut i = 0;
+    while i < k {
+        let left = k - i;
+        let mask: u16 = if left >= 16 {
+            0xffff
+        } else {
+            ((1u32 << left) - 1) as u16
+        };
+        let v = _mm512_maskz_loadu_ps(mask, src.as_ptr().add(i));
+        let b: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i).cast(), mask, b);
+        i += 16;
+    }
+}
+
+/// `out[m, n] = x[m, k] W^T + bias` with bf16 weights and activations, f32 accumulation.
+pub(crate) fn forward(
+    p: &Bf16Panels,
+    bias: &[f32],
+    x: &[f32],
+    m: usize,
+    k: usize,
+    n: usize,
+    out: &mut [f32],
+) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        let kpad = p.kpad;
+        let m_pad = m.div_ceil(16) * 16;
+        // SAFETY: `Bf16Panels` is only built with an available kernel, and both kernels need
+        // AVX512-BF16 (see `CpuFeatures::amx_bf16`).
+        let xb = unsafe { convert_activations(x, m, k, kpad, m_pad) };
+        let panels_n = n.div_ceil(NR);
+        // Row chunks keep a chunk of bf16 activations in L2 while it meets every panel.
+        let row_chunk = if m_pad <= 256 { m_pad } else { 128 };
+        let row_chunks = m_pad.div_ceil(row_chunk);
+        let threads = rayon::current_num_threads().max(1);
+        let per = (panels_n * row_chunks).div_ceil(threads * 2).max(1);
+        let panel_chunk = per.min(panels_n);
+        let panel_chunks = panels_n.div_ceil(panel_chunk);
+        let out_ptr = SendPtr(out.as_mut_ptr());
+        let kernel = p.kernel;
+        (0..row_chunks * panel_chunks)
+            .into_par_iter()
+            .for_each(|task| {
+                let out_ptr = &out_ptr;
+                let (rc, pc) = (task / panel_chunks, task % panel_chunks);
+                let rows = rc * row_chunk..((rc + 1) * row_chunk).min(m_pad);
+                let panels = pc * panel_chunk..((pc + 1) * panel_chunk).min(panels_n);
+                let job = Job {
+                    xb: &xb,
+                    kpad,
+                    m,
+                    n,
+                    data: &p.data,
+                    bias,
+                    out: out_ptr.0,
+                };
+                // SAFETY: the kernel is available (checked when packing); tasks write disjoint
+                // (row chunk, panel chunk) blocks of `out`, which outlives the loop.
+                unsafe {
+                    match kernel {
+                        Bf16Kernel::Amx => super::amx::run(&job, rows, panels),
+                        Bf16Kernel::Avx512 => avx512_run(&job, rows, panels),
+                    }
+                }
+            });
+    }
+    #[cfg(not(target_arch = "x86_64"))]
+    {
+        let _ = (p, bias, x, m, k, n, out);
+        unreachable!("bf16 panels are only built where a bf16 kernel is available")
+    }
+}
+
+/// One task's view of a product.
+pub(crate) struct Job<'a> {
+    /// bf16 activations `[m_pad, kpad]`.
+    pub xb: &'a [u16],
+    pub kpad: usize,
+    /// Valid rows.
+    pub m: usize,
+    /// Output columns.
+    pub n: usize,
+    pub data: &'a [u16],
+    /// Bias padded to whole panels.
+    pub bias: &'a [f32],
+    pub out: *mut f32,
+}
+
+impl Job<'_> {
+    /// Writes a `rows x 32` f32 block (`block` row stride 32) at row `m0` of panel `p`, adding
+    /// the bias and dropping padded rows and columns.
+    ///
+    /// # Safety
+    /// `out` must be valid for `m x n` floats and no other task may write this block.
+    pub unsafe fn store_block(&self, block: &[f32], m0: usize, rows: usize, p: usize) {
+        let cols = NR.min(self.n - p * NR);
+        let bias = &self.bias[p * NR..p * NR + cols];
+        for r in 0..rows.min(self.m.saturating_sub(m0)) {
+            let dst = self.out.add((m0 + r) * self.n + p * NR);
+            for (j, b) in bias.iter().enumerate() {
+                *dst.add(j) = block[r * NR + j] + b;
+            }
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn avx512_run(job: &Job<'_>, rows: std::ops::Range<usize>, panels: std::ops::Range<usize>) {
+    let mut block = [0f32; MR * NR];
+    for p in panels {
+        let panel = job.data.as_ptr().add(p * job.kpad * NR);
+        let mut m0 = rows.start;
+        while m0 < rows.end.min(job.m) {
+            let r = MR.min(job.m - m0);
+            let xs = job.xb.as_ptr().add(m0 * job.kpad);
+            match r {
+                8 => avx512_tile::<8>(xs, job.kpad, panel, &mut block),
+                7 => avx512_tile::<7>(xs, job.kpad, panel, &mut block),
+                6 => avx512_tile::<6>(xs, job.kpad, panel, &mut block),
+                5 => avx512_tile::<5>(xs, job.kpad, panel, &mut block),
+                4 => avx512_tile::<4>(xs, job.kpad, panel, &mut block),
+                3 => avx512_tile::<3>(xs, job.kpad, panel, &mut block),
+                2 => avx512_tile::<2>(xs, job.kpad, panel, &mut block),
+                _ => avx512_tile::<1>(xs, job.kpad, panel, &mut block),
+            }
+            job.store_block(&block, m0, r, p);
+            m0 += r;
+        }
+    }
+}
+
+/// An `R x 32` register tile over all of `kpad`: 2R zmm accumulators, one `vdpbf16ps` per
+/// (row, half-panel, pair of k).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn avx512_tile<const R: usize>(
+    xs: *const u16,
+    kpad: usize,
+    panel: *const u16,
+    block: &mut [f32; MR * NR],
+) {
+    use std::arch::x86_64::*;
+    let mut acc = [[_mm512_setzero_ps(); 2]; R];
+    for kp in 0..kpad / 2 {
+        let w0: __m512bh = std::mem::transmute(_mm512_loadu_si512(panel.add(kp * 64).cast()));
+        let w1: __m512bh = std::mem::transmute(_mm512_loadu_si512(panel.add(kp * 64 + 32).cast()));
+        for (r, a) in acc.iter_mut().enumerate() {
+            let pair = xs.add(r * kpad + 2 * kp).cast::<i32>().read_unaligned();
+            let xv: __m512bh = std::mem::transmute(_mm512_set1_epi32(pair));
+            a[0] = _mm512_dpbf16_ps(a[0], xv, w0);
+            a[1] = _mm512_dpbf16_ps(a[1], xv, w1);
+        }
+    }
+    for (r, a) in acc.iter().enumerate() {
+        _mm512_storeu_ps(block.as_mut_ptr().add(r * NR), a[0]);
+        _mm512_storeu_ps(block.as_mut_ptr().add(r * NR + 16), a[1]);
+    }
+}
