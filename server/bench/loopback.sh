@@ -6,6 +6,7 @@
 #
 # MODEL_DIR defaults to the bundled model (models/default). The episodes and the 2048-d
 # features come from the small benchmark world, generated once into .cache/bench-2048.
+# server/bench/compare.sh runs the same levels next to the in-process figures of the model.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 MODEL="${1:-models/default}"

@@ -5,7 +5,9 @@
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
-use vln_model::{CandidateInput, InstructionCache, Navigator, StepInput};
+use vln_model::{
+    CandidateInput, InferenceOptions, InstructionCache, Navigator, Precision, StepInput,
+};
 
 use crate::batcher::{StepBackend, StepJob, StepResult};
 use crate::error::{Result, ServiceError};
@@ -42,6 +44,10 @@ pub struct ModelDescription {
     pub config_json: String,
     /// Where the model was loaded from.
     pub dir: PathBuf,
+    /// Requested precision: "f32", "bf16" or "auto".
+    pub precision: String,
+    /// The dense-layer kernel in use, e.g. "amx-bf16", "avx512-bf16", "avx512-f32", "candle-f32".
+    pub compute_path: String,
 }
 
 /// A tokenized instruction.
@@ -79,9 +85,22 @@ pub fn bundled_model_dir() -> PathBuf {
 }
 
 impl Backend {
-    /// Loads the model in `dir`.
+    /// Loads the model in `dir` with the precision of the model crate's environment
+    /// (`VLN_PRECISION`, default f32).
     pub fn load(dir: &Path) -> std::result::Result<Self, String> {
-        let navigator = Navigator::load(dir)
+        Self::load_with_precision(dir, InferenceOptions::from_env().precision.as_str())
+    }
+
+    /// Loads the model in `dir`; `precision` is "f32", "bf16" or "auto".
+    pub fn load_with_precision(dir: &Path, precision: &str) -> std::result::Result<Self, String> {
+        let precision: Precision = precision
+            .parse()
+            .map_err(|e| format!("precision: expected f32, bf16 or auto: {e}"))?;
+        let options = InferenceOptions {
+            precision,
+            ..InferenceOptions::from_env()
+        };
+        let navigator = Navigator::load_with_options(dir, options)
             .map_err(|e| format!("loading the model in {}: {e}", dir.display()))?;
         let cfg = navigator.config();
         let meta = navigator.metadata();
@@ -105,6 +124,8 @@ impl Backend {
             state_update,
             config_json,
             dir: dir.to_path_buf(),
+            precision: precision.as_str().to_string(),
+            compute_path: navigator.compute_path().to_string(),
         };
         let cls = tokenizer.token_to_id("[CLS]");
         let sep = tokenizer.token_to_id("[SEP]");

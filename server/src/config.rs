@@ -43,6 +43,13 @@ pub struct ServerConfig {
     #[arg(long, env = "VLN_MODEL")]
     pub model: Option<PathBuf>,
 
+    /// Arithmetic of the model's dense layers: `f32`; `bf16` (AMX tiles or AVX512-BF16 dot
+    /// products, f32 accumulation; f32 where the CPU has neither); `auto` = bf16 where the CPU
+    /// has a bf16 unit, f32 elsewhere. The chosen kernel is logged and shown by GetModelInfo.
+    #[arg(long, env = "VLN_PRECISION", default_value = "auto",
+          value_parser = ["f32", "bf16", "auto"])]
+    pub precision: String,
+
     /// Most concurrent episode sessions; more StartEpisode calls get RESOURCE_EXHAUSTED.
     #[arg(long, env = "VLN_MAX_SESSIONS", default_value_t = 4096)]
     pub max_sessions: usize,
@@ -122,6 +129,7 @@ impl Default for ServerConfig {
             listen: DEFAULT_LISTEN.parse().expect("valid default address"),
             metrics_listen: DEFAULT_METRICS_LISTEN.into(),
             model: None,
+            precision: "auto".into(),
             max_sessions: 4096,
             idle_ttl: 300.0,
             max_lifetime: 3600.0,

@@ -110,7 +110,7 @@ pub fn load_backend(config: &ServerConfig) -> Result<Arc<Backend>, ServerError> 
         .model
         .clone()
         .unwrap_or_else(backend::bundled_model_dir);
-    Backend::load(&dir)
+    Backend::load_with_precision(&dir, &config.precision)
         .map(Arc::new)
         .map_err(ServerError::Model)
 }
@@ -171,6 +171,8 @@ fn model_info(backend: &Backend, config: &ServerConfig) -> vln_api::ModelInfo {
             .resume_secret
             .as_deref()
             .is_some_and(|s| !s.is_empty()),
+        precision: d.precision.clone(),
+        compute_path: d.compute_path.clone(),
     }
 }
 
@@ -190,7 +192,7 @@ pub async fn start_with_backend(
 
     let d = backend.description();
     tracing::info!(
-        model = %d.name, version = %d.version, trained = d.trained, checksum = %d.checksum,
+        model = %d.name, version = %d.version, trained = d.trained, checksum = %d.checksum, compute_path = %d.compute_path,
         dir = %d.dir.display(), feature_size = d.feature_size, hidden_size = d.hidden_size,
         layers = d.num_layers, state_update = %d.state_update, "model loaded"
     );

@@ -74,6 +74,20 @@ async fn a_whole_episode_over_unary_calls_and_over_the_stream_agree() {
     assert_eq!(info.active_sessions, 0);
     assert_eq!(info.feature_size, 2048);
     assert_eq!(info.views, 36);
+    // The precision flag defaults to auto and the kernel it resolved to is reported.
+    assert_eq!(info.precision, "auto");
+    let paths = [
+        "amx-bf16",
+        "avx512-bf16",
+        "avx512-f32",
+        "avx512-f16w",
+        "candle-f32",
+    ];
+    assert!(
+        paths.contains(&info.compute_path.as_str()),
+        "{}",
+        info.compute_path
+    );
     server.stop().await;
 }
 

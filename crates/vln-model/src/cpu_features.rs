@@ -3,6 +3,9 @@
 //! process with `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)` on Linux).
 //!
 //! Detection runs once ([`CpuFeatures::get`]) and is cached for the process.
+//! `VLN_MODEL_DISABLE_CPU_FEATURES=amx,avx512bf16,avx512f` (any subset) hides features, so the
+//! fallback paths of a machine without them can be run and tested on one that has them
+//! (hiding `avx512f` hides all three, hiding `avx512bf16` hides AMX too).
 
 use std::sync::OnceLock;
 
@@ -21,10 +24,36 @@ pub struct CpuFeatures {
 static FEATURES: OnceLock<CpuFeatures> = OnceLock::new();
 
 impl CpuFeatures {
+    /// `self` with the comma-separated features of `list` (`amx`, `avx512bf16`, `avx512f`)
+    /// turned off, and those that depend on them; unknown names are ignored.
+    pub fn without(self, list: &str) -> CpuFeatures {
+        let mut f = self;
+        for name in list.split(',').map(|s| s.trim().to_ascii_lowercase()) {
+            match name.as_str() {
+                "avx512f" => {
+                    f.avx512f = false;
+                    f.avx512bf16 = false;
+                    f.amx_bf16 = false;
+                }
+                "avx512bf16" => {
+                    f.avx512bf16 = false;
+                    f.amx_bf16 = false;
+                }
+                "amx" | "amx_bf16" | "amx-bf16" => f.amx_bf16 = false,
+                _ => {}
+            }
+        }
+        f
+    }
+
     /// The features of this machine (detected on first use, then cached).
     pub fn get() -> CpuFeatures {
         *FEATURES.get_or_init(|| {
             let f = detect();
+            let f = match std::env::var("VLN_MODEL_DISABLE_CPU_FEATURES") {
+                Ok(list) => f.without(&list),
+                Err(_) => f,
+            };
             tracing::debug!(
                 avx512f = f.avx512f,
                 avx512bf16 = f.avx512bf16,

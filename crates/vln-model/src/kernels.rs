@@ -9,7 +9,7 @@
 //! is false and callers keep the plain candle matmul.
 //!
 //! With [`PackedPrecision::Bf16`] the weights are packed as bf16 instead and multiplied by the
-//! AMX or the AVX512-BF16 micro-kernel ([`bf16`], [`amx`]): activations are converted to bf16
+//! AMX or the AVX512-BF16 micro-kernel ([`bf16`], and the private `amx` module): activations are converted to bf16
 //! per call, products are accumulated in f32.
 
 use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape};
@@ -59,15 +59,9 @@ pub enum PackedPrecision {
 
 impl PackedLinear {
     /// True when this machine has the AVX-512 kernel.
+    /// (`crate::cpu_features::CpuFeatures`, which `VLN_MODEL_DISABLE_CPU_FEATURES` can hide.)
     pub fn supported() -> bool {
-        #[cfg(target_arch = "x86_64")]
-        {
-            std::arch::is_x86_feature_detected!("avx512f")
-        }
-        #[cfg(not(target_arch = "x86_64"))]
-        {
-            false
-        }
+        crate::cpu_features::CpuFeatures::get().avx512f
     }
 
     /// Packs a PyTorch-layout weight `[n, k]` (row-major) and an optional bias `[n]`.

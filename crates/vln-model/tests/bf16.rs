@@ -221,3 +221,13 @@ fn bf16_logits_within_1e_2_of_f32_on_the_bundled_model() {
         assert!(d <= 1e-2, "{path}: bf16 logits move by {d}");
     }
 }
+
+#[test]
+fn hiding_features_removes_the_paths_that_need_them() {
+    let all = features(true, true, true);
+    assert_eq!(all.without("amx"), features(true, true, false));
+    assert_eq!(all.without("avx512bf16"), features(true, false, false));
+    assert_eq!(all.without("avx512f"), features(false, false, false));
+    assert_eq!(all.without(" AMX , nonsense"), features(true, true, false));
+    assert_eq!(all.without(""), all);
+}

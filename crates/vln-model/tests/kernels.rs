@@ -129,13 +129,15 @@ fn bf16_kernels_match_the_scalar_reference() {
     }
     use rand::Rng;
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
-    // Partial row tiles (1, 7, 17, 40, 70 rows), odd k (padding to 32) and partial panels.
+    // Partial row tiles (1, 7, 17, 40, 70 rows), odd k (padding to 32), partial panels, K
+    // longer than one AMX slice (768) and several row chunks per product (300 rows).
     for &(m, k, n) in &[
         (1, 7, 5),
         (7, 37, 45),
         (17, 64, 96),
         (40, 100, 70),
         (70, 768, 33),
+        (300, 90, 40),
     ] {
         let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-1.0..1.0)).collect();
         let b: Vec<f32> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();

@@ -426,6 +426,7 @@ pub fn train(
     let mut best_evals: Vec<Evaluation> = Vec::new();
     let mut last_sr: Option<f64> = None;
     let start_iteration = state.iteration;
+    let start_episodes = state.episodes;
     let mut last_eval_iteration = None;
     for it in start_iteration..cfg.iterations {
         let iter_clock = Instant::now();
@@ -623,9 +624,7 @@ pub fn train(
     if let Err(e) = plot_png(&opts.run_dir.join("curves.png"), &points) {
         eprintln!("warning: {e}");
     }
-    let trained = state
-        .episodes
-        .saturating_sub(start_iteration * cfg.batch_size);
+    let trained = state.episodes.saturating_sub(start_episodes);
     Ok(TrainReport {
         iterations: state.iteration,
         episodes: state.episodes,

@@ -1,6 +1,9 @@
 //! The AMX-BF16 micro-kernel: 32 x 32 output blocks in four f32 tiles (`tmm0..3`), two A tiles
-//! of 16 activation rows x 32 bf16 (`tmm4, tmm5`) and two B tiles of 16 pairs x 16 columns
-//! (`tmm6, tmm7`) read straight from the packed panels of [`super::bf16`] (128-byte stride).
+//! of 16 activation rows x 32 bf16 (`tmm4, tmm5`, 1 KiB contiguous each in the tile-blocked
+//! activation layout) and two B tiles of 16 pairs x 16 columns (`tmm6, tmm7`) read straight
+//! from the packed panels of [`super::bf16`] (128-byte stride). K is cut into slices of 256 so
+//! a slice of the weight panel stays in L1 while every row block of the task passes over it;
+//! the accumulators go through an f32 scratch between slices.
 //!
 //! The AMX intrinsics are nightly-only, so the instructions are written with `asm!`. The tile
 //! registers are invisible to the compiler (it never allocates or spills them), so their
@@ -43,23 +46,27 @@ const SLICE: usize = 8;
 /// AMX-BF16 must be available and permitted (`CpuFeatures::amx_bf16`); `job.out` must be
 /// valid and this block of it written by no other task.
 #[cfg(target_arch = "x86_64")]
-pub(crate) unsafe fn run(job: &Job<'_>, rows: std::ops::Range<usize>, panels: std::ops::Range<usize>) {
+pub(crate) unsafe fn run(
+    job: &Job<'_>,
+    rows: std::ops::Range<usize>,
+    panels: std::ops::Range<usize>,
+) {
     let cfg = TileConfig::all_16x64();
     asm!("ldtilecfg [{}]", in(reg) cfg.0.as_ptr(), options(nostack, readonly));
     let end = rows.end.min(job.m.div_ceil(16) * 16);
     let height = end.saturating_sub(rows.start);
     // f32 accumulators of the task's rows x 32 columns, row stride 128 bytes.
-    let mut acc = Scratch::new(height);
+    let mut acc = vec![0f32; height * NR];
     let kblocks = job.kpad / 32;
     for p in panels {
         let panel = job.data.as_ptr().add(p * job.kpad * NR);
-        acc.0.iter_mut().for_each(|v| *v = 0.0);
+        acc.iter_mut().for_each(|v| *v = 0.0);
         let mut kb0 = 0;
         while kb0 < kblocks {
             let kb1 = (kb0 + SLICE).min(kblocks);
             let mut r = 0;
             while r < height {
-                let c = acc.0.as_mut_ptr().add(r * NR);
+                let c = acc.as_mut_ptr().add(r * NR);
                 // A tile of row block `rb`, k-block `kb`.
                 let a = |rb: usize, kb: usize| job.xb.as_ptr().add((rb * kblocks + kb) * 512);
                 let rb = (rows.start + r) / 16;
@@ -76,39 +83,24 @@ pub(crate) unsafe fn run(job: &Job<'_>, rows: std::ops::Range<usize>, panels: st
         let mut r = 0;
         while r < height {
             let n = 32.min(height - r);
-            job.store_block(&acc.0[r * NR..(r + n) * NR], rows.start + r, n, p);
+            job.store_block(&acc[r * NR..(r + n) * NR], rows.start + r, n, p);
             r += n;
         }
     }
     asm!("tilerelease", options(nostack, nomem));
 }
 
-/// 64-byte aligned f32 scratch (`rows x 32`).
-#[cfg(target_arch = "x86_64")]
-struct Scratch(Vec<f32>, Vec<Align64>);
-
-#[cfg(target_arch = "x86_64")]
-#[derive(Clone, Copy)]
-#[repr(C, align(64))]
-struct Align64([f32; 16]);
-
-#[cfg(target_arch = "x86_64")]
-impl Scratch {
-    fn new(rows: usize) -> Self {
-        // Backed by aligned blocks; exposed as a flat slice through the first field.
-        let blocks = vec![Align64([0.0; 16]); rows * 2];
-        // SAFETY: `Align64` is 16 f32 with no padding; the Vec keeps the allocation alive.
-        let flat = unsafe { std::slice::from_raw_parts(blocks.as_ptr().cast::<f32>(), rows * NR) }.to_vec();
-        let _ = flat;
-        Scratch(vec![0f32; rows * NR], blocks)
-    }
-}
-
 /// C (32 x 32 at `c`, row stride 128 bytes) += A (row blocks at `a0`, `a1`) x B (the panel)
 /// over the k-blocks `kbs`.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn block32(c: *mut f32, panel: *const u16, a0: *const u16, a1: *const u16, kbs: std::ops::Range<usize>) {
+unsafe fn block32(
+    c: *mut f32,
+    panel: *const u16,
+    a0: *const u16,
+    a1: *const u16,
+    kbs: std::ops::Range<usize>,
+) {
     let ldc = NR * 4;
     asm!(
         "tileloadd tmm0, [{c0} + {ldc}*1]",

@@ -1,17 +1,21 @@
 //! bf16 dense products: weights packed once as bf16 "VNNI pairs", activations converted to bf16
 //! per call, products accumulated in f32, by the AVX512-BF16 (`vdpbf16ps`) or the AMX
-//! (`tdpbf16ps`, see [`super::amx`]) micro-kernel.
+//! (`tdpbf16ps`, the `amx` module) micro-kernel.
 //!
 //! Layout. `K` is zero-padded to a multiple of 32 (`kpad`) and `N` to whole 32-column panels.
 //! A panel holds `kpad / 2` rows of 64 bf16: row `kp` is `[w(2kp, j), w(2kp+1, j)]` for the
 //! columns `j = 0..16`, then the same for `j = 16..32`. A 64-byte half-row is one zmm operand of
 //! `vdpbf16ps`, and 16 consecutive rows at a 128-byte stride are one AMX B tile (16 pairs x 16
-//! columns), so both kernels read the same packed weights. Activations are `[m_pad, kpad]` bf16,
-//! row-major, `m_pad` a multiple of 16 (zero rows), so a 16-row block is one AMX A tile.
+//! columns), so both kernels read the same packed weights. Activations are bf16 with `m_pad` a
+//! multiple of 16 (zero rows): row-major `[m_pad, kpad]` for AVX512-BF16, tile-blocked
+//! `[m_pad / 16][kpad / 32][16][32]` for AMX (each A tile 1 KiB contiguous).
 //!
 //! Numerics. Every product of two bf16 is exact in f32; each lane adds the products into an f32
 //! accumulator with round-to-nearest-even, and the bias is added after the last product.
 //! Subnormal inputs and outputs of the bf16 instructions are flushed to zero.
+
+// Only the x86-64 kernels use the helpers below; elsewhere bf16 panels are never built.
+#![cfg_attr(not(target_arch = "x86_64"), allow(dead_code, unused_imports))]
 
 use rayon::prelude::*;
 
@@ -103,7 +107,8 @@ struct SendPtr<T>(*mut T);
 unsafe impl<T> Sync for SendPtr<T> {}
 unsafe impl<T> Send for SendPtr<T> {}
 
-/// Converts `x` `[m, k]` to bf16 `[m_pad, kpad]` (zero padding), rows in parallel.
+/// Converts `x` `[m, k]` to bf16 with zero padding, in parallel: row-major `[m_pad, kpad]`, or
+/// (`blocked`, for AMX) tile-blocked `[m_pad / 16][kpad / 32][16][32]`.
 ///
 /// # Safety
 /// The CPU must have AVX512-BF16.
@@ -114,15 +119,31 @@ unsafe fn convert_activations(
     k: usize,
     kpad: usize,
     m_pad: usize,
+    blocked: bool,
 ) -> Vec<u16> {
     let mut xb = vec![0u16; m_pad * kpad];
-    xb.par_chunks_mut(kpad)
-        .take(m)
+    if !blocked {
+        xb.par_chunks_mut(kpad)
+            .take(m)
+            .enumerate()
+            .with_min_len(8)
+            .for_each(|(r, dst)| {
+                // SAFETY: the caller checked AVX512-BF16.
+                unsafe { convert_row(&x[r * k..(r + 1) * k], dst) }
+            });
+        return xb;
+    }
+    xb.par_chunks_mut(16 * kpad)
         .enumerate()
-        .with_min_len(8)
-        .for_each(|(r, dst)| {
-            // SAFETY: the caller checked AVX512-BF16.
-            unsafe { convert_row(&x[r * k..(r + 1) * k], dst) }
+        .for_each(|(rb, dst)| {
+            for r in 0..16.min(m.saturating_sub(rb * 16)) {
+                let row = rb * 16 + r;
+                for (kb, chunk) in x[row * k..(row + 1) * k].chunks(32).enumerate() {
+                    let at = (kb * 16 + r) * 32;
+                    // SAFETY: the caller checked AVX512-BF16.
+                    unsafe { convert_row(chunk, &mut dst[at..at + 32]) }
+                }
+            }
         });
     xb
 }
@@ -163,7 +184,8 @@ pub(crate) fn forward(
         let m_pad = m.div_ceil(16) * 16;
         // SAFETY: `Bf16Panels` is only built with an available kernel, and both kernels need
         // AVX512-BF16 (see `CpuFeatures::amx_bf16`).
-        let xb = unsafe { convert_activations(x, m, k, kpad, m_pad) };
+        let blocked = p.kernel == Bf16Kernel::Amx;
+        let xb = unsafe { convert_activations(x, m, k, kpad, m_pad, blocked) };
         let panels_n = n.div_ceil(NR);
         // Row chunks keep a chunk of bf16 activations in L2 while it meets every panel.
         let row_chunk = if m_pad <= 256 { m_pad } else { 128 };
@@ -209,7 +231,7 @@ pub(crate) fn forward(
 
 /// One task's view of a product.
 pub(crate) struct Job<'a> {
-    /// bf16 activations `[m_pad, kpad]`.
+    /// bf16 activations `[m_pad, kpad]` (AVX512-BF16) or tile-blocked (AMX).
     pub xb: &'a [u16],
     pub kpad: usize,
     /// Valid rows.
