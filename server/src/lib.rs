@@ -265,6 +265,7 @@ pub async fn start_with_backend(
     let mut bound_metrics = None;
     if let Some(addr) = metrics_addr {
         let handle = metrics::install().map_err(ServerError::Metrics)?;
+        metrics::model_info(&d.compute_path, &d.precision, d.trained);
         let listener = metrics::bind(addr)
             .await
             .map_err(|source| ServerError::Bind {

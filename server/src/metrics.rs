@@ -15,6 +15,7 @@
 //! | `vln_session_store_errors_total` | counter | `op` (create, put, step, load, delete, ping) |
 //! | `vln_sessions_restored_total` | counter | `source` (store, token) |
 //! | `vln_session_store_conflicts_total` | counter | |
+//! | `vln_model_info` | gauge (1) | `compute_path`, `precision`, `trained` |
 
 use std::net::SocketAddr;
 use std::sync::OnceLock;
@@ -73,6 +74,10 @@ fn describe() {
         "RPCs answered, by method and gRPC code"
     );
     metrics::describe_histogram!("vln_request_duration_seconds", "RPC latency, by method");
+    metrics::describe_gauge!(
+        "vln_model_info",
+        "Always 1; labels name the model's dense-layer kernel, requested precision and training state"
+    );
     metrics::describe_gauge!("vln_sessions_active", "Open episode sessions");
     metrics::describe_gauge!("vln_session_memory_bytes", "Memory held by open sessions");
     metrics::describe_counter!("vln_sessions_started_total", "Episodes started");
@@ -180,4 +185,15 @@ pub fn session_restored(source: &'static str) {
 /// A local session was found stale at a step write.
 pub fn session_store_conflict() {
     counter!("vln_session_store_conflicts_total").increment(1);
+}
+
+/// Publishes the loaded model's kernel and precision as labels of `vln_model_info` (always 1).
+pub fn model_info(compute_path: &str, precision: &str, trained: bool) {
+    gauge!(
+        "vln_model_info",
+        "compute_path" => compute_path.to_string(),
+        "precision" => precision.to_string(),
+        "trained" => trained.to_string()
+    )
+    .set(1.0);
 }

@@ -610,5 +610,9 @@ async fn metrics_are_served_on_their_own_port() {
         assert!(body.contains(name), "{name} missing from\n{body}");
     }
     assert!(body.contains("method=\"Step\""), "{body}");
+    assert!(
+        body.contains("vln_model_info{") && body.contains("compute_path=\""),
+        "{body}"
+    );
     server.stop().await;
 }
