@@ -134,9 +134,19 @@ impl BertLayer {
 
     /// Packs every dense layer for the inference kernel (see [`Linear::pack_for_inference`]).
     pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
+        self.pack_for_inference_with_scores(precision, precision)
+    }
+
+    /// Like [`Self::pack_for_inference`], with the query and key projections (the attention
+    /// scores) packed at `scores` precision and the other dense layers at `precision`.
+    pub fn pack_for_inference_with_scores(
+        &mut self,
+        precision: crate::kernels::PackedPrecision,
+        scores: crate::kernels::PackedPrecision,
+    ) -> Result<()> {
+        self.query.pack_for_inference_with(scores)?;
+        self.key.pack_for_inference_with(scores)?;
         for l in [
-            &mut self.query,
-            &mut self.key,
             &mut self.value,
             &mut self.attention_output,
             &mut self.intermediate,

@@ -205,9 +205,21 @@ impl GrvlnBert {
     /// (a no-op on CPUs without AVX-512). The packed model is not differentiable and does not
     /// see later weight updates: call this only for no-grad inference ([`crate::Navigator`]
     /// does).
+    ///
+    /// With bf16 packing, the last layer's query and key projections stay f32: the action
+    /// logits are that layer's attention scores, so rounding them to bf16 would move the
+    /// logits directly (by more than 1e-2 on a trained model), while they are only 2 of the
+    /// model's 6L + 5 dense layers.
     pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
-        for l in &mut self.layers {
-            l.pack_for_inference(precision)?;
+        let last = self.layers.len().saturating_sub(1);
+        for (i, l) in self.layers.iter_mut().enumerate() {
+            let scores = match precision {
+                crate::kernels::PackedPrecision::Bf16(_) if i == last => {
+                    crate::kernels::PackedPrecision::F32
+                }
+                p => p,
+            };
+            l.pack_for_inference_with_scores(precision, scores)?;
         }
         self.pooler.pack_for_inference(precision)?;
         self.action_state_project
