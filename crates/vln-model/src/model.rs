@@ -224,7 +224,13 @@ impl GrvlnBert {
         self.pooler.pack_for_inference(precision)?;
         self.action_state_project
             .pack_for_inference_with(precision)?;
-        self.img_projection.pack_for_inference_with(precision)?;
+        // The visual projection stays f32 too: its 2048+ non-negative inputs make the largest
+        // bf16 rounding error of any layer, and it is a small share of the work.
+        let visual = match precision {
+            crate::kernels::PackedPrecision::Bf16(_) => crate::kernels::PackedPrecision::F32,
+            p => p,
+        };
+        self.img_projection.pack_for_inference_with(visual)?;
         self.state_proj.pack_for_inference_with(precision)?;
         if let Some(g) = &mut self.gru {
             g.pack_for_inference(precision)?;

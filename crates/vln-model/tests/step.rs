@@ -438,7 +438,10 @@ fn bundled_default_model_loads_and_steps() {
     assert_eq!(cfg.visual_feature_size, 2048);
     assert_eq!(cfg.max_instruction_tokens, 80);
     assert_eq!(cfg.state_update, StateUpdate::Gru);
-    assert!(nav.metadata().trained, "the bundled default model is a trained one");
+    assert!(
+        nav.metadata().trained,
+        "the bundled default model is a trained one"
+    );
     assert_eq!(nav.checksum().len(), 64);
     let size = std::fs::metadata(Navigator::bundled_dir().join("model.safetensors"))
         .unwrap()
