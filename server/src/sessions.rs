@@ -87,10 +87,14 @@ struct Entry<I> {
     last_used: Instant,
     in_flight: bool,
     memory_bytes: usize,
+    /// Distinguishes this session from an earlier one with the same id, so a step still in
+    /// flight when its episode ended never writes into a later session of that id.
+    generation: u64,
 }
 
 struct Inner<I> {
     entries: HashMap<String, Entry<I>>,
+    next_generation: u64,
     ended: HashMap<String, EndReason>,
     ended_order: VecDeque<String>,
     memory_bytes: usize,
@@ -136,6 +140,7 @@ pub struct Checkout<I> {
     state: Vec<f32>,
     step: u32,
     created_unix_ms: u64,
+    generation: u64,
     done: bool,
 }
 
@@ -164,7 +169,11 @@ impl<I> Checkout<I> {
     pub fn commit(mut self, new_state: Vec<f32>) {
         self.done = true;
         let mut inner = self.store.lock();
-        if let Some(entry) = inner.entries.get_mut(&self.episode_id) {
+        if let Some(entry) = inner
+            .entries
+            .get_mut(&self.episode_id)
+            .filter(|e| e.generation == self.generation)
+        {
             entry.state = new_state;
             entry.steps = self.step;
             entry.in_flight = false;
@@ -177,7 +186,11 @@ impl<I> Drop for Checkout<I> {
     fn drop(&mut self) {
         if !self.done {
             let mut inner = self.store.lock();
-            if let Some(entry) = inner.entries.get_mut(&self.episode_id) {
+            if let Some(entry) = inner
+                .entries
+                .get_mut(&self.episode_id)
+                .filter(|e| e.generation == self.generation)
+            {
                 entry.in_flight = false;
             }
         }
@@ -208,6 +221,7 @@ impl<I> SessionStore<I> {
         Self {
             inner: Mutex::new(Inner {
                 entries: HashMap::new(),
+                next_generation: 0,
                 ended: HashMap::new(),
                 ended_order: VecDeque::new(),
                 memory_bytes: 0,
@@ -343,6 +357,8 @@ impl<I> SessionStore<I> {
         let memory_bytes = memory_bytes + initial_state.len() * std::mem::size_of::<f32>();
         inner.ended.remove(&id);
         inner.memory_bytes += memory_bytes;
+        let generation = inner.next_generation;
+        inner.next_generation += 1;
         inner.entries.insert(
             id.clone(),
             Entry {
@@ -354,6 +370,7 @@ impl<I> SessionStore<I> {
                 last_used: now,
                 in_flight: false,
                 memory_bytes,
+                generation,
             },
         );
         let n = inner.entries.len();
@@ -394,6 +411,7 @@ impl<I> SessionStore<I> {
             state: entry.state.clone(),
             step: entry.steps + 1,
             created_unix_ms: entry.created_unix_ms,
+            generation: entry.generation,
             done: false,
         })
     }
@@ -614,6 +632,46 @@ mod tests {
         let c = s.checkout("a").unwrap();
         assert_eq!(c.step(), 2);
         assert_eq!(c.state(), &[3.0, 4.0]);
+    }
+
+    #[test]
+    fn a_step_of_an_ended_episode_never_touches_a_new_session_with_its_id() {
+        let s = store();
+        s.insert(Some("a".into()), Arc::new("x"), vec![1.0], 0)
+            .unwrap();
+        let stale = s.checkout("a").unwrap();
+        assert!(s.checkout("a").is_err(), "in flight");
+        s.end("a", EndReason::Ended).unwrap();
+        s.insert(Some("a".into()), Arc::new("y"), vec![7.0], 0)
+            .unwrap();
+        let fresh = s.checkout("a").unwrap();
+        // The old step finishes after the new session's step started: it changes nothing.
+        stale.commit(vec![9.0]);
+        assert!(
+            s.checkout("a").is_err(),
+            "the new session's step is still in flight"
+        );
+        fresh.commit(vec![8.0]);
+        let c = s.checkout("a").unwrap();
+        assert_eq!((c.step(), c.state()), (2, &[8.0][..]));
+        drop(c);
+        // Nor does an old step that fails (drop) free a newer session's in-flight step.
+        let stale = {
+            s.end("a", EndReason::Ended).unwrap();
+            s.insert(Some("a".into()), Arc::new("z"), vec![0.0], 0)
+                .unwrap();
+            s.checkout("a").unwrap()
+        };
+        s.end("a", EndReason::Ended).unwrap();
+        s.insert(Some("a".into()), Arc::new("w"), vec![0.0], 0)
+            .unwrap();
+        let fresh = s.checkout("a").unwrap();
+        drop(stale);
+        assert!(
+            s.checkout("a").is_err(),
+            "still in flight after the stale drop"
+        );
+        drop(fresh);
     }
 
     #[test]

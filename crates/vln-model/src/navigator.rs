@@ -44,10 +44,12 @@ impl InstructionCache {
         self.token_ids.len()
     }
 
-    /// Bytes held by the cached tensors (X rows, s_0 and per-layer keys/values).
+    /// Bytes held by the cached tensors (X rows, s_0 and per-layer keys/values, and the
+    /// validity and additive masks of the language rows).
     pub fn memory_bytes(&self) -> usize {
-        let rows = self.num_tokens() - 1;
-        let floats = rows * self.hidden_size * (1 + 2 * self.layers) + 2 * self.hidden_size + rows;
+        let rows = self.num_tokens().saturating_sub(1);
+        let floats =
+            rows * self.hidden_size * (1 + 2 * self.layers) + 2 * self.hidden_size + 2 * rows;
         floats * std::mem::size_of::<f32>() + self.token_ids.len() * std::mem::size_of::<u32>()
     }
 
