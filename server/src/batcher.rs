@@ -164,14 +164,21 @@ impl<I: Send + Sync + 'static> Batcher<I> {
 
     /// Queues one step and waits for its answer.
     pub async fn run(&self, job: StepJob<I>) -> Result<StepResult> {
-        if self.counters.queued.load(Ordering::Relaxed) >= self.max_queue {
+        // Check and count in one atomic step, so concurrent callers cannot overshoot the limit.
+        let max = self.max_queue;
+        if self
+            .counters
+            .queued
+            .fetch_update(Ordering::Relaxed, Ordering::Relaxed, |q| {
+                (q < max).then_some(q + 1)
+            })
+            .is_err()
+        {
             return Err(ServiceError::ResourceExhausted(format!(
-                "the step queue is full ({} steps waiting, --max-queue); retry later",
-                self.max_queue
+                "the step queue is full ({max} steps waiting, --max-queue); retry later"
             )));
         }
         let (reply, rx) = oneshot::channel();
-        self.counters.queued.fetch_add(1, Ordering::Relaxed);
         if self
             .tx
             .send(Pending {

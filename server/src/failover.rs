@@ -200,6 +200,17 @@ impl Shared {
             ));
         }
         crate::sessions::validate_episode_id(&record.episode_id)?;
+        let max_steps = self.sessions.limits().max_steps;
+        if record.steps >= max_steps {
+            // It could only ever answer FAILED_PRECONDITION: don't take a session for it.
+            return Err(ServiceError::FailedPrecondition {
+                episode_id: record.episode_id.clone(),
+                message: format!(
+                    "it has taken {} steps, the limit of {max_steps} steps per episode;                      start a new one",
+                    record.steps
+                ),
+            });
+        }
         self.backend
             .check_token_ids(&record.token_ids)
             .map_err(|e| ServiceError::invalid(field, e.to_string()))?;

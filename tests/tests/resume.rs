@@ -309,3 +309,28 @@ async fn an_unreachable_session_store_changes_no_answer() {
     degraded.stop().await;
     plain.stop().await;
 }
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn a_token_of_an_episode_at_its_step_limit_is_refused() {
+    let limited = || ServerConfig {
+        max_steps: 2,
+        ..with_secret(SECRET)
+    };
+    let a = TestServer::start(limited()).await;
+    let b = TestServer::start(limited()).await;
+    let (mut ca, mut cb) = (a.client().await, b.client().await);
+    let (instruction, obs) = walk();
+    start(&mut ca, text(&instruction, "full")).await.unwrap();
+    let mut last = Vec::new();
+    for o in obs.iter().take(2) {
+        last = step(&mut ca, "full", o).await.unwrap().resume_token;
+    }
+    let s = start(&mut cb, token(last)).await.unwrap_err();
+    assert_eq!(s.code(), Code::FailedPrecondition, "{s:?}");
+    assert!(s.message().contains("limit of 2 steps"), "{}", s.message());
+    // No session was taken for it on B.
+    let info = vln_client::rpc::model_info(&mut cb).await.unwrap();
+    assert_eq!(info.active_sessions, 0);
+    a.stop().await;
+    b.stop().await;
+}
