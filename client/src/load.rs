@@ -47,6 +47,11 @@ pub struct LoadArgs {
     /// Most steps per episode.
     #[arg(long, default_value_t = 15)]
     pub max_steps: usize,
+    /// When the model answers STOP, move to its most probable candidate instead, so every
+    /// episode runs --max-steps steps (for benchmarking untrained models that stop at once;
+    /// the walk is then not the model's).
+    #[arg(long)]
+    pub ignore_stop: bool,
 
     /// Unary calls or one Episode stream per episode.
     #[arg(long, value_enum, default_value_t = Transport::Unary)]
@@ -122,7 +127,12 @@ pub async fn load(
         let episodes: Vec<vln_env::Episode> = episodes.to_vec();
         let (next_episode, steps_started, tally) =
             (next_episode.clone(), steps_started.clone(), tally.clone());
-        let (max_steps, transport, warmup) = (args.max_steps, args.transport, args.warmup);
+        let (max_steps, transport, warmup, ignore_stop) = (
+            args.max_steps,
+            args.transport,
+            args.warmup,
+            args.ignore_stop,
+        );
         workers.push(tokio::spawn(async move {
             loop {
                 if deadline.is_some_and(|d| Instant::now() >= d)
@@ -139,9 +149,14 @@ pub async fn load(
                     )
                 });
                 let before = steps_started.fetch_add(budget, Ordering::SeqCst);
+                let options = rpc::RunOptions {
+                    max_steps: budget,
+                    transport,
+                    return_attention: false,
+                    ignore_stop,
+                };
                 let result =
-                    rpc::run_episode(&mut client, &world, episode, "", budget, transport, false)
-                        .await;
+                    rpc::run_episode_with(&mut client, &world, episode, "", &options).await;
                 let mut t = tally.lock().await;
                 match result {
                     Ok(run) => {

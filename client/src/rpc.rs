@@ -119,6 +119,59 @@ pub async fn run_episode(
     transport: Transport,
     return_attention: bool,
 ) -> Result<EpisodeRun> {
+    let options = RunOptions {
+        max_steps,
+        transport,
+        return_attention,
+        ignore_stop: false,
+    };
+    run_episode_with(client, world, episode, episode_id, &options).await
+}
+
+/// How [`run_episode_with`] drives an episode.
+#[derive(Clone, Copy, Debug)]
+pub struct RunOptions {
+    /// Most Step requests.
+    pub max_steps: usize,
+    /// Unary calls or the bidirectional stream.
+    pub transport: Transport,
+    /// Ask for the language attention.
+    pub return_attention: bool,
+    /// Load testing: when the server answers STOP, move to its most probable candidate instead
+    /// (STOP only at a dead end), so every episode runs `max_steps` steps.
+    pub ignore_stop: bool,
+}
+
+/// The action the client takes: the server's, or with `ignore_stop` the most probable move
+/// when the server said STOP (index `candidates`) and there is a move to make.
+fn chosen_action(reply: &StepResponse, candidates: usize, ignore_stop: bool) -> usize {
+    let action = reply.action as usize;
+    if !ignore_stop || action < candidates || candidates == 0 {
+        return action;
+    }
+    reply
+        .probabilities
+        .iter()
+        .take(candidates)
+        .enumerate()
+        .max_by(|a, b| a.1.total_cmp(b.1))
+        .map_or(action, |(i, _)| i)
+}
+
+/// [`run_episode`] with all the options.
+pub async fn run_episode_with(
+    client: &mut Client,
+    world: &World,
+    episode: &Episode,
+    episode_id: &str,
+    options: &RunOptions,
+) -> Result<EpisodeRun> {
+    let RunOptions {
+        max_steps,
+        transport,
+        return_attention,
+        ignore_stop,
+    } = *options;
     let mut walker = Walker::start(world, episode)?;
     let chosen;
     let episode_id = if episode_id.is_empty() && transport == Transport::Unary {
@@ -165,7 +218,7 @@ pub async fn run_episode(
                         })?
                         .into_inner();
                     latencies.push(t.elapsed());
-                    let action = reply.action as usize;
+                    let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
                     steps.push(reply);
                     if walker.apply(action)? {
                         break;
@@ -242,7 +295,7 @@ pub async fn run_episode(
                     }
                 };
                 latencies.push(t.elapsed());
-                let action = reply.action as usize;
+                let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
                 steps.push(reply);
                 if walker.apply(action)? {
                     break;
@@ -294,5 +347,30 @@ mod tests {
         assert_eq!(percentile(&s, 99.0), ms(10));
         assert_eq!(percentile(&s, 0.0), ms(1));
         assert_eq!(percentile(&[], 50.0), Duration::ZERO);
+    }
+}
+
+#[cfg(test)]
+mod ignore_stop_tests {
+    use super::*;
+
+    fn reply(action: u32, probabilities: &[f32]) -> StepResponse {
+        StepResponse {
+            action,
+            probabilities: probabilities.to_vec(),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn stop_becomes_the_most_probable_move_only_when_asked() {
+        // Three candidates and STOP (index 3), STOP most probable.
+        let r = reply(3, &[0.1, 0.3, 0.2, 0.4]);
+        assert_eq!(chosen_action(&r, 3, false), 3);
+        assert_eq!(chosen_action(&r, 3, true), 1);
+        // A move is kept as it is.
+        assert_eq!(chosen_action(&reply(2, &[0.1, 0.3, 0.5, 0.1]), 3, true), 2);
+        // A dead end: STOP stays STOP.
+        assert_eq!(chosen_action(&reply(0, &[1.0]), 0, true), 0);
     }
 }

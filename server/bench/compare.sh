@@ -15,6 +15,9 @@
 # concurrency level and per batch size. The benchmark world is generated once into
 # .cache/bench-2048. VLN_BENCH_WARMUP (default 4) is the unmeasured steps per episode at the
 # start of each gRPC level (the warm-up counts against SECONDS: lower it for a large model).
+# VLN_BENCH_IGNORE_STOP=1 passes --ignore-stop to both halves (an untrained model STOPs at
+# once; with it every episode runs its 15 steps); VLN_PRECISION (f32, bf16, auto) applies to
+# both halves too.
 # Client and server share the machine's cores, as they would in any
 # single-machine loopback run; read the figures with that in mind.
 set -euo pipefail
@@ -25,6 +28,8 @@ PORT="${VLN_BENCH_PORT:-50152}"
 BATCHES="${VLN_BENCH_BATCHES:-1,4,16,64}"
 WARMUP_PER_EPISODE="${VLN_BENCH_WARMUP:-4}"
 WORLD=".cache/bench-2048"
+IGNORE_STOP=""
+if [ "${VLN_BENCH_IGNORE_STOP:-0}" = 1 ]; then IGNORE_STOP="--ignore-stop"; fi
 case "$MODEL" in /*) MODEL_ABS="$MODEL" ;; *) MODEL_ABS="$PWD/$MODEL" ;; esac
 
 cargo build --release -p vln-server -p vln-client
@@ -41,7 +46,7 @@ trap 'rm -rf "$OUTDIR"' EXIT
 echo "== load average before: $(cut -d' ' -f1-3 /proc/loadavg 2>/dev/null || echo n/a)"
 echo "== in-process, batches $BATCHES, ${SECS}s each"
 cargo bench -q -p vln-server --bench inprocess -- --model "$MODEL_ABS" --world "$PWD/$WORLD" \
-  --batches "$BATCHES" --seconds "$SECS" --json | grep '^{' | tee "$OUTDIR/inproc.jsonl"
+  --batches "$BATCHES" --seconds "$SECS" --json $IGNORE_STOP | grep '^{' | tee "$OUTDIR/inproc.jsonl"
 
 "$SERVER" --model "$MODEL" --listen "127.0.0.1:$PORT" --metrics-listen off --log-format json \
   >"$OUTDIR/server.log" 2>&1 &
@@ -58,7 +63,7 @@ for C in 1 16 64; do
   echo "== gRPC, concurrency $C, ${SECS}s"
   "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \
     --features "$WORLD/features.f16.store" --concurrency "$C" --warmup $((C * WARMUP_PER_EPISODE)) \
-    --duration "$SECS" --json | tee "$OUTDIR/grpc-$C.json"
+    --duration "$SECS" --json $IGNORE_STOP | tee "$OUTDIR/grpc-$C.json"
 done
 kill "$SERVER_PID" 2>/dev/null || true
 echo "== load average after: $(cut -d' ' -f1-3 /proc/loadavg 2>/dev/null || echo n/a)"

@@ -7,7 +7,10 @@
 //! so steps/s here is the ceiling the server can reach at that batch size.
 //!
 //! `cargo bench -p vln-server --bench inprocess -- --model DIR [--world DIR] [--batches 1,16,64]
-//! [--seconds S] [--max-steps N] [--json]`
+//! [--seconds S] [--max-steps N] [--ignore-stop] [--json]`
+//!
+//! `--ignore-stop` moves to the most probable candidate where the model says STOP (as
+//! `vln-client load --ignore-stop`), so that an untrained model's episodes run `--max-steps`.
 //!
 //! `--world` is a folder with `R2R_val_unseen.json` and `features.f16.store` (what
 //! `vln-client benchmark generate --small --dim 2048 --out DIR` writes; default
@@ -48,6 +51,7 @@ fn main() {
     let mut seconds = 3.0f64;
     let mut max_steps = 15usize;
     let mut json = false;
+    let mut ignore_stop = false;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -67,6 +71,7 @@ fn main() {
                     .expect("--max-steps N")
             }
             "--json" => json = true,
+            "--ignore-stop" => ignore_stop = true,
             _ => {} // cargo passes --bench
         }
     }
@@ -150,7 +155,12 @@ fn main() {
             round += 1;
             for (i, r) in results.into_iter().enumerate() {
                 let a = &mut agents[i];
-                let action = validate::argmax(&r.probabilities);
+                let mut action = validate::argmax(&r.probabilities);
+                let moves = a.walker.candidates().len();
+                if ignore_stop && action == moves && moves > 0 {
+                    // As `vln-client load --ignore-stop`: the most probable move instead.
+                    action = validate::argmax(&r.probabilities[..moves]);
+                }
                 a.state = r.state;
                 a.steps += 1;
                 let stopped = a.walker.apply(action).expect("apply");

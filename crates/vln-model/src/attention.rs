@@ -2,6 +2,14 @@
 //! language keys/values plus their own keys/values, all heads of all episodes in one parallel
 //! loop (candle's batched matmul runs one small GEMM per (episode, head), each with its own
 //! thread synchronisation, which dominates at these sizes).
+//!
+//! The language keys/values are read in place from each episode's own cache (no batch copy of
+//! the caches per step). Padded language positions of shorter instructions are skipped: their
+//! additive mask (-10000) makes their softmax weight exactly 0 in f32, so skipping them is exact.
+//!
+//! Two implementations of one (episode, head): a plain one (the reference, and what runs without
+//! AVX-512) and an AVX-512 one that computes four query rows per pass over the keys/values, with
+//! a vectorised exp (Cephes' polynomial, about 1 ulp).
 
 use candle_core::{CpuStorage, Layout, Result, Storage};
 use rayon::prelude::*;
@@ -13,7 +21,7 @@ pub struct CrossShapes {
     pub batch: usize,
     /// Query rows per episode (state + candidates + STOP + padding).
     pub queries: usize,
-    /// Language rows per episode (padded).
+    /// Language rows per episode in the batch's masks and score outputs (the longest).
     pub language: usize,
     /// Heads.
     pub heads: usize,
@@ -46,72 +54,123 @@ pub struct CrossInputs<'a> {
     pub k: &'a [f32],
     /// Own values `[B, Q, H]`.
     pub v: &'a [f32],
-    /// Cached language keys, transposed, `[B, heads, head_size, T]`.
-    pub keys_t: &'a [f32],
-    /// Cached language values `[B, heads, T, head_size]`.
-    pub values: &'a [f32],
-    /// Additive language mask `[B, T]`.
+    /// Per episode, its cached language keys, transposed, `[heads, head_size, T_b]`.
+    pub keys_t: Vec<&'a [f32]>,
+    /// Per episode, its cached language values `[heads, T_b, head_size]`.
+    pub values: Vec<&'a [f32]>,
+    /// Per episode, `T_b` (at most `CrossShapes::language`).
+    pub language_len: Vec<usize>,
+    /// Additive language mask `[B, T]` (`T = CrossShapes::language`).
     pub language_mask: &'a [f32],
     /// Additive own mask `[B, Q]`.
     pub own_mask: &'a [f32],
 }
 
+impl CrossInputs<'_> {
+    /// Checks every slice against the shapes (a wrong size would read out of bounds).
+    pub fn check(&self, s: CrossShapes) -> Result<()> {
+        let h_all = s.heads * s.head_size;
+        let own = s.batch * s.queries * h_all;
+        if self.q.len() != own || self.k.len() != own || self.v.len() != own {
+            candle_core::bail!("fused attention: query/key/value sizes do not match the shapes");
+        }
+        if self.keys_t.len() != s.batch
+            || self.values.len() != s.batch
+            || self.language_len.len() != s.batch
+        {
+            candle_core::bail!("fused attention: expected one language cache per episode");
+        }
+        for ((kt, v), &t) in self.keys_t.iter().zip(&self.values).zip(&self.language_len) {
+            if t > s.language || kt.len() != h_all * t || v.len() != h_all * t {
+                candle_core::bail!("fused attention: a language cache has the wrong size");
+            }
+        }
+        if self.language_mask.len() != s.batch * s.language
+            || self.own_mask.len() != s.batch * s.queries
+        {
+            candle_core::bail!("fused attention: mask sizes do not match the shapes");
+        }
+        Ok(())
+    }
+}
+
+/// Which implementation of one (episode, head) to run.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum AttentionKernel {
+    /// Plain Rust, one query row at a time (the reference).
+    Plain,
+    /// AVX-512, four query rows per pass (head sizes that are multiples of 16, up to 64).
+    Avx512,
+}
+
+impl AttentionKernel {
+    /// The fastest kernel this CPU runs for `head_size`.
+    pub fn best(head_size: usize) -> AttentionKernel {
+        #[cfg(target_arch = "x86_64")]
+        if std::arch::is_x86_feature_detected!("avx512f")
+            && head_size.is_multiple_of(16)
+            && (16..=64).contains(&head_size)
+        {
+            return AttentionKernel::Avx512;
+        }
+        let _ = head_size;
+        AttentionKernel::Plain
+    }
+}
+
 /// Computes the attention context `[B, Q, H]` (heads merged) and, for the state query (row 0),
-/// the scaled, masked, pre-softmax scores `[B, heads, T + Q]` (language keys, then own keys).
-pub fn cross_attention(x: &CrossInputs<'_>, s: CrossShapes, scale: f32) -> (Vec<f32>, Vec<f32>) {
+/// the scaled, masked, pre-softmax scores `[B, heads, T + Q]` (language keys, then own keys;
+/// padded language positions hold their mask value).
+pub fn cross_attention(
+    x: &CrossInputs<'_>,
+    s: CrossShapes,
+    scale: f32,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    cross_attention_with(x, s, scale, AttentionKernel::best(s.head_size))
+}
+
+/// [`cross_attention`] with a chosen kernel (`Avx512` falls back to `Plain` where the CPU or
+/// the head size does not allow it).
+pub fn cross_attention_with(
+    x: &CrossInputs<'_>,
+    s: CrossShapes,
+    scale: f32,
+    kernel: AttentionKernel,
+) -> Result<(Vec<f32>, Vec<f32>)> {
+    x.check(s)?;
+    let kernel = if kernel == AttentionKernel::Avx512 {
+        AttentionKernel::best(s.head_size)
+    } else {
+        kernel
+    };
     let h_all = s.heads * s.head_size;
     let width = s.language + s.queries;
     let mut ctx = vec![0f32; s.batch * s.queries * h_all];
     let mut state_scores = vec![0f32; s.batch * s.heads * width];
     let ctx_ptr = SendPtr(ctx.as_mut_ptr());
     let sc_ptr = SendPtr(state_scores.as_mut_ptr());
-    #[cfg(target_arch = "x86_64")]
-    let avx512 = std::arch::is_x86_feature_detected!("avx512f");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx512 = false;
     (0..s.batch * s.heads).into_par_iter().for_each(|bh| {
         let (ctx_ptr, sc_ptr) = (&ctx_ptr, &sc_ptr);
-        // SAFETY: task `bh` writes only its own (episode, head) block of both outputs; the
-        // buffers outlive the loop. The AVX-512 variant runs only where the CPU has it.
+        // SAFETY: the sizes were checked above; task `bh` writes only its own (episode, head)
+        // block of both outputs, which outlive the loop. The AVX-512 kernel is chosen only
+        // where the CPU has it and the head size suits it.
         unsafe {
-            #[cfg(target_arch = "x86_64")]
-            if avx512 {
-                return head_avx512(x, s, scale, bh, ctx_ptr.0, sc_ptr.0);
+            match kernel {
+                #[cfg(target_arch = "x86_64")]
+                AttentionKernel::Avx512 => avx512::head(x, s, scale, bh, ctx_ptr.0, sc_ptr.0),
+                _ => head_plain(x, s, scale, bh, ctx_ptr.0, sc_ptr.0),
             }
-            let _ = avx512;
-            head_plain(x, s, scale, bh, ctx_ptr.0, sc_ptr.0)
         }
     });
-    (ctx, state_scores)
+    Ok((ctx, state_scores))
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn head_avx512(
-    x: &CrossInputs<'_>,
-    s: CrossShapes,
-    scale: f32,
-    bh: usize,
-    ctx: *mut f32,
-    sc: *mut f32,
-) {
-    head(x, s, scale, bh, ctx, sc)
-}
-
+/// One (episode, head), one query row at a time: scores, softmax and context.
+///
+/// # Safety
+/// `x` must have passed [`CrossInputs::check`]; `ctx` and `sc` must be valid for the outputs of
+/// [`cross_attention`] and this block written by no other thread.
 unsafe fn head_plain(
-    x: &CrossInputs<'_>,
-    s: CrossShapes,
-    scale: f32,
-    bh: usize,
-    ctx: *mut f32,
-    sc: *mut f32,
-) {
-    head(x, s, scale, bh, ctx, sc)
-}
-
-/// One (episode, head): scores, softmax and context for every query row.
-#[inline(always)]
-unsafe fn head(
     x: &CrossInputs<'_>,
     s: CrossShapes,
     scale: f32,
@@ -121,10 +180,11 @@ unsafe fn head(
 ) {
     let (b, h) = (bh / s.heads, bh % s.heads);
     let (nq, nt, hd) = (s.queries, s.language, s.head_size);
+    let tb = x.language_len[b];
     let h_all = s.heads * hd;
     let width = nt + nq;
-    let kt = &x.keys_t[bh * hd * nt..(bh + 1) * hd * nt];
-    let vl = &x.values[bh * nt * hd..(bh + 1) * nt * hd];
+    let kt = &x.keys_t[b][h * hd * tb..(h + 1) * hd * tb];
+    let vl = &x.values[b][h * tb * hd..(h + 1) * tb * hd];
     let lmask = &x.language_mask[b * nt..(b + 1) * nt];
     let omask = &x.own_mask[b * nq..(b + 1) * nq];
     // This head's slice of row `r` of a `[B, Q, H]` tensor.
@@ -133,12 +193,13 @@ unsafe fn head(
     let mut acc = vec![0f32; hd];
     for r in 0..nq {
         let qr = &x.q[row(r)];
-        // Language keys: kt is [hd, T], accumulate over j with T contiguous.
+        // Language keys: kt is [hd, T_b], accumulate over j with T_b contiguous; padded
+        // positions keep their mask value.
         let (sl, so) = scores.split_at_mut(nt);
         sl.copy_from_slice(lmask);
         for (j, &qj) in qr.iter().enumerate() {
             let qj = qj * scale;
-            let krow = &kt[j * nt..(j + 1) * nt];
+            let krow = &kt[j * tb..(j + 1) * tb];
             for (o, k) in sl.iter_mut().zip(krow) {
                 *o += qj * k;
             }
@@ -159,7 +220,7 @@ unsafe fn head(
         }
         let inv = 1.0 / sum;
         acc.iter_mut().for_each(|a| *a = 0.0);
-        for (t, &p) in scores[..nt].iter().enumerate() {
+        for (t, &p) in scores[..tb].iter().enumerate() {
             let vrow = &vl[t * hd..(t + 1) * hd];
             for (a, v) in acc.iter_mut().zip(vrow) {
                 *a += p * v;
@@ -175,5 +236,430 @@ unsafe fn head(
         for (j, a) in acc.iter().enumerate() {
             *out.add(j) = a * inv;
         }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+mod avx512 {
+    use super::{CrossInputs, CrossShapes};
+    use std::arch::x86_64::*;
+
+    /// Query rows per pass.
+    const RB: usize = 4;
+
+    /// e^x for 16 lanes: 2^n * p(r) with n = round(x log2 e), r = x - n ln 2 (two-part ln 2)
+    /// and Cephes' expf polynomial; inputs below -127 give exactly 0.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    #[allow(clippy::excessive_precision)] // Cephes' coefficients, digit for digit
+    pub(super) unsafe fn exp16(x: __m512) -> __m512 {
+        let x = _mm512_min_ps(
+            _mm512_max_ps(x, _mm512_set1_ps(-127.0)),
+            _mm512_set1_ps(88.5),
+        );
+        let n = _mm512_roundscale_ps::<{ _MM_FROUND_TO_NEAREST_INT | _MM_FROUND_NO_EXC }>(
+            _mm512_mul_ps(x, _mm512_set1_ps(std::f32::consts::LOG2_E)),
+        );
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(0.693_359_4), x);
+        let r = _mm512_fnmadd_ps(n, _mm512_set1_ps(-2.121_944_4e-4), r);
+        let mut p = _mm512_set1_ps(1.987_569_1e-4);
+        for c in [
+            1.398_199_9e-3,
+            8.333_452e-3,
+            4.166_579_6e-2,
+            1.666_666_5e-1,
+            5.000_000_1e-1,
+        ] {
+            p = _mm512_fmadd_ps(p, r, _mm512_set1_ps(c));
+        }
+        let y = _mm512_fmadd_ps(
+            _mm512_mul_ps(p, r),
+            r,
+            _mm512_add_ps(r, _mm512_set1_ps(1.0)),
+        );
+        _mm512_scalef_ps(y, n)
+    }
+
+    fn lane_mask(w: usize) -> __mmask16 {
+        if w >= 16 {
+            0xffff
+        } else {
+            ((1u32 << w) - 1) as __mmask16
+        }
+    }
+
+    /// One (episode, head), four query rows per pass over the keys and the values.
+    ///
+    /// # Safety
+    /// As `super::head_plain`; the CPU must have AVX-512F and `head_size` be a multiple of 16
+    /// up to 64.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn head(
+        x: &CrossInputs<'_>,
+        s: CrossShapes,
+        scale: f32,
+        bh: usize,
+        ctx: *mut f32,
+        sc: *mut f32,
+    ) {
+        match s.head_size / 16 {
+            1 => head_w::<1>(x, s, scale, bh, ctx, sc),
+            2 => head_w::<2>(x, s, scale, bh, ctx, sc),
+            3 => head_w::<3>(x, s, scale, bh, ctx, sc),
+            _ => head_w::<4>(x, s, scale, bh, ctx, sc),
+        }
+    }
+
+    /// `W` = head size / 16 (zmm registers per row of the context).
+    #[target_feature(enable = "avx512f")]
+    unsafe fn head_w<const W: usize>(
+        x: &CrossInputs<'_>,
+        s: CrossShapes,
+        scale: f32,
+        bh: usize,
+        ctx: *mut f32,
+        sc: *mut f32,
+    ) {
+        let (b, h) = (bh / s.heads, bh % s.heads);
+        let (nq, nt, hd) = (s.queries, s.language, s.head_size);
+        let tb = x.language_len[b];
+        let h_all = s.heads * hd;
+        let width = nt + nq;
+        let kt = x.keys_t[b].as_ptr().add(h * hd * tb);
+        let vl = x.values[b].as_ptr().add(h * tb * hd);
+        let lmask = x.language_mask.as_ptr().add(b * nt);
+        let omask = &x.own_mask[b * nq..(b + 1) * nq];
+        let row = |r: usize| (b * nq + r) * h_all + h * hd;
+        let nq_pad = nq.div_ceil(RB) * RB;
+        // Scaled query rows (zero rows up to a whole pass), then the scores / probabilities.
+        let mut qs = vec![0f32; nq_pad * hd];
+        for r in 0..nq {
+            for j in 0..hd {
+                qs[r * hd + j] = x.q[row(r) + j] * scale;
+            }
+        }
+        let mut p = vec![0f32; nq_pad * width];
+        // Language scores: 4 rows x 16 keys per register block.
+        let mut t0 = 0;
+        while t0 < tb {
+            let m = lane_mask(tb - t0);
+            let lm = _mm512_maskz_loadu_ps(m, lmask.add(t0));
+            for r0 in (0..nq_pad).step_by(RB) {
+                let mut acc = [lm; RB];
+                let q = qs.as_ptr().add(r0 * hd);
+                for j in 0..hd {
+                    let kv = _mm512_maskz_loadu_ps(m, kt.add(j * tb + t0));
+                    for (i, a) in acc.iter_mut().enumerate() {
+                        *a = _mm512_fmadd_ps(_mm512_set1_ps(*q.add(i * hd + j)), kv, *a);
+                    }
+                }
+                for (i, a) in acc.iter().enumerate() {
+                    _mm512_mask_storeu_ps(p.as_mut_ptr().add((r0 + i) * width + t0), m, *a);
+                }
+            }
+            t0 += 16;
+        }
+        for r in 0..nq {
+            let pr = &mut p[r * width..(r + 1) * width];
+            for (t, o) in pr.iter_mut().enumerate().take(nt).skip(tb) {
+                *o = *lmask.add(t);
+            }
+            // Own keys (unscaled dot product, then scale, as the plain kernel).
+            let qr = x.q.as_ptr().add(row(r));
+            for (u, o) in pr[nt..].iter_mut().enumerate() {
+                let kr = x.k.as_ptr().add(row(u));
+                let mut d = _mm512_setzero_ps();
+                for w in 0..W {
+                    d = _mm512_fmadd_ps(
+                        _mm512_loadu_ps(qr.add(16 * w)),
+                        _mm512_loadu_ps(kr.add(16 * w)),
+                        d,
+                    );
+                }
+                *o = _mm512_reduce_add_ps(d) * scale + omask[u];
+            }
+        }
+        std::ptr::copy_nonoverlapping(p.as_ptr(), sc.add(bh * width), width);
+        // Softmax per real row; the probabilities stay unnormalised, 1/sum is applied last.
+        let mut inv = vec![0f32; nq_pad];
+        for (r, inv_r) in inv.iter_mut().enumerate().take(nq) {
+            let pr = p.as_mut_ptr().add(r * width);
+            let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
+            let mut i = 0;
+            while i < width {
+                let m = lane_mask(width - i);
+                let v = _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), m, pr.add(i));
+                mx = _mm512_max_ps(mx, v);
+                i += 16;
+            }
+            let mx = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
+            let mut sum = _mm512_setzero_ps();
+            let mut i = 0;
+            while i < width {
+                let m = lane_mask(width - i);
+                let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, pr.add(i)), mx));
+                let e = _mm512_maskz_mov_ps(m, e);
+                _mm512_mask_storeu_ps(pr.add(i), m, e);
+                sum = _mm512_add_ps(sum, e);
+                i += 16;
+            }
+            *inv_r = 1.0 / _mm512_reduce_add_ps(sum);
+        }
+        // Context: 4 rows x head size per register block, over language then own values.
+        for r0 in (0..nq_pad).step_by(RB) {
+            let mut acc = [[_mm512_setzero_ps(); W]; RB];
+            let pr = p.as_ptr().add(r0 * width);
+            for t in 0..tb {
+                let vrow = vl.add(t * hd);
+                let mut v = [_mm512_setzero_ps(); W];
+                for (w, vv) in v.iter_mut().enumerate() {
+                    *vv = _mm512_loadu_ps(vrow.add(16 * w));
+                }
+                for (i, a) in acc.iter_mut().enumerate() {
+                    let pw = _mm512_set1_ps(*pr.add(i * width + t));
+                    for w in 0..W {
+                        a[w] = _mm512_fmadd_ps(pw, v[w], a[w]);
+                    }
+                }
+            }
+            for u in 0..nq {
+                let vrow = x.v.as_ptr().add(row(u));
+                let mut v = [_mm512_setzero_ps(); W];
+                for (w, vv) in v.iter_mut().enumerate() {
+                    *vv = _mm512_loadu_ps(vrow.add(16 * w));
+                }
+                for (i, a) in acc.iter_mut().enumerate() {
+                    let pw = _mm512_set1_ps(*pr.add(i * width + nt + u));
+                    for w in 0..W {
+                        a[w] = _mm512_fmadd_ps(pw, v[w], a[w]);
+                    }
+                }
+            }
+            for (i, a) in acc.iter().enumerate() {
+                let r = r0 + i;
+                if r >= nq {
+                    break;
+                }
+                let out = ctx.add((b * nq + r) * h_all + h * hd);
+                let sv = _mm512_set1_ps(inv[r]);
+                for (w, aw) in a.iter().enumerate() {
+                    _mm512_storeu_ps(out.add(16 * w), _mm512_mul_ps(*aw, sv));
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    struct Case {
+        s: CrossShapes,
+        lens: Vec<usize>,
+        q: Vec<f32>,
+        k: Vec<f32>,
+        v: Vec<f32>,
+        kt: Vec<Vec<f32>>,
+        vl: Vec<Vec<f32>>,
+        lmask: Vec<f32>,
+        omask: Vec<f32>,
+    }
+
+    fn case(heads: usize, hd: usize, queries: usize, lens: &[usize], seed: u64) -> Case {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+        let batch = lens.len();
+        let language = lens.iter().copied().max().unwrap_or(0);
+        let h_all = heads * hd;
+        let mut r = |n: usize| {
+            (0..n)
+                .map(|_| rng.random_range(-2.0f32..2.0))
+                .collect::<Vec<_>>()
+        };
+        let (q, k, v) = (
+            r(batch * queries * h_all),
+            r(batch * queries * h_all),
+            r(batch * queries * h_all),
+        );
+        let kt = lens.iter().map(|&t| r(h_all * t)).collect();
+        let vl = lens.iter().map(|&t| r(h_all * t)).collect();
+        // Padding beyond each episode's length, one masked real row, and masked own padding.
+        let mut lmask = vec![0f32; batch * language];
+        for (b, &t) in lens.iter().enumerate() {
+            for j in t..language {
+                lmask[b * language + j] = -10000.0;
+            }
+            if t > 2 {
+                lmask[b * language + 1] = -10000.0;
+            }
+        }
+        let mut omask = vec![0f32; batch * queries];
+        for b in 0..batch {
+            omask[b * queries + queries - 1] = -10000.0;
+        }
+        Case {
+            s: CrossShapes {
+                batch,
+                queries,
+                language,
+                heads,
+                head_size: hd,
+            },
+            lens: lens.to_vec(),
+            q,
+            k,
+            v,
+            kt,
+            vl,
+            lmask,
+            omask,
+        }
+    }
+
+    fn inputs(c: &Case) -> CrossInputs<'_> {
+        CrossInputs {
+            q: &c.q,
+            k: &c.k,
+            v: &c.v,
+            keys_t: c.kt.iter().map(|x| &x[..]).collect(),
+            values: c.vl.iter().map(|x| &x[..]).collect(),
+            language_len: c.lens.clone(),
+            language_mask: &c.lmask,
+            own_mask: &c.omask,
+        }
+    }
+
+    /// Softmax attention in f64 with the padded language positions present (zero keys, masked).
+    fn naive(c: &Case, scale: f64) -> (Vec<f64>, Vec<f64>) {
+        let s = c.s;
+        let (nq, nt, hd, h_all) = (s.queries, s.language, s.head_size, s.heads * s.head_size);
+        let width = nt + nq;
+        let mut ctx = vec![0f64; s.batch * nq * h_all];
+        let mut state = vec![0f64; s.batch * s.heads * width];
+        for b in 0..s.batch {
+            let tb = c.lens[b];
+            for h in 0..s.heads {
+                let at =
+                    |m: &[f32], r: usize, j: usize| m[(b * nq + r) * h_all + h * hd + j] as f64;
+                for r in 0..nq {
+                    let mut sc = vec![0f64; width];
+                    for (t, o) in sc.iter_mut().enumerate() {
+                        let dot: f64 = if t < nt {
+                            (0..hd)
+                                .map(|j| {
+                                    let kv = if t < tb {
+                                        c.kt[b][(h * hd + j) * tb + t] as f64
+                                    } else {
+                                        0.0
+                                    };
+                                    at(&c.q, r, j) * kv
+                                })
+                                .sum()
+                        } else {
+                            (0..hd).map(|j| at(&c.q, r, j) * at(&c.k, t - nt, j)).sum()
+                        };
+                        let m = if t < nt {
+                            c.lmask[b * nt + t]
+                        } else {
+                            c.omask[b * nq + t - nt]
+                        };
+                        *o = dot * scale + m as f64;
+                    }
+                    if r == 0 {
+                        state[(b * s.heads + h) * width..][..width].copy_from_slice(&sc);
+                    }
+                    let mx = sc.iter().copied().fold(f64::NEG_INFINITY, f64::max);
+                    let e: Vec<f64> = sc.iter().map(|x| (x - mx).exp()).collect();
+                    let sum: f64 = e.iter().sum();
+                    for j in 0..hd {
+                        let mut a = 0.0;
+                        for (t, p) in e.iter().enumerate() {
+                            let vv = if t < nt {
+                                if t < tb {
+                                    c.vl[b][(h * tb + t) * hd + j] as f64
+                                } else {
+                                    0.0
+                                }
+                            } else {
+                                at(&c.v, t - nt, j)
+                            };
+                            a += p / sum * vv;
+                        }
+                        ctx[(b * nq + r) * h_all + h * hd + j] = a;
+                    }
+                }
+            }
+        }
+        (ctx, state)
+    }
+
+    fn worst(a: &[f32], b: &[f64]) -> f64 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(&x, &y)| (x as f64 - y).abs() / (1.0 + y.abs()))
+            .fold(0.0, f64::max)
+    }
+
+    #[test]
+    fn both_kernels_match_naive_attention_over_uneven_caches() {
+        for (heads, hd, nq, lens) in [
+            (2, 16, 5, vec![7, 20, 13]),
+            (3, 32, 9, vec![1, 16, 33]),
+            (2, 48, 4, vec![17]),
+            (4, 64, 16, vec![80, 41, 79, 5]),
+            (2, 24, 3, vec![6, 9]), // not a multiple of 16: Avx512 falls back to Plain
+        ] {
+            let c = case(heads, hd, nq, &lens, hd as u64);
+            let scale = 1.0 / (hd as f64).sqrt();
+            let (want_ctx, want_sc) = naive(&c, scale);
+            for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
+                let (ctx, sc) = cross_attention_with(&inputs(&c), c.s, scale as f32, kernel)
+                    .expect("valid inputs");
+                let (ec, es) = (worst(&ctx, &want_ctx), worst(&sc, &want_sc));
+                assert!(
+                    ec < 2e-5 && es < 2e-5,
+                    "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn wrong_cache_sizes_are_errors_not_reads_out_of_bounds() {
+        let c = case(2, 16, 3, &[5, 8], 1);
+        let mut x = inputs(&c);
+        x.language_len[0] = 6;
+        assert!(cross_attention(&x, c.s, 0.25).is_err());
+        let mut x = inputs(&c);
+        x.keys_t.pop();
+        assert!(cross_attention(&x, c.s, 0.25).is_err());
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn vector_exp_is_within_two_ulp_and_underflows_to_zero() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("skipped: no AVX-512F on this CPU");
+            return;
+        }
+        use std::arch::x86_64::*;
+        let mut worst = 0f64;
+        for i in -8700..=8800 {
+            let x = i as f32 * 0.01;
+            let mut out = [0f32; 16];
+            // SAFETY: AVX-512F checked above.
+            unsafe { _mm512_storeu_ps(out.as_mut_ptr(), avx512::exp16(_mm512_set1_ps(x))) };
+            let want = (x as f64).exp();
+            if want > 1e-37 {
+                worst = worst.max((out[0] as f64 - want).abs() / want);
+            }
+        }
+        assert!(worst < 2.5e-7, "max relative error {worst}");
+        let mut out = [1f32; 16];
+        // SAFETY: as above.
+        unsafe { _mm512_storeu_ps(out.as_mut_ptr(), avx512::exp16(_mm512_set1_ps(-10000.0))) };
+        assert_eq!(out[0], 0.0);
     }
 }

@@ -180,7 +180,12 @@ impl BertLayer {
         let a = self.attention_output.forward(context)?;
         let a = dropout(&a, self.hidden_dropout, mode)?;
         let a = self.attention_norm.forward(&(a + residual)?, mode)?;
-        let i = self.intermediate.forward(&a)?.gelu_erf()?;
+        let i = self.intermediate.forward(&a)?;
+        let i = if mode.differentiable {
+            i.gelu_erf()?
+        } else {
+            crate::activation::gelu_erf(&i)?
+        };
         let o = self.output.forward(&i)?;
         let o = dropout(&o, self.hidden_dropout, mode)?;
         self.output_norm.forward(&(o + a)?, mode)
@@ -258,14 +263,34 @@ impl BertLayer {
         language: &LayerKv,
         language_mask: &Tensor,
     ) -> Result<CrossLayerOutput> {
+        self.forward_cross_episodes(hidden, own_mask, &[language], language_mask)
+    }
+
+    /// No-grad step-pass layer over language caches that stay where they are: `parts` hold the
+    /// episodes' key/value caches in batch order (each `[b_i, heads, head_size, T_i]` /
+    /// `[b_i, heads, T_i, head_size]`, `sum b_i = B`, `T_i <= T'`); `language_mask` is the
+    /// batch's `[B, 1, 1, T']`. Its `scores_*` outputs hold only the state query's row.
+    pub fn forward_cross_episodes(
+        &self,
+        hidden: &Tensor,
+        own_mask: &Tensor,
+        parts: &[&LayerKv],
+        language_mask: &Tensor,
+    ) -> Result<CrossLayerOutput> {
         use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
         let (b, nq, h_all) = hidden.dims3()?;
-        let nt = language.values.dim(2)?;
+        let nt = language_mask.dim(D::Minus1)?;
         let q = self.query.forward(hidden)?.contiguous()?;
         let k = self.key.forward(hidden)?.contiguous()?;
         let v = self.value.forward(hidden)?.contiguous()?;
-        let kt = language.keys_t.contiguous()?;
-        let vl = language.values.contiguous()?;
+        let kts = parts
+            .iter()
+            .map(|p| p.keys_t.contiguous())
+            .collect::<Result<Vec<_>>>()?;
+        let vls = parts
+            .iter()
+            .map(|p| p.values.contiguous())
+            .collect::<Result<Vec<_>>>()?;
         let lm = language_mask.contiguous()?;
         let om = own_mask.contiguous()?;
         let shapes = CrossShapes {
@@ -280,20 +305,35 @@ impl BertLayer {
             let (gq, lq) = q.storage_and_layout();
             let (gk, lk) = k.storage_and_layout();
             let (gv, lv) = v.storage_and_layout();
-            let (gkt, lkt) = kt.storage_and_layout();
-            let (gvl, lvl) = vl.storage_and_layout();
             let (glm, llm) = lm.storage_and_layout();
             let (gom, lom) = om.storage_and_layout();
+            let kt_guards: Vec<_> = kts.iter().map(|t| t.storage_and_layout()).collect();
+            let vl_guards: Vec<_> = vls.iter().map(|t| t.storage_and_layout()).collect();
+            let (mut keys_t, mut values, mut lens) = (Vec::new(), Vec::new(), Vec::new());
+            for ((kt, (gkt, lkt)), (gvl, lvl)) in kts.iter().zip(&kt_guards).zip(&vl_guards) {
+                let (bi, _, _, ti) = kt.dims4()?;
+                let (ks, vs) = (f32_slice(gkt, lkt)?, f32_slice(gvl, lvl)?);
+                let per = h_all * ti;
+                if ks.len() != bi * per || vs.len() != bi * per {
+                    candle_core::bail!("step: a language cache does not match the model's shape");
+                }
+                for i in 0..bi {
+                    keys_t.push(&ks[i * per..(i + 1) * per]);
+                    values.push(&vs[i * per..(i + 1) * per]);
+                    lens.push(ti);
+                }
+            }
             let inputs = CrossInputs {
                 q: f32_slice(&gq, lq)?,
                 k: f32_slice(&gk, lk)?,
                 v: f32_slice(&gv, lv)?,
-                keys_t: f32_slice(&gkt, lkt)?,
-                values: f32_slice(&gvl, lvl)?,
+                keys_t,
+                values,
+                language_len: lens,
                 language_mask: f32_slice(&glm, llm)?,
                 own_mask: f32_slice(&gom, lom)?,
             };
-            cross_attention(&inputs, shapes, scale)
+            cross_attention(&inputs, shapes, scale)?
         };
         let dev = hidden.device();
         let context = Tensor::from_vec(ctx, (b, nq, h_all), dev)?;

@@ -12,6 +12,7 @@
 //! differentiable: build it over a `VarMap`-backed `VarBuilder` and run it with [`Mode::TRAIN`]
 //! to train; [`Navigator`] wraps the same code with [`Mode::INFERENCE`].
 
+pub mod activation;
 pub mod attention;
 pub mod bert;
 pub mod config;

@@ -76,7 +76,7 @@ impl LanguageBatch {
             .map(|p| pad(&p.valid, 1))
             .collect::<Result<Vec<_>>>()?;
         let init: Vec<&Tensor> = parts.iter().map(|p| &p.initial_state).collect();
-        let layers = parts[0].kv.len();
+        let layers = parts.iter().map(|p| p.kv.len()).min().unwrap_or(0);
         let mut kv = Vec::with_capacity(layers);
         for l in 0..layers {
             let k = parts
@@ -101,6 +101,26 @@ impl LanguageBatch {
             kv,
         })
     }
+
+    /// Like [`Self::concat`] for the rows, masks and initial states, but without copying the
+    /// per-layer key/value caches (`kv` is left empty): the no-grad CPU step reads them in
+    /// place from `parts`, passed as [`StepBatch::language_parts`].
+    pub fn gather(parts: &[&LanguageBatch]) -> Result<LanguageBatch> {
+        if parts.len() == 1 {
+            let mut one = parts[0].clone();
+            one.kv.clear();
+            return Ok(one);
+        }
+        let stripped: Vec<LanguageBatch> = parts
+            .iter()
+            .map(|p| LanguageBatch {
+                kv: Vec::new(),
+                ..(*p).clone()
+            })
+            .collect();
+        let refs: Vec<&LanguageBatch> = stripped.iter().collect();
+        Self::concat(&refs)
+    }
 }
 
 /// Inputs of one batched step. `C` counts candidate tokens per episode *including STOP*; an
@@ -110,6 +130,10 @@ impl LanguageBatch {
 pub struct StepBatch<'a> {
     /// The episodes' instructions.
     pub language: &'a LanguageBatch,
+    /// When set, the batches `language` was gathered from ([`LanguageBatch::gather`]), in
+    /// batch order: the no-grad CPU step reads their key/value caches in place instead of
+    /// `language.kv`. Only for inference ([`Mode::INFERENCE`]) on the CPU.
+    pub language_parts: Option<&'a [&'a LanguageBatch]>,
     /// Current states s_t `[B, H]`.
     pub state: &'a Tensor,
     /// Angle features of the agents' headings/elevations `[B, A]`.
@@ -339,8 +363,28 @@ impl GrvlnBert {
         )?;
         let own_mask = additive_mask(&own_valid)?;
         let mut last = None;
-        for (layer, kv) in self.layers.iter().zip(&lang.kv) {
-            let out = layer.forward_cross(&hidden, &own_mask, kv, &lang.mask, mode)?;
+        if batch.language_parts.is_some() && (mode.differentiable || mode.dropout) {
+            candle_core::bail!("step: language_parts is for the no-grad inference step only");
+        }
+        for (l, layer) in self.layers.iter().enumerate() {
+            let out = match batch.language_parts {
+                Some(parts) => {
+                    let kvs = parts
+                        .iter()
+                        .map(|p| p.kv.get(l))
+                        .collect::<Option<Vec<_>>>()
+                        .ok_or_else(|| {
+                            candle_core::Error::Msg(format!("step: no language cache of layer {l}"))
+                        })?;
+                    layer.forward_cross_episodes(&hidden, &own_mask, &kvs, &lang.mask)?
+                }
+                None => {
+                    let kv = lang.kv.get(l).ok_or_else(|| {
+                        candle_core::Error::Msg(format!("step: no language cache of layer {l}"))
+                    })?;
+                    layer.forward_cross(&hidden, &own_mask, kv, &lang.mask, mode)?
+                }
+            };
             hidden = out.hidden.clone();
             last = Some(out);
         }

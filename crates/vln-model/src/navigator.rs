@@ -527,10 +527,17 @@ impl Navigator {
         let lists: Vec<&[CandidateInput<'_>]> = batch.iter().map(|x| x.candidates).collect();
         let (candidates, candidate_valid) = candidate_tensors(&lists, d, a, dev)?;
         let parts: Vec<&LanguageBatch> = batch.iter().map(|x| &x.instruction.language).collect();
-        let language = LanguageBatch::concat(&parts)?;
+        // On the CPU the fused step reads each episode's key/value cache in place.
+        let in_place = dev.is_cpu();
+        let language = if in_place {
+            LanguageBatch::gather(&parts)?
+        } else {
+            LanguageBatch::concat(&parts)?
+        };
         let out = self.model.step(
             &StepBatch {
                 language: &language,
+                language_parts: in_place.then_some(&parts[..]),
                 state: &state,
                 agent_angle: &agent_angle,
                 candidates: &candidates,

@@ -244,6 +244,7 @@ fn probabilities_are_a_distribution_with_stop_last_and_padding_zero() {
         .step(
             &vln_model::StepBatch {
                 language: &lang,
+                language_parts: None,
                 state: &state,
                 agent_angle: &angle,
                 candidates: &cand,
@@ -522,6 +523,7 @@ fn f16_packed_weights_keep_logits_within_1e_2() {
             .step(
                 &vln_model::StepBatch {
                     language: &lang,
+                    language_parts: None,
                     state: &lang.initial_state,
                     agent_angle: &angle,
                     candidates: &cand,

@@ -40,6 +40,7 @@ fn loss(model: &GrvlnBert, cfg: &vln_model::ModelConfig, mode: Mode) -> (Tensor,
         .step(
             &StepBatch {
                 language: &lang,
+                language_parts: None,
                 state: &lang.initial_state,
                 agent_angle: &angle,
                 candidates: &cand,

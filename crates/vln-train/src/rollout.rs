@@ -277,6 +277,7 @@ pub fn rollout(
         let out = model.step(
             &StepBatch {
                 language: &sub,
+                language_parts: None,
                 state: &state,
                 agent_angle: &inputs.agent_angle,
                 candidates: &inputs.candidates,

@@ -60,7 +60,6 @@ pub(crate) unsafe fn run(
     let kblocks = job.kpad / 32;
     for p in panels {
         let panel = job.data.as_ptr().add(p * job.kpad * NR);
-        acc.iter_mut().for_each(|v| *v = 0.0);
         let mut kb0 = 0;
         while kb0 < kblocks {
             let kb1 = (kb0 + SLICE).min(kblocks);
@@ -70,11 +69,13 @@ pub(crate) unsafe fn run(
                 // A tile of row block `rb`, k-block `kb`.
                 let a = |rb: usize, kb: usize| job.xb.as_ptr().add((rb * kblocks + kb) * 512);
                 let rb = (rows.start + r) / 16;
+                // The first slice starts from zeroed tiles (no zero-filled scratch to load).
+                let first = kb0 == 0;
                 if height - r >= 32 {
-                    block32(c, panel, a(rb, 0), a(rb + 1, 0), kb0..kb1);
+                    block32(c, panel, a(rb, 0), a(rb + 1, 0), kb0..kb1, first);
                     r += 32;
                 } else {
-                    block16(c, panel, a(rb, 0), kb0..kb1);
+                    block16(c, panel, a(rb, 0), kb0..kb1, first);
                     r += 16;
                 }
             }
@@ -91,7 +92,7 @@ pub(crate) unsafe fn run(
 }
 
 /// C (32 x 32 at `c`, row stride 128 bytes) += A (row blocks at `a0`, `a1`) x B (the panel)
-/// over the k-blocks `kbs`.
+/// over the k-blocks `kbs`; with `first`, C starts from zero instead of its contents.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
 unsafe fn block32(
@@ -100,20 +101,31 @@ unsafe fn block32(
     a0: *const u16,
     a1: *const u16,
     kbs: std::ops::Range<usize>,
+    first: bool,
 ) {
     let ldc = NR * 4;
-    asm!(
-        "tileloadd tmm0, [{c0} + {ldc}*1]",
-        "tileloadd tmm1, [{c1} + {ldc}*1]",
-        "tileloadd tmm2, [{c2} + {ldc}*1]",
-        "tileloadd tmm3, [{c3} + {ldc}*1]",
-        c0 = in(reg) c,
-        c1 = in(reg) c.add(16),
-        c2 = in(reg) c.add(16 * NR),
-        c3 = in(reg) c.add(16 * NR + 16),
-        ldc = in(reg) ldc,
-        options(nostack, readonly)
-    );
+    if first {
+        asm!(
+            "tilezero tmm0",
+            "tilezero tmm1",
+            "tilezero tmm2",
+            "tilezero tmm3",
+            options(nostack, nomem)
+        );
+    } else {
+        asm!(
+            "tileloadd tmm0, [{c0} + {ldc}*1]",
+            "tileloadd tmm1, [{c1} + {ldc}*1]",
+            "tileloadd tmm2, [{c2} + {ldc}*1]",
+            "tileloadd tmm3, [{c3} + {ldc}*1]",
+            c0 = in(reg) c,
+            c1 = in(reg) c.add(16),
+            c2 = in(reg) c.add(16 * NR),
+            c3 = in(reg) c.add(16 * NR + 16),
+            ldc = in(reg) ldc,
+            options(nostack, readonly)
+        );
+    }
     for kb in kbs {
         // B rows kb*16 .. kb*16+16, 64 bf16 (128 bytes) each; A tiles 1 KiB contiguous.
         let b = panel.add(kb * 16 * 64);
@@ -149,19 +161,30 @@ unsafe fn block32(
     );
 }
 
-/// C (16 x 32 at `c`) += A (row block at `a0`) x B (the panel) over the k-blocks `kbs`.
+/// C (16 x 32 at `c`) += A (row block at `a0`) x B (the panel) over the k-blocks `kbs`; with
+/// `first`, C starts from zero.
 #[cfg(target_arch = "x86_64")]
 #[inline(always)]
-unsafe fn block16(c: *mut f32, panel: *const u16, a0: *const u16, kbs: std::ops::Range<usize>) {
+unsafe fn block16(
+    c: *mut f32,
+    panel: *const u16,
+    a0: *const u16,
+    kbs: std::ops::Range<usize>,
+    first: bool,
+) {
     let ldc = NR * 4;
-    asm!(
-        "tileloadd tmm0, [{c0} + {ldc}*1]",
-        "tileloadd tmm1, [{c1} + {ldc}*1]",
-        c0 = in(reg) c,
-        c1 = in(reg) c.add(16),
-        ldc = in(reg) ldc,
-        options(nostack, readonly)
-    );
+    if first {
+        asm!("tilezero tmm0", "tilezero tmm1", options(nostack, nomem));
+    } else {
+        asm!(
+            "tileloadd tmm0, [{c0} + {ldc}*1]",
+            "tileloadd tmm1, [{c1} + {ldc}*1]",
+            c0 = in(reg) c,
+            c1 = in(reg) c.add(16),
+            ldc = in(reg) ldc,
+            options(nostack, readonly)
+        );
+    }
     for kb in kbs {
         let b = panel.add(kb * 16 * 64);
         asm!(
