@@ -142,8 +142,31 @@ impl PackedLinear {
 
     /// `out[m, n] = x[m, k] W^T + b`; `x` row-major `[m, k]`, `out` `[m, n]`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32]) {
-        assert_eq!(x.len(), m * self.k, "packed linear: input size");
         assert_eq!(out.len(), m * self.n, "packed linear: output size");
+        // SAFETY: `out` is valid for `m * n` floats (checked above).
+        unsafe { self.forward_raw(x, m, out.as_mut_ptr()) }
+    }
+
+    /// Like [`Self::forward`] into a new vector, without zero-filling it first (every element
+    /// is written by the kernels before the vector is returned).
+    pub fn forward_vec(&self, x: &[f32], m: usize) -> Vec<f32> {
+        let len = m * self.n;
+        let mut out = Vec::<f32>::with_capacity(len);
+        // SAFETY: the capacity holds `len` floats; `forward_raw` writes every one of them
+        // (each (row, column) of the output belongs to exactly one stored tile), and only then
+        // is the length set.
+        unsafe {
+            self.forward_raw(x, m, out.as_mut_ptr());
+            out.set_len(len);
+        }
+        out
+    }
+
+    /// # Safety
+    /// `out` must be valid for writing `m * n` floats, which the call writes all of and never
+    /// reads.
+    unsafe fn forward_raw(&self, x: &[f32], m: usize, out: *mut f32) {
+        assert_eq!(x.len(), m * self.k, "packed linear: input size");
         if let Panels::Bf16(p) = &self.panels {
             return bf16::forward(p, &self.bias, x, m, self.k, self.n, out);
         }
@@ -151,7 +174,7 @@ impl PackedLinear {
         let threads = rayon::current_num_threads().max(1);
         // A few chunks per thread for balance; each chunk owns whole column panels.
         let chunk = panels_n.div_ceil(threads * 2).max(1);
-        let out_ptr = SendPtr(out.as_mut_ptr());
+        let out_ptr = SendPtr(out);
         (0..panels_n.div_ceil(chunk)).into_par_iter().for_each(|c| {
             let out_ptr = &out_ptr;
             for p in c * chunk..((c + 1) * chunk).min(panels_n) {
@@ -318,8 +341,7 @@ impl CustomOp1 for PackedMatmul<'_> {
             Some((a, b)) => &x[a..b],
             None => candle_core::bail!("packed linear: expected a contiguous input"),
         };
-        let mut out = vec![0f32; m * self.0.n];
-        self.0.forward(xs, m, &mut out);
+        let out = self.0.forward_vec(xs, m);
         let mut out_dims = dims.to_vec();
         let last = out_dims.len() - 1;
         out_dims[last] = self.0.n;

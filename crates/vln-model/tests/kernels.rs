@@ -198,3 +198,40 @@ fn bf16_request_without_a_bf16_kernel_falls_back_cleanly() {
         }
     }
 }
+
+#[test]
+fn bf16_padding_is_zero_even_after_a_product_that_left_infinities_behind() {
+    let kernels = bf16_kernels();
+    if kernels.is_empty() {
+        eprintln!("SKIPPED: no AVX512-BF16 / AMX on this CPU (the f32 kernel is used instead)");
+        return;
+    }
+    use rand::Rng;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(9);
+    for &kernel in &kernels {
+        // A large product whose activations are all infinite fills the reused bf16 activation
+        // buffer with infinities ...
+        let (m0, k0, n0) = (64, 256, 32);
+        let w0: Vec<f32> = (0..n0 * k0).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let p0 = PackedLinear::pack_with(&w0, None, n0, k0, PackedPrecision::Bf16(kernel));
+        let mut out0 = vec![0f32; m0 * n0];
+        p0.forward(&vec![f32::INFINITY; m0 * k0], m0, &mut out0);
+        // ... then a smaller one with padded rows (m = 5) and padded k (k = 45): an infinity
+        // left in the padding would turn into NaN against the zero-padded weights.
+        let (m, k, n) = (5, 45, 20);
+        let w: Vec<f32> = (0..n * k).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let b: Vec<f32> = (0..n).map(|_| rng.random_range(-0.5..0.5)).collect();
+        let x: Vec<f32> = (0..m * k).map(|_| rng.random_range(-2.0..2.0)).collect();
+        let p = PackedLinear::pack_with(&w, Some(&b), n, k, PackedPrecision::Bf16(kernel));
+        let mut out = vec![f32::NAN; m * n];
+        p.forward(&x, m, &mut out);
+        for r in 0..m {
+            for c in 0..n {
+                let got = out[r * n + c];
+                let (ok, err) =
+                    bf16_bound_holds(got, &x[r * k..(r + 1) * k], &w[c * k..(c + 1) * k], b[c]);
+                assert!(ok, "{kernel:?} [{r}][{c}]: {got}, error {err}");
+            }
+        }
+    }
+}

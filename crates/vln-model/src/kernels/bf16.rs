@@ -121,31 +121,72 @@ unsafe fn convert_activations(
     m_pad: usize,
     blocked: bool,
 ) -> Vec<u16> {
-    let mut xb = vec![0u16; m_pad * kpad];
+    // A reused buffer: every element is written below (values or padding zeros), so its old
+    // contents never matter and it needs no zero-fill.
+    let mut xb = take_scratch(m_pad * kpad);
     if !blocked {
         xb.par_chunks_mut(kpad)
-            .take(m)
             .enumerate()
             .with_min_len(8)
             .for_each(|(r, dst)| {
-                // SAFETY: the caller checked AVX512-BF16.
-                unsafe { convert_row(&x[r * k..(r + 1) * k], dst) }
+                if r < m {
+                    // SAFETY: the caller checked AVX512-BF16.
+                    unsafe { convert_row(&x[r * k..(r + 1) * k], &mut dst[..k]) }
+                    dst[k..].fill(0);
+                } else {
+                    dst.fill(0);
+                }
             });
         return xb;
     }
     xb.par_chunks_mut(16 * kpad)
         .enumerate()
         .for_each(|(rb, dst)| {
-            for r in 0..16.min(m.saturating_sub(rb * 16)) {
+            for r in 0..16 {
                 let row = rb * 16 + r;
-                for (kb, chunk) in x[row * k..(row + 1) * k].chunks(32).enumerate() {
+                for kb in 0..kpad / 32 {
                     let at = (kb * 16 + r) * 32;
+                    let tile_row = &mut dst[at..at + 32];
+                    let k0 = kb * 32;
+                    if row >= m || k0 >= k {
+                        tile_row.fill(0);
+                        continue;
+                    }
+                    let w = 32.min(k - k0);
                     // SAFETY: the caller checked AVX512-BF16.
-                    unsafe { convert_row(chunk, &mut dst[at..at + 32]) }
+                    unsafe { convert_row(&x[row * k + k0..row * k + k0 + w], &mut tile_row[..w]) }
+                    tile_row[w..].fill(0);
                 }
             }
         });
     xb
+}
+
+thread_local! {
+    /// The calling thread's bf16 activation buffer, reused from one product to the next.
+    static SCRATCH: std::cell::Cell<Vec<u16>> = const { std::cell::Cell::new(Vec::new()) };
+}
+
+/// A buffer of `len` u16 (contents unspecified but initialised), taken from this thread's
+/// scratch (so a nested call on the same thread simply allocates its own).
+fn take_scratch(len: usize) -> Vec<u16> {
+    let mut v = SCRATCH.with(|s| s.take());
+    v.resize(len, 0);
+    v
+}
+
+/// Gives a buffer back to this thread's scratch when dropped (kept if it is the larger one).
+struct ScratchGuard(Option<Vec<u16>>);
+
+impl Drop for ScratchGuard {
+    fn drop(&mut self) {
+        if let Some(v) = self.0.take() {
+            SCRATCH.with(|s| {
+                let old = s.take();
+                s.set(if old.capacity() > v.capacity() { old } else { v });
+            });
+        }
+    }
 }
 
 #[cfg(target_arch = "x86_64")]
@@ -169,14 +210,18 @@ unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
 }
 
 /// `out[m, n] = x[m, k] W^T + bias` with bf16 weights and activations, f32 accumulation.
-pub(crate) fn forward(
+/// Every element of `out` is written, none is read.
+///
+/// # Safety
+/// `out` must be valid for writing `m * n` floats.
+pub(crate) unsafe fn forward(
     p: &Bf16Panels,
     bias: &[f32],
     x: &[f32],
     m: usize,
     k: usize,
     n: usize,
-    out: &mut [f32],
+    out: *mut f32,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -186,6 +231,7 @@ pub(crate) fn forward(
         // AVX512-BF16 (see `CpuFeatures::amx_bf16`).
         let blocked = p.kernel == Bf16Kernel::Amx;
         let xb = unsafe { convert_activations(x, m, k, kpad, m_pad, blocked) };
+        let xb = ScratchGuard(Some(xb));
         let panels_n = n.div_ceil(NR);
         // Row chunks keep a chunk of bf16 activations in L2 while it meets every panel.
         let row_chunk = if m_pad <= 256 { m_pad } else { 128 };
@@ -194,8 +240,9 @@ pub(crate) fn forward(
         let per = (panels_n * row_chunks).div_ceil(threads * 2).max(1);
         let panel_chunk = per.min(panels_n);
         let panel_chunks = panels_n.div_ceil(panel_chunk);
-        let out_ptr = SendPtr(out.as_mut_ptr());
+        let out_ptr = SendPtr(out);
         let kernel = p.kernel;
+        let xb: &[u16] = xb.0.as_deref().unwrap_or(&[]);
         (0..row_chunks * panel_chunks)
             .into_par_iter()
             .for_each(|task| {
@@ -204,7 +251,7 @@ pub(crate) fn forward(
                 let rows = rc * row_chunk..((rc + 1) * row_chunk).min(m_pad);
                 let panels = pc * panel_chunk..((pc + 1) * panel_chunk).min(panels_n);
                 let job = Job {
-                    xb: &xb,
+                    xb,
                     kpad,
                     m,
                     n,
