@@ -48,12 +48,15 @@ unsafe impl Send for SendPtr {}
 
 /// Inputs of [`cross_attention`], all row-major.
 pub struct CrossInputs<'a> {
-    /// Queries `[B, Q, H]`.
+    /// Queries `[B, Q, H]`, rows `own_stride` floats apart.
     pub q: &'a [f32],
-    /// Own keys `[B, Q, H]`.
+    /// Own keys `[B, Q, H]`, rows `own_stride` floats apart.
     pub k: &'a [f32],
-    /// Own values `[B, Q, H]`.
+    /// Own values `[B, Q, H]`, rows `own_stride` floats apart.
     pub v: &'a [f32],
+    /// Distance between consecutive rows of `q`, `k` and `v`: `H`, or `3H` when the three
+    /// are column blocks of one fused `[B, Q, 3H]` projection.
+    pub own_stride: usize,
     /// Per episode, its cached language keys, transposed, `[heads, head_size, T_b]`.
     pub keys_t: Vec<&'a [f32]>,
     /// Per episode, its cached language values `[heads, T_b, head_size]`.
@@ -70,8 +73,17 @@ impl CrossInputs<'_> {
     /// Checks every slice against the shapes (a wrong size would read out of bounds).
     pub fn check(&self, s: CrossShapes) -> Result<()> {
         let h_all = s.heads * s.head_size;
-        let own = s.batch * s.queries * h_all;
-        if self.q.len() != own || self.k.len() != own || self.v.len() != own {
+        let rows = s.batch * s.queries;
+        let need = if rows == 0 {
+            0
+        } else {
+            (rows - 1) * self.own_stride + h_all
+        };
+        if self.own_stride < h_all
+            || self.q.len() < need
+            || self.k.len() < need
+            || self.v.len() < need
+        {
             candle_core::bail!("fused attention: query/key/value sizes do not match the shapes");
         }
         if self.keys_t.len() != s.batch
@@ -187,8 +199,9 @@ unsafe fn head_plain(
     let vl = &x.values[b][h * tb * hd..(h + 1) * tb * hd];
     let lmask = &x.language_mask[b * nt..(b + 1) * nt];
     let omask = &x.own_mask[b * nq..(b + 1) * nq];
-    // This head's slice of row `r` of a `[B, Q, H]` tensor.
-    let row = |r: usize| (b * nq + r) * h_all + h * hd..(b * nq + r) * h_all + (h + 1) * hd;
+    // This head's slice of row `r` of the queries/keys/values.
+    let st = x.own_stride;
+    let row = |r: usize| (b * nq + r) * st + h * hd..(b * nq + r) * st + (h + 1) * hd;
     let mut scores = vec![0f32; width];
     let mut acc = vec![0f32; hd];
     for r in 0..nq {
@@ -329,7 +342,8 @@ mod avx512 {
         let vl = x.values[b].as_ptr().add(h * tb * hd);
         let lmask = x.language_mask.as_ptr().add(b * nt);
         let omask = &x.own_mask[b * nq..(b + 1) * nq];
-        let row = |r: usize| (b * nq + r) * h_all + h * hd;
+        let st = x.own_stride;
+        let row = |r: usize| (b * nq + r) * st + h * hd;
         let nq_pad = nq.div_ceil(RB) * RB;
         // Scaled query rows (zero rows up to a whole pass), then the scores / probabilities.
         let mut qs = vec![0f32; nq_pad * hd];
@@ -522,6 +536,7 @@ mod tests {
             q: &c.q,
             k: &c.k,
             v: &c.v,
+            own_stride: c.s.heads * c.s.head_size,
             keys_t: c.kt.iter().map(|x| &x[..]).collect(),
             values: c.vl.iter().map(|x| &x[..]).collect(),
             language_len: c.lens.clone(),
@@ -623,6 +638,31 @@ mod tests {
                     "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
                 );
             }
+        }
+    }
+
+    #[test]
+    fn fused_projection_layout_gives_the_same_result() {
+        let c = case(4, 32, 7, &[9, 30, 17], 5);
+        let h_all = c.s.heads * c.s.head_size;
+        // One [B, Q, 3H] buffer with q, k, v as column blocks.
+        let rows = c.s.batch * c.s.queries;
+        let mut fused = vec![0f32; rows * 3 * h_all];
+        for r in 0..rows {
+            for (j, src) in [&c.q, &c.k, &c.v].iter().enumerate() {
+                fused[r * 3 * h_all + j * h_all..][..h_all]
+                    .copy_from_slice(&src[r * h_all..(r + 1) * h_all]);
+            }
+        }
+        for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
+            let want = cross_attention_with(&inputs(&c), c.s, 0.2, kernel).expect("valid");
+            let mut x = inputs(&c);
+            x.q = &fused[..];
+            x.k = &fused[h_all..];
+            x.v = &fused[2 * h_all..];
+            x.own_stride = 3 * h_all;
+            let got = cross_attention_with(&x, c.s, 0.2, kernel).expect("valid");
+            assert_eq!(got, want, "{kernel:?}");
         }
     }
 

@@ -100,6 +100,10 @@ pub struct BertLayer {
     head_size: usize,
     hidden_dropout: f64,
     attention_dropout: f64,
+    /// Inference only: query, key and value stacked into one packed product (when all three
+    /// are packed at the same precision), and key and value for the cached language rows.
+    fused_qkv: Option<Linear>,
+    fused_kv: Option<Linear>,
 }
 
 impl BertLayer {
@@ -129,6 +133,8 @@ impl BertLayer {
             head_size: cfg.head_size(),
             hidden_dropout: cfg.hidden_dropout_prob,
             attention_dropout: cfg.attention_probs_dropout_prob,
+            fused_qkv: None,
+            fused_kv: None,
         })
     }
 
@@ -154,7 +160,46 @@ impl BertLayer {
         ] {
             l.pack_for_inference_with(precision)?;
         }
+        // One product instead of three (one activation conversion, one parallel region) where
+        // the precisions agree; under bf16 the last layer keeps query/key in f32 and so
+        // projects them separately.
+        self.fused_qkv = None;
+        self.fused_kv = None;
+        if precision == scores && self.value.is_packed() {
+            let mut qkv = Linear::stacked(&[&self.query, &self.key, &self.value])?;
+            qkv.pack_for_inference_with(precision)?;
+            self.fused_qkv = qkv.is_packed().then_some(qkv);
+        }
+        if self.value.is_packed() && self.key.is_packed() && precision == scores {
+            let mut kv = Linear::stacked(&[&self.key, &self.value])?;
+            kv.pack_for_inference_with(precision)?;
+            self.fused_kv = kv.is_packed().then_some(kv);
+        }
         Ok(())
+    }
+
+    /// True when this layer projects query, key and value in one fused product.
+    pub fn has_fused_qkv(&self) -> bool {
+        self.fused_qkv.is_some()
+    }
+
+    /// Query, key and value `[B, T, H]` each: one fused product in no-grad inference when
+    /// packed, three otherwise.
+    fn project_qkv(&self, x: &Tensor, mode: Mode) -> Result<(Tensor, Tensor, Tensor)> {
+        if let (Some(f), false) = (&self.fused_qkv, mode.differentiable) {
+            let h = self.heads * self.head_size;
+            let y = f.forward(x)?;
+            return Ok((
+                y.narrow(2, 0, h)?,
+                y.narrow(2, h, h)?,
+                y.narrow(2, 2 * h, h)?,
+            ));
+        }
+        Ok((
+            self.query.forward(x)?,
+            self.key.forward(x)?,
+            self.value.forward(x)?,
+        ))
     }
 
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
@@ -194,9 +239,10 @@ impl BertLayer {
     /// Full self-attention layer (language pass). `x`: `[B, T, H]`; `mask`: additive
     /// `[B, 1, 1, T]` (0 or -10000).
     pub fn forward(&self, x: &Tensor, mask: &Tensor, mode: Mode) -> Result<Tensor> {
-        let q = self.split_heads(&self.query.forward(x)?)?;
-        let k = self.split_heads(&self.key.forward(x)?)?;
-        let v = self.split_heads(&self.value.forward(x)?)?;
+        let (q, k, v) = self.project_qkv(x, mode)?;
+        let q = self.split_heads(&q.contiguous()?)?;
+        let k = self.split_heads(&k.contiguous()?)?;
+        let v = self.split_heads(&v.contiguous()?)?;
         let scores = (q.matmul(&k.t()?)? * self.scale())?.broadcast_add(mask)?;
         let probs = softmax_last(&scores, mode)?;
         let probs = dropout(&probs, self.attention_dropout, mode)?;
@@ -206,8 +252,19 @@ impl BertLayer {
 
     /// Key/value projections of language rows `[B, T', H]`, cached for the whole episode.
     pub fn project_kv(&self, x: &Tensor) -> Result<LayerKv> {
-        let k = self.split_heads(&self.key.forward(x)?)?;
-        let v = self.split_heads(&self.value.forward(x)?)?;
+        let (k, v) = match &self.fused_kv {
+            Some(f) => {
+                let h = self.heads * self.head_size;
+                let y = f.forward(x)?;
+                (
+                    y.narrow(2, 0, h)?.contiguous()?,
+                    y.narrow(2, h, h)?.contiguous()?,
+                )
+            }
+            None => (self.key.forward(x)?, self.value.forward(x)?),
+        };
+        let k = self.split_heads(&k)?;
+        let v = self.split_heads(&v)?;
         Ok(LayerKv {
             keys_t: k.transpose(2, 3)?.contiguous()?,
             values: v,
@@ -280,9 +337,20 @@ impl BertLayer {
         use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
         let (b, nq, h_all) = hidden.dims3()?;
         let nt = language_mask.dim(D::Minus1)?;
-        let q = self.query.forward(hidden)?.contiguous()?;
-        let k = self.key.forward(hidden)?.contiguous()?;
-        let v = self.value.forward(hidden)?.contiguous()?;
+        // Either one fused [B, Q, 3H] product (rows 3H apart) or three [B, Q, H] ones.
+        let (q, k, v, own_stride) = match &self.fused_qkv {
+            Some(f) => {
+                let y = f.forward(hidden)?.contiguous()?;
+                (y.clone(), y.clone(), y, 3 * h_all)
+            }
+            None => (
+                self.query.forward(hidden)?.contiguous()?,
+                self.key.forward(hidden)?.contiguous()?,
+                self.value.forward(hidden)?.contiguous()?,
+                h_all,
+            ),
+        };
+        let fused = self.fused_qkv.is_some();
         let kts = parts
             .iter()
             .map(|p| p.keys_t.contiguous())
@@ -323,10 +391,25 @@ impl BertLayer {
                     lens.push(ti);
                 }
             }
+            let (qs, ks, vs) = (
+                f32_slice(&gq, lq)?,
+                f32_slice(&gk, lk)?,
+                f32_slice(&gv, lv)?,
+            );
+            let (qs, ks, vs) = if fused {
+                (
+                    qs,
+                    &ks[h_all.min(ks.len())..],
+                    &vs[(2 * h_all).min(vs.len())..],
+                )
+            } else {
+                (qs, ks, vs)
+            };
             let inputs = CrossInputs {
-                q: f32_slice(&gq, lq)?,
-                k: f32_slice(&gk, lk)?,
-                v: f32_slice(&gv, lv)?,
+                q: qs,
+                k: ks,
+                v: vs,
+                own_stride,
                 keys_t,
                 values,
                 language_len: lens,

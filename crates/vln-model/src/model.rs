@@ -262,6 +262,11 @@ impl GrvlnBert {
         Ok(())
     }
 
+    /// The language stream's transformer layers.
+    pub fn layers(&self) -> &[BertLayer] {
+        &self.layers
+    }
+
     /// True when the dense layers use the packed inference kernel.
     pub fn is_packed(&self) -> bool {
         self.img_projection.is_packed()

@@ -73,6 +73,26 @@ impl Linear {
         })
     }
 
+    /// The layers' outputs side by side: one layer whose weight stacks theirs (`[sum out, in]`)
+    /// and whose output is their outputs concatenated over the last dimension. All must have
+    /// the same input width; a missing bias counts as zeros.
+    pub fn stacked(parts: &[&Linear]) -> Result<Self> {
+        let weights: Vec<&Tensor> = parts.iter().map(|l| &l.weight).collect();
+        let weight = Tensor::cat(&weights, 0)?;
+        let biases = parts
+            .iter()
+            .map(|l| match &l.bias {
+                Some(b) => Ok(b.clone()),
+                None => Tensor::zeros(l.weight.dim(0)?, l.weight.dtype(), l.weight.device()),
+            })
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Linear {
+            weight,
+            bias: Some(Tensor::cat(&biases, 0)?),
+            packed: None,
+        })
+    }
+
     /// Builds a layer from tensors.
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
         Linear {

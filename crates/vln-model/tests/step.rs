@@ -69,6 +69,11 @@ fn cand_inputs(ep: &Episode) -> Vec<CandidateInput<'_>> {
 fn check_against_naive(update: StateUpdate) {
     let cfg = tiny_config(update);
     let nav = tiny_navigator(&cfg, 7);
+    // Where the packed kernel runs, every layer projects q/k/v in one fused product: the
+    // comparison below then covers that path.
+    if vln_model::kernels::PackedLinear::supported() {
+        assert!(nav.model().layers().iter().all(|l| l.has_fused_qkv()));
+    }
     let w = NaiveWeights::from_tensors(nav.tensors(), |k| k.to_string());
     let naive = Naive { w: &w, cfg: &cfg };
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(11);

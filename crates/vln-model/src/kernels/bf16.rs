@@ -183,7 +183,11 @@ impl Drop for ScratchGuard {
         if let Some(v) = self.0.take() {
             SCRATCH.with(|s| {
                 let old = s.take();
-                s.set(if old.capacity() > v.capacity() { old } else { v });
+                s.set(if old.capacity() > v.capacity() {
+                    old
+                } else {
+                    v
+                });
             });
         }
     }
