@@ -89,10 +89,30 @@ pub struct LoadSummary {
 
 #[derive(Default)]
 struct Tally {
-    latencies: Vec<Duration>,
+    /// (reply time, latency) of every step that got a reply.
+    steps: Vec<(Instant, Duration)>,
     episodes: usize,
     errors: BTreeMap<String, usize>,
-    measure_start: Option<Instant>,
+}
+
+/// The measured part of a run: the first `warmup` replies (in arrival order, whatever episode
+/// they belong to) are left out, and the window starts when the last of them arrived (at
+/// `started` without warm-up). Returns the window's start and the latencies in it.
+fn measured_window(
+    steps: &[(Instant, Duration)],
+    warmup: usize,
+    started: Instant,
+) -> (Instant, Vec<Duration>) {
+    let mut by_time: Vec<(Instant, Duration)> = steps.to_vec();
+    by_time.sort_by_key(|s| s.0);
+    if warmup == 0 {
+        return (started, by_time.into_iter().map(|s| s.1).collect());
+    }
+    let from = by_time
+        .get(warmup.min(by_time.len()).saturating_sub(1))
+        .map_or(started, |s| s.0);
+    let kept = by_time.into_iter().skip(warmup).map(|s| s.1).collect();
+    (from, kept)
 }
 
 /// Runs the load test.
@@ -127,12 +147,8 @@ pub async fn load(
         let episodes: Vec<vln_env::Episode> = episodes.to_vec();
         let (next_episode, steps_started, tally) =
             (next_episode.clone(), steps_started.clone(), tally.clone());
-        let (max_steps, transport, warmup, ignore_stop) = (
-            args.max_steps,
-            args.transport,
-            args.warmup,
-            args.ignore_stop,
-        );
+        let (max_steps, transport, ignore_stop) =
+            (args.max_steps, args.transport, args.ignore_stop);
         workers.push(tokio::spawn(async move {
             loop {
                 if deadline.is_some_and(|d| Instant::now() >= d)
@@ -148,7 +164,7 @@ pub async fn load(
                             .max(1),
                     )
                 });
-                let before = steps_started.fetch_add(budget, Ordering::SeqCst);
+                steps_started.fetch_add(budget, Ordering::SeqCst);
                 let options = rpc::RunOptions {
                     max_steps: budget,
                     transport,
@@ -163,12 +179,8 @@ pub async fn load(
                         // Give back the unused budget (the episode stopped early).
                         steps_started.fetch_sub(budget - run.steps.len(), Ordering::SeqCst);
                         t.episodes += 1;
-                        for (i, l) in run.step_latencies.into_iter().enumerate() {
-                            if before + i >= warmup {
-                                t.measure_start.get_or_insert_with(Instant::now);
-                                t.latencies.push(l);
-                            }
-                        }
+                        t.steps
+                            .extend(run.step_ends.into_iter().zip(run.step_latencies));
                     }
                     Err(e) => {
                         let code = e
@@ -186,13 +198,8 @@ pub async fn load(
     }
     let end = Instant::now();
     let t = tally.lock().await;
-    let measured_from = if args.warmup == 0 {
-        started
-    } else {
-        t.measure_start.unwrap_or(started)
-    };
+    let (measured_from, mut sorted) = measured_window(&t.steps, args.warmup, started);
     let total = end.saturating_duration_since(measured_from);
-    let mut sorted = t.latencies.clone();
     sorted.sort();
     let ms = |d: Duration| d.as_secs_f64() * 1e3;
     let latency_ms = [10.0, 25.0, 50.0, 75.0, 90.0, 95.0, 99.0]
@@ -278,4 +285,33 @@ pub async fn run(args: &LoadArgs) -> Result<()> {
         write!(out, "{}", format_summary(&summary)).map_err(io)?;
     }
     Ok(())
+}
+
+#[cfg(test)]
+mod window_tests {
+    use super::*;
+
+    #[test]
+    fn warmup_drops_the_first_replies_by_arrival_and_starts_the_window_at_the_last_of_them() {
+        let t0 = Instant::now();
+        let at = |ms: u64| t0 + Duration::from_millis(ms);
+        let lat = |ms: u64| Duration::from_millis(ms);
+        // Two episodes' steps, reported out of arrival order (episode by episode).
+        let steps = vec![
+            (at(10), lat(10)),
+            (at(40), lat(30)),
+            (at(70), lat(30)),
+            (at(20), lat(20)),
+            (at(50), lat(30)),
+        ];
+        let (from, kept) = measured_window(&steps, 2, t0);
+        assert_eq!(from, at(20));
+        let mut kept = kept;
+        kept.sort();
+        assert_eq!(kept, vec![lat(30), lat(30), lat(30)]);
+        let (from, kept) = measured_window(&steps, 0, t0);
+        assert_eq!((from, kept.len()), (t0, 5));
+        // More warm-up than replies: nothing measured.
+        assert!(measured_window(&steps, 9, t0).1.is_empty());
+    }
 }

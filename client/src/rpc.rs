@@ -86,6 +86,8 @@ pub struct EpisodeRun {
     pub steps: Vec<StepResponse>,
     /// Round-trip time of every Step.
     pub step_latencies: Vec<Duration>,
+    /// When each Step's reply arrived.
+    pub step_ends: Vec<Instant>,
     /// True when the agent chose STOP (false: it hit the step limit).
     pub stopped: bool,
 }
@@ -188,6 +190,7 @@ pub async fn run_episode_with(
     };
     let mut steps = Vec::new();
     let mut latencies = Vec::new();
+    let mut ends = Vec::new();
     match transport {
         Transport::Unary => {
             let request = if episode_id.is_empty() {
@@ -218,6 +221,7 @@ pub async fn run_episode_with(
                         })?
                         .into_inner();
                     latencies.push(t.elapsed());
+                    ends.push(Instant::now());
                     let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
                     steps.push(reply);
                     if walker.apply(action)? {
@@ -295,6 +299,7 @@ pub async fn run_episode_with(
                     }
                 };
                 latencies.push(t.elapsed());
+                ends.push(Instant::now());
                 let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
                 steps.push(reply);
                 if walker.apply(action)? {
@@ -311,6 +316,7 @@ pub async fn run_episode_with(
         stopped: walker.stopped(),
         steps,
         step_latencies: latencies,
+        step_ends: ends,
     })
 }
 

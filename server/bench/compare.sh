@@ -17,7 +17,7 @@
 # start of each gRPC level (the warm-up counts against SECONDS: lower it for a large model).
 # VLN_BENCH_IGNORE_STOP=1 passes --ignore-stop to both halves (an untrained model STOPs at
 # once; with it every episode runs its 15 steps); VLN_PRECISION (f32, bf16, auto) applies to
-# both halves too.
+# both halves too. VLN_BENCH_CONCURRENCY (default "1 16 64") sets the gRPC levels.
 # Client and server share the machine's cores, as they would in any
 # single-machine loopback run; read the figures with that in mind.
 set -euo pipefail
@@ -28,6 +28,7 @@ PORT="${VLN_BENCH_PORT:-50152}"
 BATCHES="${VLN_BENCH_BATCHES:-1,4,16,64}"
 WARMUP_PER_EPISODE="${VLN_BENCH_WARMUP:-4}"
 WORLD=".cache/bench-2048"
+LEVELS="${VLN_BENCH_CONCURRENCY:-1 16 64}" # gRPC levels; must include 1 and 64
 IGNORE_STOP=""
 if [ "${VLN_BENCH_IGNORE_STOP:-0}" = 1 ]; then IGNORE_STOP="--ignore-stop"; fi
 case "$MODEL" in /*) MODEL_ABS="$MODEL" ;; *) MODEL_ABS="$PWD/$MODEL" ;; esac
@@ -59,7 +60,7 @@ for _ in $(seq 1 300); do
   fi
   sleep 0.2
 done
-for C in 1 16 64; do
+for C in $LEVELS; do
   echo "== gRPC, concurrency $C, ${SECS}s"
   "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \
     --features "$WORLD/features.f16.store" --concurrency "$C" --warmup $((C * WARMUP_PER_EPISODE)) \
@@ -87,7 +88,7 @@ echo "model: $MODEL, ${SECS}s per level; in-process = Backend::step_batch at bat
 echo
 echo "| episodes | gRPC steps/s | gRPC p50 | gRPC p99 | in-process B=episodes steps/s | in-process per-call p50 | gRPC / in-process (same B) | gRPC / best in-process |"
 echo "|---:|---:|---:|---:|---:|---:|---:|---:|"
-for C in 1 16 64; do
+for C in $LEVELS; do
   f="$OUTDIR/grpc-$C.json"
   g=$(num "$f" requests_per_s); p50=$(num "$f" p50); p99=$(num "$f" p99)
   s=$(inproc "$C" steps_per_s); sl=$(inproc "$C" steps_per_s_with_language); ip50=$(inproc "$C" p50_ms)
