@@ -73,7 +73,7 @@ unsafe fn gelu_chunk_avx2(src: &[f32], dst: &mut [f32]) {
 pub fn gelu_slice(src: &[f32], dst: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     let (wide, avx2) = (
-        std::arch::is_x86_feature_detected!("avx512f"),
+        crate::cpu_features::CpuFeatures::get().avx512f,
         std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
     );
     dst.par_chunks_mut(16 * 1024)

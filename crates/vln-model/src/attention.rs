@@ -116,10 +116,11 @@ pub enum AttentionKernel {
 }
 
 impl AttentionKernel {
-    /// The fastest kernel this CPU runs for `head_size`.
+    /// The fastest kernel this CPU runs for `head_size` (AVX-512F as `CpuFeatures` reports it,
+    /// so `VLN_MODEL_DISABLE_CPU_FEATURES=avx512f` selects the plain kernel).
     pub fn best(head_size: usize) -> AttentionKernel {
         #[cfg(target_arch = "x86_64")]
-        if std::arch::is_x86_feature_detected!("avx512f")
+        if crate::cpu_features::CpuFeatures::get().avx512f
             && head_size.is_multiple_of(16)
             && (16..=64).contains(&head_size)
         {
