@@ -121,6 +121,19 @@ impl Trainable {
         Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
     }
 
+    /// The trained variables with their names, sorted by name.
+    pub fn named_vars(&self) -> Result<Vec<(String, Var)>> {
+        let data = self
+            .varmap
+            .data()
+            .lock()
+            .map_err(|_| TrainError::Config("poisoned variable map".into()))?;
+        let mut named: Vec<(String, Var)> =
+            data.iter().map(|(k, v)| (k.clone(), v.clone())).collect();
+        named.sort_by(|a, b| a.0.cmp(&b.0));
+        Ok(named)
+    }
+
     /// Copies of the current weights.
     pub fn tensors(&self) -> Result<HashMap<String, Tensor>> {
         let data = self

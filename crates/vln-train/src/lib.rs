@@ -9,6 +9,7 @@
 //! * [`trainer`] runs the loop (AdamW, schedule, clipping from [`optim`]), evaluates with [`eval`],
 //!   writes checkpoints through [`checkpoint`] and curves through [`curves`].
 
+pub mod adamw;
 pub mod checkpoint;
 pub mod config;
 pub mod curves;

@@ -6,8 +6,8 @@ use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
+use crate::adamw::{AdamW, ParamsAdamW, OPTIMIZER_STATE_FILE};
 use candle_core::Tensor;
-use candle_nn::{AdamW, Optimizer, ParamsAdamW};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
@@ -46,6 +46,8 @@ pub struct Prepared {
     pub state: Option<TrainerState>,
     /// How it was initialised (for the metadata).
     pub initialisation: String,
+    /// The optimizer state saved beside the resumed checkpoint, when there is one.
+    pub optimizer_state: Option<std::path::PathBuf>,
 }
 
 /// Builds the starting model.
@@ -91,10 +93,15 @@ pub fn prepare(init: &Init, model_config: &ModelConfig, seed: u64) -> Result<Pre
             config.vocab_size
         )));
     }
+    let optimizer_state = match init {
+        Init::Resume(dir, _) => Some(dir.join(OPTIMIZER_STATE_FILE)).filter(|p| p.is_file()),
+        _ => None,
+    };
     Ok(Prepared {
         trainable: Trainable::new(config, tokenizer, tensors)?,
         state,
         initialisation,
+        optimizer_state,
     })
 }
 
@@ -375,6 +382,7 @@ pub fn train(
         trainable: t,
         state,
         initialisation,
+        optimizer_state,
     } = prepared;
     data.check_feature_dim(t.config.visual_feature_size)?;
     std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;
@@ -383,13 +391,21 @@ pub fn train(
     let selection = data.selection_split();
     let vars = t.vars()?;
     let mut opt = AdamW::new(
-        vars.clone(),
+        t.named_vars()?,
         ParamsAdamW {
             lr: cfg.learning_rate,
             weight_decay: cfg.weight_decay,
             ..ParamsAdamW::default()
         },
     )?;
+    match (&optimizer_state, &state) {
+        (Some(path), _) => opt.load(path)?,
+        (None, Some(_)) => eprintln!(
+            "note: the resumed checkpoint has no {OPTIMIZER_STATE_FILE}; AdamW's moments start \
+             from zero"
+        ),
+        (None, None) => {}
+    }
     let mut state = state.unwrap_or(TrainerState {
         iteration: 0,
         episodes: 0,
@@ -587,12 +603,9 @@ pub fn train(
                     best_evals = evals.clone();
                 }
                 let meta = metadata(opts, data, cfg, &initialisation, &state, &evals);
-                t.save(
-                    &opts.run_dir.join("last"),
-                    &meta,
-                    StoragePrecision::F32,
-                    Some(&state),
-                )?;
+                let last = opts.run_dir.join("last");
+                t.save(&last, &meta, StoragePrecision::F32, Some(&state))?;
+                opt.save(&last.join(OPTIMIZER_STATE_FILE))?;
                 timings.evaluation += clock.elapsed().as_secs_f64();
                 last_eval_iteration = Some(state.iteration);
             }

@@ -310,3 +310,41 @@ fn the_frozen_view_sees_every_optimiser_update() {
         assert!((x - y).abs() < 1e-4, "frozen view is stale: {x} vs {y}");
     }
 }
+
+#[test]
+fn resume_continues_bit_for_bit_with_the_optimizer_state() {
+    let data = small_world();
+    let weights = |dir: &std::path::Path| {
+        let t = candle_core::safetensors::load(
+            dir.join("run/last/model.safetensors"),
+            &candle_core::Device::Cpu,
+        )
+        .unwrap();
+        let mut names: Vec<_> = t.keys().cloned().collect();
+        names.sort();
+        names
+            .iter()
+            .map(|n| t[n].flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect::<Vec<_>>()
+    };
+    let mut cfg = quick_config(4);
+    cfg.eval_every = 2;
+    cfg.eval_episodes = 4;
+    // Uninterrupted: 4 iterations.
+    let straight = tempfile::tempdir().unwrap();
+    let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 5).unwrap();
+    train(prepared, data, &cfg, &run_options(straight.path(), 1)).unwrap();
+    // 2 iterations, then resumed from last/ (weights, trainer state, AdamW state) to 4.
+    let split = tempfile::tempdir().unwrap();
+    let opts = run_options(split.path(), 1);
+    let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 5).unwrap();
+    cfg.iterations = 2;
+    train(prepared, data, &cfg, &opts).unwrap();
+    let last = opts.run_dir.join("last");
+    assert!(last.join(vln_train::adamw::OPTIMIZER_STATE_FILE).is_file());
+    let resumed = prepare(&Init::Resume(last, None), &ModelConfig::default(), 5).unwrap();
+    assert!(resumed.optimizer_state.is_some());
+    cfg.iterations = 4;
+    train(resumed, data, &cfg, &opts).unwrap();
+    assert_eq!(weights(split.path()), weights(straight.path()));
+}
