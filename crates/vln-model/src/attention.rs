@@ -27,6 +27,20 @@ pub struct CrossShapes {
     pub heads: usize,
     /// Head size.
     pub head_size: usize,
+    /// Whether the queries also attend to their own keys/values (`k`, `v`): the step pass.
+    /// Without (the language pass's self-attention) only the "language" keys are attended to.
+    pub own_keys: bool,
+}
+
+impl CrossShapes {
+    /// Own keys per episode: `queries`, or 0 without own keys.
+    pub fn own(&self) -> usize {
+        if self.own_keys {
+            self.queries
+        } else {
+            0
+        }
+    }
 }
 
 /// The contiguous f32 data of a CPU tensor's storage (from `Tensor::storage_and_layout`).
@@ -79,11 +93,8 @@ impl CrossInputs<'_> {
         } else {
             (rows - 1) * self.own_stride + h_all
         };
-        if self.own_stride < h_all
-            || self.q.len() < need
-            || self.k.len() < need
-            || self.v.len() < need
-        {
+        let own_ok = !s.own_keys || (self.k.len() >= need && self.v.len() >= need);
+        if self.own_stride < h_all || self.q.len() < need || !own_ok {
             candle_core::bail!("fused attention: query/key/value sizes do not match the shapes");
         }
         if self.keys_t.len() != s.batch
@@ -98,7 +109,7 @@ impl CrossInputs<'_> {
             }
         }
         if self.language_mask.len() != s.batch * s.language
-            || self.own_mask.len() != s.batch * s.queries
+            || self.own_mask.len() != s.batch * s.own()
         {
             candle_core::bail!("fused attention: mask sizes do not match the shapes");
         }
@@ -157,7 +168,7 @@ pub fn cross_attention_with(
         kernel
     };
     let h_all = s.heads * s.head_size;
-    let width = s.language + s.queries;
+    let width = s.language + s.own();
     let mut ctx = vec![0f32; s.batch * s.queries * h_all];
     let mut state_scores = vec![0f32; s.batch * s.heads * width];
     let ctx_ptr = SendPtr(ctx.as_mut_ptr());
@@ -195,11 +206,12 @@ unsafe fn head_plain(
     let (nq, nt, hd) = (s.queries, s.language, s.head_size);
     let tb = x.language_len[b];
     let h_all = s.heads * hd;
-    let width = nt + nq;
+    let no = s.own();
+    let width = nt + no;
     let kt = &x.keys_t[b][h * hd * tb..(h + 1) * hd * tb];
     let vl = &x.values[b][h * tb * hd..(h + 1) * tb * hd];
     let lmask = &x.language_mask[b * nt..(b + 1) * nt];
-    let omask = &x.own_mask[b * nq..(b + 1) * nq];
+    let omask = &x.own_mask[b * no..(b + 1) * no];
     // This head's slice of row `r` of the queries/keys/values.
     let st = x.own_stride;
     let row = |r: usize| (b * nq + r) * st + h * hd..(b * nq + r) * st + (h + 1) * hd;
@@ -338,11 +350,12 @@ mod avx512 {
         let (nq, nt, hd) = (s.queries, s.language, s.head_size);
         let tb = x.language_len[b];
         let h_all = s.heads * hd;
-        let width = nt + nq;
+        let no = s.own();
+        let width = nt + no;
         let kt = x.keys_t[b].as_ptr().add(h * hd * tb);
         let vl = x.values[b].as_ptr().add(h * tb * hd);
         let lmask = x.language_mask.as_ptr().add(b * nt);
-        let omask = &x.own_mask[b * nq..(b + 1) * nq];
+        let omask = &x.own_mask[b * no..(b + 1) * no];
         let st = x.own_stride;
         let row = |r: usize| (b * nq + r) * st + h * hd;
         let nq_pad = nq.div_ceil(RB) * RB;
@@ -437,7 +450,7 @@ mod avx512 {
                     }
                 }
             }
-            for u in 0..nq {
+            for u in 0..no {
                 let vrow = x.v.as_ptr().add(row(u));
                 let mut v = [_mm512_setzero_ps(); W];
                 for (w, vv) in v.iter_mut().enumerate() {
@@ -520,6 +533,7 @@ mod tests {
                 language,
                 heads,
                 head_size: hd,
+                own_keys: true,
             },
             lens: lens.to_vec(),
             q,
@@ -550,7 +564,8 @@ mod tests {
     fn naive(c: &Case, scale: f64) -> (Vec<f64>, Vec<f64>) {
         let s = c.s;
         let (nq, nt, hd, h_all) = (s.queries, s.language, s.head_size, s.heads * s.head_size);
-        let width = nt + nq;
+        let no = s.own();
+        let width = nt + no;
         let mut ctx = vec![0f64; s.batch * nq * h_all];
         let mut state = vec![0f64; s.batch * s.heads * width];
         for b in 0..s.batch {
@@ -578,7 +593,7 @@ mod tests {
                         let m = if t < nt {
                             c.lmask[b * nt + t]
                         } else {
-                            c.omask[b * nq + t - nt]
+                            c.omask[b * no + t - nt]
                         };
                         *o = dot * scale + m as f64;
                     }
@@ -628,6 +643,28 @@ mod tests {
             (2, 24, 3, vec![6, 9]), // not a multiple of 16: Avx512 falls back to Plain
         ] {
             let c = case(heads, hd, nq, &lens, hd as u64);
+            let scale = 1.0 / (hd as f64).sqrt();
+            let (want_ctx, want_sc) = naive(&c, scale);
+            for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
+                let (ctx, sc) = cross_attention_with(&inputs(&c), c.s, scale as f32, kernel)
+                    .expect("valid inputs");
+                let (ec, es) = (worst(&ctx, &want_ctx), worst(&sc, &want_sc));
+                assert!(
+                    ec < 2e-5 && es < 2e-5,
+                    "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn without_own_keys_both_kernels_match_naive_self_attention() {
+        // The language pass: every token queries the tokens (here the "language" keys) only.
+        for (heads, hd, lens) in [(2, 16, vec![11, 5]), (12, 64, vec![80]), (3, 32, vec![33])] {
+            let t = lens.iter().copied().max().unwrap_or(0);
+            let mut c = case(heads, hd, t, &lens, 3);
+            c.s.own_keys = false;
+            c.omask.clear();
             let scale = 1.0 / (hd as f64).sqrt();
             let (want_ctx, want_sc) = naive(&c, scale);
             for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {

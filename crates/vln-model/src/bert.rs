@@ -239,6 +239,9 @@ impl BertLayer {
     /// Full self-attention layer (language pass). `x`: `[B, T, H]`; `mask`: additive
     /// `[B, 1, 1, T]` (0 or -10000).
     pub fn forward(&self, x: &Tensor, mask: &Tensor, mode: Mode) -> Result<Tensor> {
+        if !mode.differentiable && !mode.dropout && x.device().is_cpu() {
+            return self.forward_fused(x, mask);
+        }
         let (q, k, v) = self.project_qkv(x, mode)?;
         let q = self.split_heads(&q.contiguous()?)?;
         let k = self.split_heads(&k.contiguous()?)?;
@@ -248,6 +251,70 @@ impl BertLayer {
         let probs = dropout(&probs, self.attention_dropout, mode)?;
         let context = self.merge_heads(&probs.matmul(&v)?)?;
         self.finish(&context, x, mode)
+    }
+
+    /// No-grad language-pass layer: the self-attention runs on the fused attention kernels of
+    /// [`crate::attention`] (every token's query over the tokens' keys, no own part), reading
+    /// the queries straight from the fused q/k/v product.
+    fn forward_fused(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
+        use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
+        let (b, t, h_all) = x.dims3()?;
+        let (heads, hd) = (self.heads, self.head_size);
+        let (queries, stride, k, v) = match &self.fused_qkv {
+            Some(f) => {
+                let y = f.forward(x)?.contiguous()?;
+                let (k, v) = (y.narrow(2, h_all, h_all)?, y.narrow(2, 2 * h_all, h_all)?);
+                (y, 3 * h_all, k, v)
+            }
+            None => (
+                self.query.forward(x)?.contiguous()?,
+                h_all,
+                self.key.forward(x)?,
+                self.value.forward(x)?,
+            ),
+        };
+        // Keys transposed per head `[B, heads, hd, T]`, values `[B, heads, T, hd]`.
+        let kt = k
+            .contiguous()?
+            .reshape((b, t, heads, hd))?
+            .permute((0, 2, 3, 1))?
+            .contiguous()?;
+        let vl = v
+            .contiguous()?
+            .reshape((b, t, heads, hd))?
+            .transpose(1, 2)?
+            .contiguous()?;
+        let lm = mask.reshape((b, t))?.contiguous()?;
+        let shapes = CrossShapes {
+            batch: b,
+            queries: t,
+            language: t,
+            heads,
+            head_size: hd,
+            own_keys: false,
+        };
+        let ctx = {
+            let (gq, lq) = queries.storage_and_layout();
+            let (gk, lk) = kt.storage_and_layout();
+            let (gv, lv) = vl.storage_and_layout();
+            let (gm, lmm) = lm.storage_and_layout();
+            let (ks, vs) = (f32_slice(&gk, lk)?, f32_slice(&gv, lv)?);
+            let per = h_all * t;
+            let inputs = CrossInputs {
+                q: f32_slice(&gq, lq)?,
+                k: &[],
+                v: &[],
+                own_stride: stride,
+                keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
+                values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
+                language_len: vec![t; b],
+                language_mask: f32_slice(&gm, lmm)?,
+                own_mask: &[],
+            };
+            cross_attention(&inputs, shapes, self.scale() as f32)?.0
+        };
+        let context = Tensor::from_vec(ctx, (b, t, h_all), x.device())?;
+        self.finish(&context, x, Mode::INFERENCE)
     }
 
     /// Key/value projections of language rows `[B, T', H]`, cached for the whole episode.
@@ -367,6 +434,7 @@ impl BertLayer {
             language: nt,
             heads: self.heads,
             head_size: self.head_size,
+            own_keys: true,
         };
         let scale = self.scale() as f32;
         let (ctx, scores) = {
