@@ -633,6 +633,22 @@ mod tests {
             .fold(0.0, f64::max)
     }
 
+    /// Both kernels against [`naive`] on one case, within 2e-5 (relative to 1 + |value|).
+    fn both_kernels_match_naive(c: &Case) {
+        let hd = c.s.head_size;
+        let scale = 1.0 / (hd as f64).sqrt();
+        let (want_ctx, want_sc) = naive(c, scale);
+        for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
+            let (ctx, sc) =
+                cross_attention_with(&inputs(c), c.s, scale as f32, kernel).expect("valid inputs");
+            let (ec, es) = (worst(&ctx, &want_ctx), worst(&sc, &want_sc));
+            assert!(
+                ec < 2e-5 && es < 2e-5,
+                "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
+            );
+        }
+    }
+
     #[test]
     fn both_kernels_match_naive_attention_over_uneven_caches() {
         for (heads, hd, nq, lens) in [
@@ -643,17 +659,7 @@ mod tests {
             (2, 24, 3, vec![6, 9]), // not a multiple of 16: Avx512 falls back to Plain
         ] {
             let c = case(heads, hd, nq, &lens, hd as u64);
-            let scale = 1.0 / (hd as f64).sqrt();
-            let (want_ctx, want_sc) = naive(&c, scale);
-            for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
-                let (ctx, sc) = cross_attention_with(&inputs(&c), c.s, scale as f32, kernel)
-                    .expect("valid inputs");
-                let (ec, es) = (worst(&ctx, &want_ctx), worst(&sc, &want_sc));
-                assert!(
-                    ec < 2e-5 && es < 2e-5,
-                    "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
-                );
-            }
+            both_kernels_match_naive(&c);
         }
     }
 
@@ -665,17 +671,7 @@ mod tests {
             let mut c = case(heads, hd, t, &lens, 3);
             c.s.own_keys = false;
             c.omask.clear();
-            let scale = 1.0 / (hd as f64).sqrt();
-            let (want_ctx, want_sc) = naive(&c, scale);
-            for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
-                let (ctx, sc) = cross_attention_with(&inputs(&c), c.s, scale as f32, kernel)
-                    .expect("valid inputs");
-                let (ec, es) = (worst(&ctx, &want_ctx), worst(&sc, &want_sc));
-                assert!(
-                    ec < 2e-5 && es < 2e-5,
-                    "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
-                );
-            }
+            both_kernels_match_naive(&c);
         }
     }
 
