@@ -11,8 +11,11 @@ OUT=.cache/ablations
 ITER=${ABLATION_ITERATIONS:-300}
 SEED=${ABLATION_SEED:-0}
 MINILM=${VLN_MINILM_DIR:-.cache/all-MiniLM-L6-v2}
-COMMON=(--small --iterations "$ITER" --batch-size 16 --lr 1e-3 --warmup 20 --eval-every 50
+COMMON=(--small --iterations "$ITER" --batch-size 16 --warmup 20 --eval-every 50
         --seed "$SEED" --no-progress --log-every 25)
+LR=(--lr 1e-3)
+# The init group also runs at 1e-4 (a pre-trained stream loses what it knows at 1e-3).
+INIT_LRS=${ABLATION_INIT_LRS:-"1e-3 1e-4"}
 SMALL_MODEL=(--hidden-size 64 --layers 2 --heads 2 --intermediate-size 128)
 # The MiniLM shape (hidden 384, 6 layers, 12 heads), for init vs scratch at equal size.
 MINILM_SHAPE=(--hidden-size 384 --layers 6 --heads 12 --intermediate-size 1536)
@@ -29,13 +32,18 @@ mkdir -p "$OUT"
 for g in "${groups[@]}"; do
   case $g in
     state)
-      for s in gru direct none; do train "state-$s" "${SMALL_MODEL[@]}" --state-update "$s"; done ;;
+      for s in gru direct none; do
+        train "state-$s" "${LR[@]}" "${SMALL_MODEL[@]}" --state-update "$s"
+      done ;;
     training)
-      for m in il rl il+rl; do train "mode-${m/+/-}" "${SMALL_MODEL[@]}" --mode "$m"; done ;;
+      for m in il rl il+rl; do train "mode-${m/+/-}" "${LR[@]}" "${SMALL_MODEL[@]}" --mode "$m"; done ;;
     init)
-      for f in 1.0 0.1; do
-        train "init-minilm-$f" --init-language "$MINILM" --train-fraction "$f"
-        train "scratch-minilm-shape-$f" "${MINILM_SHAPE[@]}" --train-fraction "$f"
+      for lr in $INIT_LRS; do
+        suffix=""; [ "$lr" = 1e-3 ] || suffix="-lr$lr"
+        for f in 1.0 0.1; do
+          train "init-minilm-$f$suffix" --lr "$lr" --init-language "$MINILM" --train-fraction "$f"
+          train "scratch-minilm-shape-$f$suffix" --lr "$lr" "${MINILM_SHAPE[@]}" --train-fraction "$f"
+        done
       done ;;
     *) echo "unknown group $g (state, training, init)" >&2; exit 2 ;;
   esac
