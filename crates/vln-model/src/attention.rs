@@ -189,6 +189,56 @@ pub fn cross_attention_with(
     Ok((ctx, state_scores))
 }
 
+/// One (episode, head)'s slices and sizes, as both kernels read them.
+struct HeadView<'a> {
+    b: usize,
+    h: usize,
+    /// This episode's language length `T_b`.
+    tb: usize,
+    /// Own keys per episode.
+    no: usize,
+    /// Width of a score row: language positions, then own keys.
+    width: usize,
+    /// Transposed language keys `[hd, T_b]` of this head.
+    kt: &'a [f32],
+    /// Language values `[T_b, hd]` of this head.
+    vl: &'a [f32],
+    /// Additive language mask `[T]` of this episode.
+    lmask: &'a [f32],
+    /// Additive own mask `[no]` of this episode.
+    omask: &'a [f32],
+}
+
+impl<'a> HeadView<'a> {
+    fn new(x: &'a CrossInputs<'_>, s: CrossShapes, bh: usize) -> Self {
+        let (b, h) = (bh / s.heads, bh % s.heads);
+        let (nt, hd) = (s.language, s.head_size);
+        let tb = x.language_len[b];
+        let no = s.own();
+        HeadView {
+            b,
+            h,
+            tb,
+            no,
+            width: nt + no,
+            kt: &x.keys_t[b][h * hd * tb..(h + 1) * hd * tb],
+            vl: &x.values[b][h * tb * hd..(h + 1) * tb * hd],
+            lmask: &x.language_mask[b * nt..(b + 1) * nt],
+            omask: &x.own_mask[b * no..(b + 1) * no],
+        }
+    }
+
+    /// Offset of this head's slice of row `r` of the queries/keys/values.
+    fn row(&self, x: &CrossInputs<'_>, s: CrossShapes, r: usize) -> usize {
+        (self.b * s.queries + r) * x.own_stride + self.h * s.head_size
+    }
+
+    /// Offset of this head's slice of row `r` of the context output (heads merged).
+    fn ctx_row(&self, s: CrossShapes, r: usize) -> usize {
+        (self.b * s.queries + r) * s.heads * s.head_size + self.h * s.head_size
+    }
+}
+
 /// One (episode, head), one query row at a time: scores, softmax and context.
 ///
 /// # Safety
@@ -202,19 +252,18 @@ unsafe fn head_plain(
     ctx: *mut f32,
     sc: *mut f32,
 ) {
-    let (b, h) = (bh / s.heads, bh % s.heads);
+    let view = HeadView::new(x, s, bh);
     let (nq, nt, hd) = (s.queries, s.language, s.head_size);
-    let tb = x.language_len[b];
-    let h_all = s.heads * hd;
-    let no = s.own();
-    let width = nt + no;
-    let kt = &x.keys_t[b][h * hd * tb..(h + 1) * hd * tb];
-    let vl = &x.values[b][h * tb * hd..(h + 1) * tb * hd];
-    let lmask = &x.language_mask[b * nt..(b + 1) * nt];
-    let omask = &x.own_mask[b * no..(b + 1) * no];
-    // This head's slice of row `r` of the queries/keys/values.
-    let st = x.own_stride;
-    let row = |r: usize| (b * nq + r) * st + h * hd..(b * nq + r) * st + (h + 1) * hd;
+    let HeadView {
+        tb,
+        width,
+        kt,
+        vl,
+        lmask,
+        omask,
+        ..
+    } = view;
+    let row = |r: usize| view.row(x, s, r)..view.row(x, s, r) + hd;
     let mut scores = vec![0f32; width];
     let mut acc = vec![0f32; hd];
     for r in 0..nq {
@@ -258,7 +307,7 @@ unsafe fn head_plain(
                 *a += p * v;
             }
         }
-        let out = ctx.add((b * nq + r) * h_all + h * hd);
+        let out = ctx.add(view.ctx_row(s, r));
         for (j, a) in acc.iter().enumerate() {
             *out.add(j) = a * inv;
         }
@@ -267,7 +316,7 @@ unsafe fn head_plain(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{CrossInputs, CrossShapes};
+    use super::{CrossInputs, CrossShapes, HeadView};
     use std::arch::x86_64::*;
 
     /// Query rows per pass.
@@ -346,18 +395,17 @@ mod avx512 {
         ctx: *mut f32,
         sc: *mut f32,
     ) {
-        let (b, h) = (bh / s.heads, bh % s.heads);
+        let view = HeadView::new(x, s, bh);
         let (nq, nt, hd) = (s.queries, s.language, s.head_size);
-        let tb = x.language_len[b];
-        let h_all = s.heads * hd;
-        let no = s.own();
-        let width = nt + no;
-        let kt = x.keys_t[b].as_ptr().add(h * hd * tb);
-        let vl = x.values[b].as_ptr().add(h * tb * hd);
-        let lmask = x.language_mask.as_ptr().add(b * nt);
-        let omask = &x.own_mask[b * no..(b + 1) * no];
-        let st = x.own_stride;
-        let row = |r: usize| (b * nq + r) * st + h * hd;
+        let HeadView {
+            tb,
+            no,
+            width,
+            omask,
+            ..
+        } = view;
+        let (kt, vl, lmask) = (view.kt.as_ptr(), view.vl.as_ptr(), view.lmask.as_ptr());
+        let row = |r: usize| view.row(x, s, r);
         let nq_pad = nq.div_ceil(RB) * RB;
         // Scaled query rows (zero rows up to a whole pass), then the scores / probabilities.
         let mut qs = vec![0f32; nq_pad * hd];
@@ -468,7 +516,7 @@ mod avx512 {
                 if r >= nq {
                     break;
                 }
-                let out = ctx.add((b * nq + r) * h_all + h * hd);
+                let out = ctx.add(view.ctx_row(s, r));
                 let sv = _mm512_set1_ps(inv[r]);
                 for (w, aw) in a.iter().enumerate() {
                     _mm512_storeu_ps(out.add(16 * w), _mm512_mul_ps(*aw, sv));

@@ -183,23 +183,21 @@ impl BertLayer {
         self.fused_qkv.is_some()
     }
 
-    /// Query, key and value `[B, T, H]` each: one fused product in no-grad inference when
-    /// packed, three otherwise.
-    fn project_qkv(&self, x: &Tensor, mode: Mode) -> Result<(Tensor, Tensor, Tensor)> {
-        if let (Some(f), false) = (&self.fused_qkv, mode.differentiable) {
-            let h = self.heads * self.head_size;
-            let y = f.forward(x)?;
-            return Ok((
-                y.narrow(2, 0, h)?,
-                y.narrow(2, h, h)?,
-                y.narrow(2, 2 * h, h)?,
-            ));
+    /// No-grad inference: query, key and value of `x` side by side, `[B, T, 3H]` contiguous
+    /// (rows 3H apart): one fused product when packed, three concatenated otherwise.
+    fn qkv_rows(&self, x: &Tensor) -> Result<Tensor> {
+        match &self.fused_qkv {
+            Some(f) => f.forward(x)?.contiguous(),
+            None => Tensor::cat(
+                &[
+                    self.query.forward(x)?,
+                    self.key.forward(x)?,
+                    self.value.forward(x)?,
+                ],
+                2,
+            )?
+            .contiguous(),
         }
-        Ok((
-            self.query.forward(x)?,
-            self.key.forward(x)?,
-            self.value.forward(x)?,
-        ))
     }
 
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
@@ -242,10 +240,9 @@ impl BertLayer {
         if !mode.differentiable && !mode.dropout && x.device().is_cpu() {
             return self.forward_fused(x, mask);
         }
-        let (q, k, v) = self.project_qkv(x, mode)?;
-        let q = self.split_heads(&q.contiguous()?)?;
-        let k = self.split_heads(&k.contiguous()?)?;
-        let v = self.split_heads(&v.contiguous()?)?;
+        let q = self.split_heads(&self.query.forward(x)?)?;
+        let k = self.split_heads(&self.key.forward(x)?)?;
+        let v = self.split_heads(&self.value.forward(x)?)?;
         let scores = (q.matmul(&k.t()?)? * self.scale())?.broadcast_add(mask)?;
         let probs = softmax_last(&scores, mode)?;
         let probs = dropout(&probs, self.attention_dropout, mode)?;
@@ -260,19 +257,11 @@ impl BertLayer {
         use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
         let (b, t, h_all) = x.dims3()?;
         let (heads, hd) = (self.heads, self.head_size);
-        let (queries, stride, k, v) = match &self.fused_qkv {
-            Some(f) => {
-                let y = f.forward(x)?.contiguous()?;
-                let (k, v) = (y.narrow(2, h_all, h_all)?, y.narrow(2, 2 * h_all, h_all)?);
-                (y, 3 * h_all, k, v)
-            }
-            None => (
-                self.query.forward(x)?.contiguous()?,
-                h_all,
-                self.key.forward(x)?,
-                self.value.forward(x)?,
-            ),
-        };
+        let queries = self.qkv_rows(x)?;
+        let (k, v) = (
+            queries.narrow(2, h_all, h_all)?,
+            queries.narrow(2, 2 * h_all, h_all)?,
+        );
         // Keys transposed per head `[B, heads, hd, T]`, values `[B, heads, T, hd]`.
         let kt = k
             .contiguous()?
@@ -304,7 +293,7 @@ impl BertLayer {
                 q: f32_slice(&gq, lq)?,
                 k: &[],
                 v: &[],
-                own_stride: stride,
+                own_stride: 3 * h_all,
                 keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
                 values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
                 language_len: vec![t; b],
@@ -404,20 +393,8 @@ impl BertLayer {
         use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
         let (b, nq, h_all) = hidden.dims3()?;
         let nt = language_mask.dim(D::Minus1)?;
-        // Either one fused [B, Q, 3H] product (rows 3H apart) or three [B, Q, H] ones.
-        let (q, k, v, own_stride) = match &self.fused_qkv {
-            Some(f) => {
-                let y = f.forward(hidden)?.contiguous()?;
-                (y.clone(), y.clone(), y, 3 * h_all)
-            }
-            None => (
-                self.query.forward(hidden)?.contiguous()?,
-                self.key.forward(hidden)?.contiguous()?,
-                self.value.forward(hidden)?.contiguous()?,
-                h_all,
-            ),
-        };
-        let fused = self.fused_qkv.is_some();
+        // Queries, keys and values as column blocks of one [B, Q, 3H] tensor.
+        let qkv = self.qkv_rows(hidden)?;
         let kts = parts
             .iter()
             .map(|p| p.keys_t.contiguous())
@@ -438,9 +415,7 @@ impl BertLayer {
         };
         let scale = self.scale() as f32;
         let (ctx, scores) = {
-            let (gq, lq) = q.storage_and_layout();
-            let (gk, lk) = k.storage_and_layout();
-            let (gv, lv) = v.storage_and_layout();
+            let (gq, lq) = qkv.storage_and_layout();
             let (glm, llm) = lm.storage_and_layout();
             let (gom, lom) = om.storage_and_layout();
             let kt_guards: Vec<_> = kts.iter().map(|t| t.storage_and_layout()).collect();
@@ -459,25 +434,12 @@ impl BertLayer {
                     lens.push(ti);
                 }
             }
-            let (qs, ks, vs) = (
-                f32_slice(&gq, lq)?,
-                f32_slice(&gk, lk)?,
-                f32_slice(&gv, lv)?,
-            );
-            let (qs, ks, vs) = if fused {
-                (
-                    qs,
-                    &ks[h_all.min(ks.len())..],
-                    &vs[(2 * h_all).min(vs.len())..],
-                )
-            } else {
-                (qs, ks, vs)
-            };
+            let rows = f32_slice(&gq, lq)?;
             let inputs = CrossInputs {
-                q: qs,
-                k: ks,
-                v: vs,
-                own_stride,
+                q: rows,
+                k: &rows[h_all.min(rows.len())..],
+                v: &rows[(2 * h_all).min(rows.len())..],
+                own_stride: 3 * h_all,
                 keys_t,
                 values,
                 language_len: lens,

@@ -49,8 +49,24 @@ impl LanguageBatch {
     /// Concatenates single- or multi-episode batches along the batch dimension, padding the
     /// language rows of shorter ones (padded rows are masked).
     pub fn concat(parts: &[&LanguageBatch]) -> Result<LanguageBatch> {
+        Self::join(parts, true)
+    }
+
+    /// Like [`Self::concat`] for the rows, masks and initial states, but without copying the
+    /// per-layer key/value caches (`kv` is left empty): the no-grad CPU step reads them in
+    /// place from `parts`, passed as [`StepBatch::language_parts`].
+    pub fn gather(parts: &[&LanguageBatch]) -> Result<LanguageBatch> {
+        Self::join(parts, false)
+    }
+
+    /// [`Self::concat`] (`with_kv`) or [`Self::gather`].
+    fn join(parts: &[&LanguageBatch], with_kv: bool) -> Result<LanguageBatch> {
         if parts.len() == 1 {
-            return Ok(parts[0].clone());
+            let mut one = parts[0].clone();
+            if !with_kv {
+                one.kv.clear();
+            }
+            return Ok(one);
         }
         let t_max = parts
             .iter()
@@ -76,7 +92,11 @@ impl LanguageBatch {
             .map(|p| pad(&p.valid, 1))
             .collect::<Result<Vec<_>>>()?;
         let init: Vec<&Tensor> = parts.iter().map(|p| &p.initial_state).collect();
-        let layers = parts.iter().map(|p| p.kv.len()).min().unwrap_or(0);
+        let layers = if with_kv {
+            parts.iter().map(|p| p.kv.len()).min().unwrap_or(0)
+        } else {
+            0
+        };
         let mut kv = Vec::with_capacity(layers);
         for l in 0..layers {
             let k = parts
@@ -100,26 +120,6 @@ impl LanguageBatch {
             initial_state: Tensor::cat(&init, 0)?,
             kv,
         })
-    }
-
-    /// Like [`Self::concat`] for the rows, masks and initial states, but without copying the
-    /// per-layer key/value caches (`kv` is left empty): the no-grad CPU step reads them in
-    /// place from `parts`, passed as [`StepBatch::language_parts`].
-    pub fn gather(parts: &[&LanguageBatch]) -> Result<LanguageBatch> {
-        if parts.len() == 1 {
-            let mut one = parts[0].clone();
-            one.kv.clear();
-            return Ok(one);
-        }
-        let stripped: Vec<LanguageBatch> = parts
-            .iter()
-            .map(|p| LanguageBatch {
-                kv: Vec::new(),
-                ..(*p).clone()
-            })
-            .collect();
-        let refs: Vec<&LanguageBatch> = stripped.iter().collect();
-        Self::concat(&refs)
     }
 }
 

@@ -71,7 +71,7 @@ fn check_against_naive(update: StateUpdate) {
     let nav = tiny_navigator(&cfg, 7);
     // Where the packed kernel runs, every layer projects q/k/v in one fused product: the
     // comparison below then covers that path.
-    if vln_model::kernels::PackedLinear::supported() {
+    if nav.model().is_packed() {
         assert!(nav.model().layers().iter().all(|l| l.has_fused_qkv()));
     }
     let w = NaiveWeights::from_tensors(nav.tensors(), |k| k.to_string());

@@ -111,14 +111,7 @@ impl Trainable {
 
     /// The variables, in a fixed (name) order.
     pub fn vars(&self) -> Result<Vec<Var>> {
-        let data = self
-            .varmap
-            .data()
-            .lock()
-            .map_err(|_| TrainError::Config("poisoned variable map".into()))?;
-        let mut named: Vec<(&String, &Var)> = data.iter().collect();
-        named.sort_by(|a, b| a.0.cmp(b.0));
-        Ok(named.into_iter().map(|(_, v)| v.clone()).collect())
+        Ok(self.named_vars()?.into_iter().map(|(_, v)| v).collect())
     }
 
     /// The trained variables with their names, sorted by name.
