@@ -156,6 +156,10 @@ pub struct TrainConfig {
     pub max_steps: usize,
     /// Dropout on the visual part of candidate features, drawn from the trainer's seeded RNG.
     pub feature_dropout: f64,
+    /// Environment dropout (EnvDrop): visual channels dropped for a whole episode, the same
+    /// mask at every step, drawn from the trainer's seeded RNG (0: off).
+    #[serde(default)]
+    pub env_dropout: f64,
     /// Also apply the model's own hidden/attention dropout (candle's unseeded RNG: training
     /// is then no longer bit-for-bit reproducible).
     pub model_dropout: bool,
@@ -200,6 +204,7 @@ impl Default for TrainConfig {
             grad_clip: 5.0,
             max_steps: 15,
             feature_dropout: 0.4,
+            env_dropout: 0.0,
             model_dropout: false,
             seed: 0,
             train_fraction: 1.0,
@@ -236,6 +241,12 @@ impl TrainConfig {
             return bad(format!(
                 "feature-dropout: expected a probability in [0, 1), got {}",
                 self.feature_dropout
+            ));
+        }
+        if !(0.0..1.0).contains(&self.env_dropout) {
+            return bad(format!(
+                "env-dropout: expected a probability in [0, 1), got {}",
+                self.env_dropout
             ));
         }
         if !(self.train_fraction > 0.0 && self.train_fraction <= 1.0) {
@@ -327,6 +338,12 @@ mod tests {
         };
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("feature-dropout"), "{e}");
+        let cfg = TrainConfig {
+            env_dropout: -0.1,
+            ..TrainConfig::default()
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("env-dropout"), "{e}");
         assert!("il+rl".parse::<TrainMode>().unwrap() == TrainMode::IlRl);
         assert!("xx".parse::<TrainMode>().is_err());
     }

@@ -46,6 +46,7 @@ pub fn evaluate(
     let options = RolloutOptions {
         max_steps,
         feature_dropout: 0.0,
+        env_dropout: 0.0,
         mode: Mode::INFERENCE,
     };
     // Greedy rollouts draw no random numbers; the generator only satisfies the signature.

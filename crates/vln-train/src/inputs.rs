@@ -71,6 +71,20 @@ pub struct ObservationRef<'a> {
     pub heading: f64,
     /// Elevation, radians.
     pub elevation: f64,
+    /// Environment dropout: a per-channel factor (0 or 1/(1-p)) applied to every candidate
+    /// feature of this agent's episode, the same at every step (`None`: no environment dropout).
+    pub channel_scale: Option<&'a [f32]>,
+}
+
+/// A seeded environment-dropout mask of `dim` channels: each is dropped (0) with probability
+/// `p`, the others are scaled by `1/(1-p)`. Drawn once per episode, so every view the agent
+/// sees in that house loses the same channels (EnvDrop's environmental dropout), unlike
+/// per-element feature dropout, which draws a new mask for every value.
+pub fn environment_mask(dim: usize, p: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    let keep = (1.0 / (1.0 - p)) as f32;
+    (0..dim)
+        .map(|_| if rng.random::<f64>() < p { 0.0 } else { keep })
+        .collect()
 }
 
 /// The step tensors of a set of observations.
@@ -87,7 +101,8 @@ pub struct StepTensors {
 /// Builds the step tensors exactly as the server does from a client's observation: each
 /// candidate takes the feature of its view and the angle feature of its relative heading and
 /// elevation; STOP is an all-zero row after the candidates. With `dropout = Some((rng, p))`
-/// the visual part is dropped (and rescaled by 1/(1-p)) element-wise from the seeded RNG.
+/// the visual part is dropped (and rescaled by 1/(1-p)) element-wise from the seeded RNG; an
+/// observation's `channel_scale` (environment dropout) multiplies it channel by channel.
 pub fn step_tensors(
     observations: &[ObservationRef<'_>],
     dim: usize,
@@ -134,6 +149,17 @@ pub fn step_tensors(
                     }
                 }
                 _ => row[..dim].copy_from_slice(view),
+            }
+            if let Some(scale) = o.channel_scale {
+                if scale.len() != dim {
+                    return Err(TrainError::Features(format!(
+                        "environment-dropout mask of {} channels, expected {dim}",
+                        scale.len()
+                    )));
+                }
+                for (dst, &k) in row[..dim].iter_mut().zip(scale) {
+                    *dst *= k;
+                }
             }
             row[dim..].copy_from_slice(&angle_feature(
                 c.heading as f32,
@@ -190,12 +216,14 @@ mod tests {
                 candidates: &cands,
                 heading: 1.0,
                 elevation: 0.0,
+                channel_scale: None,
             },
             ObservationRef {
                 panorama: &panorama,
                 candidates: &[],
                 heading: 0.0,
                 elevation: 0.0,
+                channel_scale: None,
             },
         ];
         let t = step_tensors(&obs, dim, 4, None, &Device::Cpu).unwrap();
@@ -213,5 +241,71 @@ mod tests {
         );
         let a = t.agent_angle.to_vec2::<f32>().unwrap();
         assert!((a[0][0] - 1f32.sin()).abs() < 1e-6);
+    }
+
+    #[test]
+    fn environment_mask_drops_about_p_and_rescales_the_rest() {
+        use rand::SeedableRng;
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let m = environment_mask(4000, 0.25, &mut rng);
+        let dropped = m.iter().filter(|&&k| k == 0.0).count();
+        // Binomial(4000, 0.25): mean 1000, sd 27.
+        assert!((880..1120).contains(&dropped), "{dropped}");
+        assert!(m.iter().all(|&k| k == 0.0 || (k - 4.0 / 3.0).abs() < 1e-6));
+        // The same seed gives the same mask, another seed another one.
+        let again = environment_mask(4000, 0.25, &mut ChaCha8Rng::seed_from_u64(7));
+        let other = environment_mask(4000, 0.25, &mut ChaCha8Rng::seed_from_u64(8));
+        assert_eq!(m, again);
+        assert_ne!(m, other);
+    }
+
+    #[test]
+    fn channel_scale_multiplies_every_candidate_of_its_agent_only() {
+        let dim = 3;
+        let panorama: Vec<f32> = (0..36 * dim).map(|i| i as f32).collect();
+        let cand = |view_index| Candidate {
+            viewpoint: 1,
+            viewpoint_id: "b".into(),
+            view_index,
+            heading: 0.0,
+            elevation: 0.0,
+            distance: 1.0,
+        };
+        let cands = vec![cand(2), cand(30)];
+        let scale = [0.0f32, 2.0, 1.0];
+        let obs = [
+            ObservationRef {
+                panorama: &panorama,
+                candidates: &cands,
+                heading: 0.0,
+                elevation: 0.0,
+                channel_scale: Some(&scale),
+            },
+            ObservationRef {
+                panorama: &panorama,
+                candidates: &cands,
+                heading: 0.0,
+                elevation: 0.0,
+                channel_scale: None,
+            },
+        ];
+        let c = step_tensors(&obs, dim, 4, None, &Device::Cpu)
+            .unwrap()
+            .candidates
+            .to_vec3::<f32>()
+            .unwrap();
+        // view 2 holds 6, 7, 8; view 30 holds 90, 91, 92
+        assert_eq!(&c[0][0][..3], &[0.0, 14.0, 8.0]);
+        assert_eq!(&c[0][1][..3], &[0.0, 182.0, 92.0]);
+        assert_eq!(&c[1][0][..3], &[6.0, 7.0, 8.0]);
+        // the angle part is not masked
+        assert_eq!(c[0][0][4], 1.0);
+        let short = [1.0f32; 2];
+        let bad = [ObservationRef {
+            channel_scale: Some(&short),
+            ..obs[0]
+        }];
+        let e = step_tensors(&bad, dim, 4, None, &Device::Cpu).unwrap_err();
+        assert!(e.to_string().contains("environment-dropout"), "{e}");
     }
 }

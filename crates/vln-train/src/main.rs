@@ -198,6 +198,9 @@ struct TrainArgs {
     /// Feature dropout on the visual part (seeded).
     #[arg(long, default_value_t = 0.4)]
     feature_dropout: f64,
+    /// Environment dropout: visual channels dropped for a whole episode (EnvDrop), seeded.
+    #[arg(long, default_value_t = 0.0)]
+    env_dropout: f64,
     /// Also use the model's hidden/attention dropout (not bit-for-bit reproducible).
     #[arg(long)]
     model_dropout: bool,
@@ -294,6 +297,7 @@ fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
         grad_clip: a.grad_clip,
         max_steps: a.max_steps,
         feature_dropout: a.feature_dropout,
+        env_dropout: a.env_dropout,
         model_dropout: a.model_dropout,
         seed: a.seed,
         train_fraction: a.train_fraction,

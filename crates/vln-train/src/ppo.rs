@@ -44,6 +44,7 @@ pub fn collect(
     let options = RolloutOptions {
         max_steps: cfg.max_steps,
         feature_dropout: 0.0,
+        env_dropout: 0.0,
         mode: Mode::INFERENCE,
     };
     let ro = rollout(model, data, batch, Driver::Sample, options, rng)?;
@@ -135,6 +136,7 @@ pub fn rl_loss(
     let options = RolloutOptions {
         max_steps: cfg.max_steps,
         feature_dropout: 0.0,
+        env_dropout: 0.0,
         mode,
     };
     let ro = rollout(

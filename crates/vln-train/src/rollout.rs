@@ -12,7 +12,7 @@ use vln_model::{GrvlnBert, Mode, StepBatch};
 
 use crate::data::{Dataset, EpisodeData};
 use crate::error::{Result, TrainError};
-use crate::inputs::{select_language, step_tensors, token_batch, ObservationRef};
+use crate::inputs::{environment_mask, select_language, step_tensors, token_batch, ObservationRef};
 
 /// Absolute heading in `[0, 2pi)`.
 pub fn wrap(h: f64) -> f64 {
@@ -39,6 +39,8 @@ pub struct RolloutOptions {
     pub max_steps: usize,
     /// Feature dropout on the visual part (0: none).
     pub feature_dropout: f64,
+    /// Environment dropout: visual channels dropped for a whole episode (0: none).
+    pub env_dropout: f64,
     /// How the network runs.
     pub mode: Mode,
 }
@@ -232,13 +234,19 @@ pub fn rollout(
         .map(|i| lang.initial_state.narrow(0, i, 1))
         .collect::<candle_core::Result<Vec<_>>>()?;
     let mut agents: Vec<Agent> = batch.iter().map(|e| Agent::start(e)).collect();
+    let dim = cfg.visual_feature_size;
+    // One mask per episode, drawn before the walk so that it holds at every step.
+    let env_masks: Option<Vec<Vec<f32>>> = (options.env_dropout > 0.0).then(|| {
+        (0..b)
+            .map(|_| environment_mask(dim, options.env_dropout, rng))
+            .collect()
+    });
     let graphs = batch
         .iter()
         .map(|e| data.graph(e))
         .collect::<Result<Vec<_>>>()?;
     let mut steps = Vec::new();
     let mut actions: Vec<Vec<usize>> = vec![Vec::new(); b];
-    let dim = cfg.visual_feature_size;
     for t in 0..options.max_steps {
         let active: Vec<usize> = (0..b).filter(|&i| !agents[i].done).collect();
         if active.is_empty() {
@@ -262,6 +270,7 @@ pub fn rollout(
                 candidates: &cands[k],
                 heading: agents[i].heading,
                 elevation: agents[i].elevation,
+                channel_scale: env_masks.as_ref().map(|m| m[i].as_slice()),
             })
             .collect();
         let dropout =

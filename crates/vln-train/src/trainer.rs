@@ -460,6 +460,7 @@ pub fn train(
         let il_options = RolloutOptions {
             max_steps: cfg.max_steps,
             feature_dropout: cfg.feature_dropout,
+            env_dropout: cfg.env_dropout,
             mode: train_mode,
         };
         let updates = if cfg.mode.uses_rl() {

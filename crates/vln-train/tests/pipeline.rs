@@ -58,6 +58,7 @@ fn teacher_forcing_walks_the_shortest_path_and_stops_at_the_goal() {
     let opts = RolloutOptions {
         max_steps: 15,
         feature_dropout: 0.0,
+        env_dropout: 0.0,
         mode: Mode::INFERENCE,
     };
     let ro = rollout(
@@ -93,6 +94,7 @@ fn replaying_sampled_actions_reproduces_the_walk_and_the_logits() {
     let opts = RolloutOptions {
         max_steps: 8,
         feature_dropout: 0.0,
+        env_dropout: 0.0,
         mode: Mode::INFERENCE,
     };
     let sampled = rollout(&t.frozen, data, &b, Driver::Sample, opts, &mut rng).unwrap();
@@ -288,6 +290,7 @@ fn the_frozen_view_sees_every_optimiser_update() {
     let opts = RolloutOptions {
         max_steps: 4,
         feature_dropout: 0.0,
+        env_dropout: 0.0,
         mode: Mode::TRAIN_NO_DROPOUT,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -347,4 +350,40 @@ fn resume_continues_bit_for_bit_with_the_optimizer_state() {
     cfg.iterations = 4;
     train(resumed, data, &cfg, &opts).unwrap();
     assert_eq!(weights(split.path()), weights(straight.path()));
+}
+
+#[test]
+fn environment_dropout_is_seeded_and_changes_what_the_model_sees() {
+    let data = small_world();
+    let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 5).unwrap();
+    let b = batch(data, 4);
+    let walk = |env_dropout: f64, seed: u64| {
+        let opts = RolloutOptions {
+            max_steps: 4,
+            feature_dropout: 0.0,
+            env_dropout,
+            mode: Mode::INFERENCE,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let r = rollout(
+            &prepared.trainable.frozen,
+            data,
+            &b,
+            Driver::Teacher,
+            opts,
+            &mut rng,
+        )
+        .unwrap();
+        r.steps
+            .iter()
+            .map(|s| s.logits.flatten_all().unwrap().to_vec1::<f32>().unwrap())
+            .collect::<Vec<_>>()
+    };
+    let clean = walk(0.0, 1);
+    let dropped = walk(0.5, 1);
+    assert_eq!(dropped, walk(0.5, 1), "same seed, same masks");
+    assert_ne!(dropped[0], clean[0], "the mask reaches the candidates");
+    assert_ne!(dropped[0], walk(0.5, 2)[0], "another seed, other masks");
+    // Without environment dropout the generator is not touched: the seed does not matter.
+    assert_eq!(clean, walk(0.0, 2));
 }
