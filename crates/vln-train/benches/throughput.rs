@@ -64,6 +64,8 @@ fn main() -> anyhow::Result<()> {
             log_every: 0,
             name: "bench".into(),
             eval_batch_size: 64,
+            stop_after: None,
+            fresh_optimizer: false,
         };
         let report = train(prepared, &data, &cfg, &opts)?;
         println!(

@@ -249,6 +249,13 @@ struct TrainArgs {
     /// Model name in metadata.json.
     #[arg(long, default_value = "grvln-bert")]
     name: String,
+    /// Stop after this iteration (evaluating and writing last/ there); the schedule still
+    /// spans --iterations, so a later --resume continues it: training in phases.
+    #[arg(long)]
+    stop_after: Option<usize>,
+    /// With --resume: start AdamW's moments from zero even if the checkpoint has them.
+    #[arg(long)]
+    fresh_optimizer: bool,
 }
 
 #[derive(Debug, Args)]
@@ -392,6 +399,8 @@ fn run_train(a: &TrainArgs) -> Result<()> {
         log_every: a.log_every,
         name: a.name.clone(),
         eval_batch_size: 64,
+        stop_after: a.stop_after,
+        fresh_optimizer: a.fresh_optimizer,
     };
     let report = train(prepared, &data, &cfg, &opts)?;
     write_evaluations(&run_dir.join("evaluations.json"), &report.best_evaluations)?;

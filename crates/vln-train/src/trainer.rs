@@ -122,6 +122,12 @@ pub struct RunOptions {
     pub name: String,
     /// Batch size of evaluation rollouts.
     pub eval_batch_size: usize,
+    /// Stop after this iteration (evaluating and writing `last/` there) while the schedule
+    /// still spans the configuration's iterations: training in phases.
+    pub stop_after: Option<usize>,
+    /// On resume, start AdamW's moments from zero even when the checkpoint has them (as when
+    /// the batch size changes between phases).
+    pub fresh_optimizer: bool,
 }
 
 /// Seconds spent in each part of training.
@@ -399,6 +405,9 @@ pub fn train(
         },
     )?;
     match (&optimizer_state, &state) {
+        (Some(_), Some(_)) if opts.fresh_optimizer => {
+            eprintln!("note: fresh optimizer: AdamW's moments start from zero")
+        }
         (Some(path), _) => opt.load(path)?,
         (None, Some(_)) => eprintln!(
             "note: the resumed checkpoint has no {OPTIMIZER_STATE_FILE}; AdamW's moments start \
@@ -444,7 +453,10 @@ pub fn train(
     let start_iteration = state.iteration;
     let start_episodes = state.episodes;
     let mut last_eval_iteration = None;
-    for it in start_iteration..cfg.iterations {
+    let end = opts
+        .stop_after
+        .map_or(cfg.iterations, |n| n.min(cfg.iterations));
+    for it in start_iteration..end {
         let iter_clock = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, it as u64, 0x7a11));
         let idx = batch_indices(&pool, cfg.batch_size.min(pool.len()), cfg.seed, it);
@@ -561,8 +573,8 @@ pub fn train(
             eps
         ));
         bar.inc(1);
-        let is_eval = (cfg.eval_every > 0 && state.iteration % cfg.eval_every == 0)
-            || state.iteration == cfg.iterations;
+        let is_eval =
+            (cfg.eval_every > 0 && state.iteration % cfg.eval_every == 0) || state.iteration == end;
         let is_log = opts.log_every > 0 && state.iteration % opts.log_every == 0;
         if is_log || is_eval {
             let mut point = CurvePoint {

@@ -330,26 +330,42 @@ fn resume_continues_bit_for_bit_with_the_optimizer_state() {
             .map(|n| t[n].flatten_all().unwrap().to_vec1::<f32>().unwrap())
             .collect::<Vec<_>>()
     };
-    let mut cfg = quick_config(4);
-    cfg.eval_every = 2;
+    // Six iterations with a 3-iteration warm-up, so the schedule's horizon matters.
+    let mut cfg = quick_config(6);
+    cfg.eval_every = 0;
     cfg.eval_episodes = 4;
-    // Uninterrupted: 4 iterations.
+    // Uninterrupted: 6 iterations.
     let straight = tempfile::tempdir().unwrap();
     let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 5).unwrap();
     train(prepared, data, &cfg, &run_options(straight.path(), 1)).unwrap();
-    // 2 iterations, then resumed from last/ (weights, trainer state, AdamW state) to 4.
+    // Stopped after iteration 4 (same schedule), then resumed from last/ (weights, trainer
+    // state, AdamW state) to the end.
     let split = tempfile::tempdir().unwrap();
-    let opts = run_options(split.path(), 1);
+    let mut opts = run_options(split.path(), 1);
+    opts.stop_after = Some(4);
     let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 5).unwrap();
-    cfg.iterations = 2;
-    train(prepared, data, &cfg, &opts).unwrap();
+    let report = train(prepared, data, &cfg, &opts).unwrap();
+    assert_eq!(report.iterations, 4);
     let last = opts.run_dir.join("last");
     assert!(last.join(vln_train::adamw::OPTIMIZER_STATE_FILE).is_file());
+    let fresh = tempfile::tempdir().unwrap();
+    let fresh_last = fresh.path().join("run/last");
+    std::fs::create_dir_all(&fresh_last).unwrap();
+    for f in std::fs::read_dir(&last).unwrap() {
+        let f = f.unwrap();
+        std::fs::copy(f.path(), fresh_last.join(f.file_name())).unwrap();
+    }
     let resumed = prepare(&Init::Resume(last, None), &ModelConfig::default(), 5).unwrap();
     assert!(resumed.optimizer_state.is_some());
-    cfg.iterations = 4;
+    opts.stop_after = None;
     train(resumed, data, &cfg, &opts).unwrap();
     assert_eq!(weights(split.path()), weights(straight.path()));
+    // The same resume with the moments reset lands elsewhere.
+    let mut fresh_opts = run_options(fresh.path(), 1);
+    fresh_opts.fresh_optimizer = true;
+    let resumed = prepare(&Init::Resume(fresh_last, None), &ModelConfig::default(), 5).unwrap();
+    train(resumed, data, &cfg, &fresh_opts).unwrap();
+    assert_ne!(weights(fresh.path()), weights(straight.path()));
 }
 
 #[test]

@@ -63,5 +63,7 @@ pub fn run_options(dir: &Path, log_every: usize) -> RunOptions {
         log_every,
         name: "test".into(),
         eval_batch_size: 64,
+        stop_after: None,
+        fresh_optimizer: false,
     }
 }

@@ -1,0 +1,43 @@
+#!/usr/bin/env bash
+# Trains the default model (models/default) on the full benchmark world, in the phases it was
+# trained in: imitation learning only, one CPU thread, seed 0; about four hours on one core.
+# Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
+#
+# Every phase resumes the previous one's last/ checkpoint. --stop-after ends a phase where the
+# original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
+# starts AdamW's moments from zero on resume, as they did when the shipped model was trained
+# (the checkpoints of the time did not keep them). The best checkpoint by val_unseen SPL over
+# all phases ends up in OUT (the trainer state carries the best score across resumes).
+set -euo pipefail
+cd "$(dirname "$0")/../../.."
+BIN=target/release/vln-train
+cargo build --release -p vln-train >/dev/null
+OUT=${1:-.cache/default-model}
+RUNS=${DEFAULT_RUNS_DIR:-.cache/runs/default}
+COMMON=(--out "$OUT" --seed 0 --name grvln-bert-default --no-progress --log-every 100)
+phase() { # number, flags...
+  local n=$1; shift
+  echo "== phase $n: $BIN train $* ${COMMON[*]}" >&2
+  "$BIN" train --run-dir "$RUNS/phase$n" "${COMMON[@]}" "$@" 2> >(tee "$RUNS/phase$n.log" >&2)
+}
+mkdir -p "$RUNS"
+# 1: batch 32, stopped after iteration 200 of a 700-iteration schedule.
+phase 1 --iterations 700 --stop-after 200 --batch-size 32 --lr 5e-4 --warmup 30 \
+  --eval-every 100 --feature-dropout 0.3 --il-feedback mixed
+# 2: batch 8 (four times the updates per episode learnt faster), to 2400.
+phase 2 --resume "$RUNS/phase1/last" --fresh-optimizer --iterations 2400 --batch-size 8 \
+  --lr 5e-4 --warmup 20 --schedule cosine --eval-every 300 --feature-dropout 0.3 \
+  --il-feedback mixed
+# 3: the CLI defaults (batch 32, lr 3e-4 cosine, feature dropout 0.4), stopped at 2500.
+phase 3 --resume "$RUNS/phase2/last" --fresh-optimizer --iterations 3900 --stop-after 2500 \
+  --eval-every 500
+# 4: phase 2's settings over a 12500-iteration cosine, stopped at 5600.
+phase 4 --resume "$RUNS/phase3/last" --fresh-optimizer --iterations 12500 --stop-after 5600 \
+  --batch-size 8 --lr 5e-4 --warmup 20 --schedule cosine --eval-every 800 \
+  --feature-dropout 0.3 --il-feedback mixed
+# 5: the same settings, the cosine shortened to end at 10000 (annealed to a tenth of the peak).
+phase 5 --resume "$RUNS/phase4/last" --fresh-optimizer --iterations 10000 --batch-size 8 \
+  --lr 5e-4 --warmup 20 --schedule cosine --eval-every 800 --feature-dropout 0.3 \
+  --il-feedback mixed
+"$BIN" eval --model "$OUT" --split val_seen
+"$BIN" eval --model "$OUT" --split val_unseen
