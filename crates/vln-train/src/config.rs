@@ -160,6 +160,10 @@ pub struct TrainConfig {
     /// mask at every step, drawn from the trainer's seeded RNG (0: off).
     #[serde(default)]
     pub env_dropout: f64,
+    /// Environment shift: a per-episode N(0, sigma^2) offset of every visual channel, added
+    /// before the dropouts and clamped at zero (a house with another decor); 0: off.
+    #[serde(default)]
+    pub env_shift: f64,
     /// Also apply the model's own hidden/attention dropout (candle's unseeded RNG: training
     /// is then no longer bit-for-bit reproducible).
     pub model_dropout: bool,
@@ -205,6 +209,7 @@ impl Default for TrainConfig {
             max_steps: 15,
             feature_dropout: 0.4,
             env_dropout: 0.0,
+            env_shift: 0.0,
             model_dropout: false,
             seed: 0,
             train_fraction: 1.0,
@@ -247,6 +252,12 @@ impl TrainConfig {
             return bad(format!(
                 "env-dropout: expected a probability in [0, 1), got {}",
                 self.env_dropout
+            ));
+        }
+        if !(self.env_shift.is_finite() && self.env_shift >= 0.0) {
+            return bad(format!(
+                "env-shift: expected a standard deviation >= 0, got {}",
+                self.env_shift
             ));
         }
         if !(self.train_fraction > 0.0 && self.train_fraction <= 1.0) {
@@ -344,6 +355,12 @@ mod tests {
         };
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("env-dropout"), "{e}");
+        let cfg = TrainConfig {
+            env_shift: f64::NAN,
+            ..TrainConfig::default()
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("env-shift"), "{e}");
         assert!("il+rl".parse::<TrainMode>().unwrap() == TrainMode::IlRl);
         assert!("xx".parse::<TrainMode>().is_err());
     }

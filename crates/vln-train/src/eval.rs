@@ -47,6 +47,7 @@ pub fn evaluate(
         max_steps,
         feature_dropout: 0.0,
         env_dropout: 0.0,
+        env_shift: 0.0,
         mode: Mode::INFERENCE,
     };
     // Greedy rollouts draw no random numbers; the generator only satisfies the signature.

@@ -74,6 +74,9 @@ pub struct ObservationRef<'a> {
     /// Environment dropout: a per-channel factor (0 or 1/(1-p)) applied to every candidate
     /// feature of this agent's episode, the same at every step (`None`: no environment dropout).
     pub channel_scale: Option<&'a [f32]>,
+    /// Environment shift: a per-channel offset added to every candidate feature of this
+    /// agent's episode before the dropouts, then clamped at zero (`None`: no shift).
+    pub channel_shift: Option<&'a [f32]>,
 }
 
 /// A seeded environment-dropout mask of `dim` channels: each is dropped (0) with probability
@@ -85,6 +88,29 @@ pub fn environment_mask(dim: usize, p: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
     (0..dim)
         .map(|_| if rng.random::<f64>() < p { 0.0 } else { keep })
         .collect()
+}
+
+/// A seeded environment shift of `dim` channels, each drawn from N(0, sigma^2) (Box-Muller).
+/// Drawn once per episode and added to every view the agent sees there, like a house with
+/// another decor: the features' appearance changes while what lies where does not.
+pub fn environment_shift(dim: usize, sigma: f64, rng: &mut ChaCha8Rng) -> Vec<f32> {
+    (0..dim)
+        .map(|_| {
+            let u1 = 1.0 - rng.random::<f64>(); // (0, 1]: the log stays finite
+            let u2 = rng.random::<f64>();
+            (sigma * (-2.0 * u1.ln()).sqrt() * (std::f64::consts::TAU * u2).cos()) as f32
+        })
+        .collect()
+}
+
+fn check_channels(what: &str, v: &[f32], dim: usize) -> Result<()> {
+    if v.len() == dim {
+        return Ok(());
+    }
+    Err(TrainError::Features(format!(
+        "{what} of {} channels, expected {dim}",
+        v.len()
+    )))
 }
 
 /// The step tensors of a set of observations.
@@ -102,7 +128,8 @@ pub struct StepTensors {
 /// candidate takes the feature of its view and the angle feature of its relative heading and
 /// elevation; STOP is an all-zero row after the candidates. With `dropout = Some((rng, p))`
 /// the visual part is dropped (and rescaled by 1/(1-p)) element-wise from the seeded RNG; an
-/// observation's `channel_scale` (environment dropout) multiplies it channel by channel.
+/// observation's `channel_shift` (environment shift) is added before it and clamped at zero,
+/// its `channel_scale` (environment dropout) multiplies the result channel by channel.
 pub fn step_tensors(
     observations: &[ObservationRef<'_>],
     dim: usize,
@@ -137,27 +164,29 @@ pub fn step_tensors(
         for (j, c) in o.candidates.iter().enumerate() {
             let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
             let view = &o.panorama[c.view_index * dim..(c.view_index + 1) * dim];
-            match dropout.as_mut() {
-                Some((rng, p)) if *p > 0.0 => {
+            let visual = &mut row[..dim];
+            visual.copy_from_slice(view);
+            if let Some(shift) = o.channel_shift {
+                check_channels("environment-shift offset", shift, dim)?;
+                for (dst, &k) in visual.iter_mut().zip(shift) {
+                    *dst = (*dst + k).max(0.0);
+                }
+            }
+            if let Some((rng, p)) = dropout.as_mut() {
+                if *p > 0.0 {
                     let keep = 1.0 / (1.0 - *p) as f32;
-                    for (dst, &src) in row[..dim].iter_mut().zip(view) {
+                    for dst in visual.iter_mut() {
                         *dst = if rng.random::<f64>() < *p {
                             0.0
                         } else {
-                            src * keep
+                            *dst * keep
                         };
                     }
                 }
-                _ => row[..dim].copy_from_slice(view),
             }
             if let Some(scale) = o.channel_scale {
-                if scale.len() != dim {
-                    return Err(TrainError::Features(format!(
-                        "environment-dropout mask of {} channels, expected {dim}",
-                        scale.len()
-                    )));
-                }
-                for (dst, &k) in row[..dim].iter_mut().zip(scale) {
+                check_channels("environment-dropout mask", scale, dim)?;
+                for (dst, &k) in visual.iter_mut().zip(scale) {
                     *dst *= k;
                 }
             }
@@ -217,6 +246,7 @@ mod tests {
                 heading: 1.0,
                 elevation: 0.0,
                 channel_scale: None,
+                channel_shift: None,
             },
             ObservationRef {
                 panorama: &panorama,
@@ -224,6 +254,7 @@ mod tests {
                 heading: 0.0,
                 elevation: 0.0,
                 channel_scale: None,
+                channel_shift: None,
             },
         ];
         let t = step_tensors(&obs, dim, 4, None, &Device::Cpu).unwrap();
@@ -280,6 +311,7 @@ mod tests {
                 heading: 0.0,
                 elevation: 0.0,
                 channel_scale: Some(&scale),
+                channel_shift: None,
             },
             ObservationRef {
                 panorama: &panorama,
@@ -287,6 +319,7 @@ mod tests {
                 heading: 0.0,
                 elevation: 0.0,
                 channel_scale: None,
+                channel_shift: None,
             },
         ];
         let c = step_tensors(&obs, dim, 4, None, &Device::Cpu)
@@ -307,5 +340,64 @@ mod tests {
         }];
         let e = step_tensors(&bad, dim, 4, None, &Device::Cpu).unwrap_err();
         assert!(e.to_string().contains("environment-dropout"), "{e}");
+    }
+
+    #[test]
+    fn environment_shift_is_gaussian_with_the_given_deviation() {
+        use rand::SeedableRng;
+        let v = environment_shift(20000, 0.3, &mut ChaCha8Rng::seed_from_u64(3));
+        let n = v.len() as f64;
+        let mean = v.iter().map(|&x| x as f64).sum::<f64>() / n;
+        let var = v.iter().map(|&x| (x as f64 - mean).powi(2)).sum::<f64>() / n;
+        // mean: sd 0.3/sqrt(20000) = 0.002; deviation within 3%
+        assert!(mean.abs() < 0.01, "{mean}");
+        assert!((var.sqrt() - 0.3).abs() < 0.01, "{}", var.sqrt());
+        let beyond = v.iter().filter(|&&x| x.abs() > 0.6).count() as f64 / n;
+        assert!((beyond - 0.0455).abs() < 0.006, "two-sigma tail {beyond}");
+    }
+
+    #[test]
+    fn channel_shift_is_added_before_the_scale_and_clamped_at_zero() {
+        let dim = 3;
+        let panorama: Vec<f32> = (0..36 * dim).map(|i| i as f32).collect();
+        let cands = vec![Candidate {
+            viewpoint: 1,
+            viewpoint_id: "b".into(),
+            view_index: 2,
+            heading: 0.0,
+            elevation: 0.0,
+            distance: 1.0,
+        }];
+        let shift = [-10.0f32, 0.5, -7.5];
+        let scale = [2.0f32, 2.0, 0.0];
+        let o = ObservationRef {
+            panorama: &panorama,
+            candidates: &cands,
+            heading: 0.0,
+            elevation: 0.0,
+            channel_scale: None,
+            channel_shift: Some(&shift),
+        };
+        let row = |o: ObservationRef<'_>| {
+            step_tensors(&[o], dim, 4, None, &Device::Cpu)
+                .unwrap()
+                .candidates
+                .to_vec3::<f32>()
+                .unwrap()[0][0][..3]
+                .to_vec()
+        };
+        // view 2 holds 6, 7, 8
+        assert_eq!(row(o), vec![0.0, 7.5, 0.5]);
+        let both = ObservationRef {
+            channel_scale: Some(&scale),
+            ..o
+        };
+        assert_eq!(row(both), vec![0.0, 15.0, 0.0]);
+        let bad = ObservationRef {
+            channel_shift: Some(&shift[..2]),
+            ..o
+        };
+        let e = step_tensors(&[bad], dim, 4, None, &Device::Cpu).unwrap_err();
+        assert!(e.to_string().contains("environment-shift"), "{e}");
     }
 }

@@ -201,6 +201,10 @@ struct TrainArgs {
     /// Environment dropout: visual channels dropped for a whole episode (EnvDrop), seeded.
     #[arg(long, default_value_t = 0.0)]
     env_dropout: f64,
+    /// Environment shift: standard deviation of a per-episode offset of every visual channel
+    /// (a house with another decor), seeded.
+    #[arg(long, default_value_t = 0.0)]
+    env_shift: f64,
     /// Also use the model's hidden/attention dropout (not bit-for-bit reproducible).
     #[arg(long)]
     model_dropout: bool,
@@ -305,6 +309,7 @@ fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
         max_steps: a.max_steps,
         feature_dropout: a.feature_dropout,
         env_dropout: a.env_dropout,
+        env_shift: a.env_shift,
         model_dropout: a.model_dropout,
         seed: a.seed,
         train_fraction: a.train_fraction,

@@ -45,6 +45,7 @@ pub fn collect(
         max_steps: cfg.max_steps,
         feature_dropout: 0.0,
         env_dropout: 0.0,
+        env_shift: 0.0,
         mode: Mode::INFERENCE,
     };
     let ro = rollout(model, data, batch, Driver::Sample, options, rng)?;
@@ -137,6 +138,7 @@ pub fn rl_loss(
         max_steps: cfg.max_steps,
         feature_dropout: 0.0,
         env_dropout: 0.0,
+        env_shift: 0.0,
         mode,
     };
     let ro = rollout(

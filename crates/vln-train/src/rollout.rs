@@ -12,7 +12,9 @@ use vln_model::{GrvlnBert, Mode, StepBatch};
 
 use crate::data::{Dataset, EpisodeData};
 use crate::error::{Result, TrainError};
-use crate::inputs::{environment_mask, select_language, step_tensors, token_batch, ObservationRef};
+use crate::inputs::{
+    environment_mask, environment_shift, select_language, step_tensors, token_batch, ObservationRef,
+};
 
 /// Absolute heading in `[0, 2pi)`.
 pub fn wrap(h: f64) -> f64 {
@@ -41,6 +43,9 @@ pub struct RolloutOptions {
     pub feature_dropout: f64,
     /// Environment dropout: visual channels dropped for a whole episode (0: none).
     pub env_dropout: f64,
+    /// Environment shift: standard deviation of a per-episode offset of every visual
+    /// channel (0: none).
+    pub env_shift: f64,
     /// How the network runs.
     pub mode: Mode,
 }
@@ -241,6 +246,11 @@ pub fn rollout(
             .map(|_| environment_mask(dim, options.env_dropout, rng))
             .collect()
     });
+    let env_shifts: Option<Vec<Vec<f32>>> = (options.env_shift > 0.0).then(|| {
+        (0..b)
+            .map(|_| environment_shift(dim, options.env_shift, rng))
+            .collect()
+    });
     let graphs = batch
         .iter()
         .map(|e| data.graph(e))
@@ -271,6 +281,7 @@ pub fn rollout(
                 heading: agents[i].heading,
                 elevation: agents[i].elevation,
                 channel_scale: env_masks.as_ref().map(|m| m[i].as_slice()),
+                channel_shift: env_shifts.as_ref().map(|m| m[i].as_slice()),
             })
             .collect();
         let dropout =

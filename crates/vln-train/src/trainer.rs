@@ -473,6 +473,7 @@ pub fn train(
             max_steps: cfg.max_steps,
             feature_dropout: cfg.feature_dropout,
             env_dropout: cfg.env_dropout,
+            env_shift: cfg.env_shift,
             mode: train_mode,
         };
         let updates = if cfg.mode.uses_rl() {

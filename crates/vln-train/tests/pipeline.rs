@@ -59,6 +59,7 @@ fn teacher_forcing_walks_the_shortest_path_and_stops_at_the_goal() {
         max_steps: 15,
         feature_dropout: 0.0,
         env_dropout: 0.0,
+        env_shift: 0.0,
         mode: Mode::INFERENCE,
     };
     let ro = rollout(
@@ -95,6 +96,7 @@ fn replaying_sampled_actions_reproduces_the_walk_and_the_logits() {
         max_steps: 8,
         feature_dropout: 0.0,
         env_dropout: 0.0,
+        env_shift: 0.0,
         mode: Mode::INFERENCE,
     };
     let sampled = rollout(&t.frozen, data, &b, Driver::Sample, opts, &mut rng).unwrap();
@@ -291,6 +293,7 @@ fn the_frozen_view_sees_every_optimiser_update() {
         max_steps: 4,
         feature_dropout: 0.0,
         env_dropout: 0.0,
+        env_shift: 0.0,
         mode: Mode::TRAIN_NO_DROPOUT,
     };
     let mut rng = ChaCha8Rng::seed_from_u64(0);
@@ -378,6 +381,7 @@ fn environment_dropout_is_seeded_and_changes_what_the_model_sees() {
             max_steps: 4,
             feature_dropout: 0.0,
             env_dropout,
+            env_shift: 0.0,
             mode: Mode::INFERENCE,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -402,4 +406,32 @@ fn environment_dropout_is_seeded_and_changes_what_the_model_sees() {
     assert_ne!(dropped[0], walk(0.5, 2)[0], "another seed, other masks");
     // Without environment dropout the generator is not touched: the seed does not matter.
     assert_eq!(clean, walk(0.0, 2));
+    let shifted = |seed: u64| {
+        let opts = RolloutOptions {
+            max_steps: 4,
+            feature_dropout: 0.0,
+            env_dropout: 0.0,
+            env_shift: 0.3,
+            mode: Mode::INFERENCE,
+        };
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let r = rollout(
+            &prepared.trainable.frozen,
+            data,
+            &b,
+            Driver::Teacher,
+            opts,
+            &mut rng,
+        )
+        .unwrap();
+        r.steps[0]
+            .logits
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap()
+    };
+    assert_eq!(shifted(1), shifted(1), "same seed, same shift");
+    assert_ne!(shifted(1), clean[0], "the shift reaches the candidates");
+    assert_ne!(shifted(1), shifted(2), "another seed, another shift");
 }
