@@ -246,15 +246,10 @@ pub fn mix(seed: u64, counter: u64, tag: u64) -> u64 {
     z ^ (z >> 31)
 }
 
+/// The revision the trainer was built from (`build.rs`; `-modified` when tracked files had
+/// uncommitted changes).
 fn git_revision() -> String {
-    std::process::Command::new("git")
-        .args(["rev-parse", "--short=12", "HEAD"])
-        .current_dir(env!("CARGO_MANIFEST_DIR"))
-        .output()
-        .ok()
-        .filter(|o| o.status.success())
-        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string())
-        .unwrap_or_else(|| "unknown".into())
+    env!("VLN_TRAIN_BUILD_REVISION").to_string()
 }
 
 fn scalar(t: &Tensor) -> Result<f64> {

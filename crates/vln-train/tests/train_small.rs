@@ -49,6 +49,21 @@ fn tiny_run_learns_and_writes_a_checkpoint_the_server_loads() {
     assert!(nav.metadata().trained);
     assert_eq!(nav.metadata().extra["step"], 40);
     assert!(nav.metadata().extra["metrics"]["val_unseen"]["sr"].is_number());
+    // The revision the trainer was built from: this checkout's HEAD when git is there.
+    let head = std::process::Command::new("git")
+        .args(["rev-parse", "--short=12", "HEAD"])
+        .output()
+        .ok()
+        .filter(|o| o.status.success())
+        .map(|o| String::from_utf8_lossy(&o.stdout).trim().to_string());
+    let revision = nav.metadata().extra["git_revision"].as_str().unwrap();
+    match head {
+        Some(head) => assert!(
+            revision == head || revision == format!("{head}-modified"),
+            "metadata revision {revision}, HEAD {head}"
+        ),
+        None => assert_eq!(revision, "unknown"),
+    }
     let ep = &data.splits["val_unseen"][0];
     let graph = data.graph(ep).unwrap();
     let cands = candidates(graph, ep.start(), ep.episode.heading);
