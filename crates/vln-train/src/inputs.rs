@@ -156,6 +156,12 @@ pub fn step_tensors(
                 vln_env::VIEWS * dim
             )));
         }
+        if let Some(shift) = o.channel_shift {
+            check_channels("environment-shift offset", shift, dim)?;
+        }
+        if let Some(scale) = o.channel_scale {
+            check_channels("environment-dropout mask", scale, dim)?;
+        }
         agent.extend(angle_feature(
             o.heading as f32,
             o.elevation as f32,
@@ -167,7 +173,6 @@ pub fn step_tensors(
             let visual = &mut row[..dim];
             visual.copy_from_slice(view);
             if let Some(shift) = o.channel_shift {
-                check_channels("environment-shift offset", shift, dim)?;
                 for (dst, &k) in visual.iter_mut().zip(shift) {
                     *dst = (*dst + k).max(0.0);
                 }
@@ -185,7 +190,6 @@ pub fn step_tensors(
                 }
             }
             if let Some(scale) = o.channel_scale {
-                check_channels("environment-dropout mask", scale, dim)?;
                 for (dst, &k) in visual.iter_mut().zip(scale) {
                     *dst *= k;
                 }
@@ -214,6 +218,34 @@ pub fn valid_mask(valid: &Tensor) -> Result<Tensor> {
 mod tests {
     use super::*;
 
+    /// A candidate in view `view_index` at relative heading `heading`.
+    fn candidate(view_index: usize, heading: f64) -> Candidate {
+        Candidate {
+            viewpoint: 1,
+            viewpoint_id: "b".into(),
+            view_index,
+            heading,
+            elevation: 0.0,
+            distance: 1.0,
+        }
+    }
+
+    /// An observation at elevation 0 without environment dropout or shift.
+    fn observation<'a>(
+        panorama: &'a [f32],
+        candidates: &'a [Candidate],
+        heading: f64,
+    ) -> ObservationRef<'a> {
+        ObservationRef {
+            panorama,
+            candidates,
+            heading,
+            elevation: 0.0,
+            channel_scale: None,
+            channel_shift: None,
+        }
+    }
+
     #[test]
     fn token_batch_pads_with_zero_and_marks_validity() {
         let (ids, valid) = token_batch(&[&[101, 5, 102], &[101, 102]], &Device::Cpu).unwrap();
@@ -231,31 +263,10 @@ mod tests {
     fn step_tensors_place_views_angles_and_stop() {
         let dim = 2;
         let panorama: Vec<f32> = (0..36 * dim).map(|i| i as f32).collect();
-        let cands = vec![Candidate {
-            viewpoint: 1,
-            viewpoint_id: "b".into(),
-            view_index: 13,
-            heading: 0.5,
-            elevation: 0.0,
-            distance: 2.0,
-        }];
+        let cands = vec![candidate(13, 0.5)];
         let obs = [
-            ObservationRef {
-                panorama: &panorama,
-                candidates: &cands,
-                heading: 1.0,
-                elevation: 0.0,
-                channel_scale: None,
-                channel_shift: None,
-            },
-            ObservationRef {
-                panorama: &panorama,
-                candidates: &[],
-                heading: 0.0,
-                elevation: 0.0,
-                channel_scale: None,
-                channel_shift: None,
-            },
+            observation(&panorama, &cands, 1.0),
+            observation(&panorama, &[], 0.0),
         ];
         let t = step_tensors(&obs, dim, 4, None, &Device::Cpu).unwrap();
         let c = t.candidates.to_vec3::<f32>().unwrap();
@@ -294,33 +305,14 @@ mod tests {
     fn channel_scale_multiplies_every_candidate_of_its_agent_only() {
         let dim = 3;
         let panorama: Vec<f32> = (0..36 * dim).map(|i| i as f32).collect();
-        let cand = |view_index| Candidate {
-            viewpoint: 1,
-            viewpoint_id: "b".into(),
-            view_index,
-            heading: 0.0,
-            elevation: 0.0,
-            distance: 1.0,
-        };
-        let cands = vec![cand(2), cand(30)];
+        let cands = vec![candidate(2, 0.0), candidate(30, 0.0)];
         let scale = [0.0f32, 2.0, 1.0];
         let obs = [
             ObservationRef {
-                panorama: &panorama,
-                candidates: &cands,
-                heading: 0.0,
-                elevation: 0.0,
                 channel_scale: Some(&scale),
-                channel_shift: None,
+                ..observation(&panorama, &cands, 0.0)
             },
-            ObservationRef {
-                panorama: &panorama,
-                candidates: &cands,
-                heading: 0.0,
-                elevation: 0.0,
-                channel_scale: None,
-                channel_shift: None,
-            },
+            observation(&panorama, &cands, 0.0),
         ];
         let c = step_tensors(&obs, dim, 4, None, &Device::Cpu)
             .unwrap()
@@ -360,23 +352,12 @@ mod tests {
     fn channel_shift_is_added_before_the_scale_and_clamped_at_zero() {
         let dim = 3;
         let panorama: Vec<f32> = (0..36 * dim).map(|i| i as f32).collect();
-        let cands = vec![Candidate {
-            viewpoint: 1,
-            viewpoint_id: "b".into(),
-            view_index: 2,
-            heading: 0.0,
-            elevation: 0.0,
-            distance: 1.0,
-        }];
+        let cands = vec![candidate(2, 0.0)];
         let shift = [-10.0f32, 0.5, -7.5];
         let scale = [2.0f32, 2.0, 0.0];
         let o = ObservationRef {
-            panorama: &panorama,
-            candidates: &cands,
-            heading: 0.0,
-            elevation: 0.0,
-            channel_scale: None,
             channel_shift: Some(&shift),
+            ..observation(&panorama, &cands, 0.0)
         };
         let row = |o: ObservationRef<'_>| {
             step_tensors(&[o], dim, 4, None, &Device::Cpu)

@@ -376,12 +376,13 @@ fn environment_dropout_is_seeded_and_changes_what_the_model_sees() {
     let data = small_world();
     let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 5).unwrap();
     let b = batch(data, 4);
-    let walk = |env_dropout: f64, seed: u64| {
+    // The logits of every step of a teacher walk with the given augmentation.
+    let walk = |env_dropout: f64, env_shift: f64, seed: u64| {
         let opts = RolloutOptions {
             max_steps: 4,
             feature_dropout: 0.0,
             env_dropout,
-            env_shift: 0.0,
+            env_shift,
             mode: Mode::INFERENCE,
         };
         let mut rng = ChaCha8Rng::seed_from_u64(seed);
@@ -399,39 +400,23 @@ fn environment_dropout_is_seeded_and_changes_what_the_model_sees() {
             .map(|s| s.logits.flatten_all().unwrap().to_vec1::<f32>().unwrap())
             .collect::<Vec<_>>()
     };
-    let clean = walk(0.0, 1);
-    let dropped = walk(0.5, 1);
-    assert_eq!(dropped, walk(0.5, 1), "same seed, same masks");
+    let clean = walk(0.0, 0.0, 1);
+    let dropped = walk(0.5, 0.0, 1);
+    assert_eq!(dropped, walk(0.5, 0.0, 1), "same seed, same masks");
     assert_ne!(dropped[0], clean[0], "the mask reaches the candidates");
-    assert_ne!(dropped[0], walk(0.5, 2)[0], "another seed, other masks");
+    assert_ne!(
+        dropped[0],
+        walk(0.5, 0.0, 2)[0],
+        "another seed, other masks"
+    );
     // Without environment dropout the generator is not touched: the seed does not matter.
-    assert_eq!(clean, walk(0.0, 2));
-    let shifted = |seed: u64| {
-        let opts = RolloutOptions {
-            max_steps: 4,
-            feature_dropout: 0.0,
-            env_dropout: 0.0,
-            env_shift: 0.3,
-            mode: Mode::INFERENCE,
-        };
-        let mut rng = ChaCha8Rng::seed_from_u64(seed);
-        let r = rollout(
-            &prepared.trainable.frozen,
-            data,
-            &b,
-            Driver::Teacher,
-            opts,
-            &mut rng,
-        )
-        .unwrap();
-        r.steps[0]
-            .logits
-            .flatten_all()
-            .unwrap()
-            .to_vec1::<f32>()
-            .unwrap()
-    };
-    assert_eq!(shifted(1), shifted(1), "same seed, same shift");
-    assert_ne!(shifted(1), clean[0], "the shift reaches the candidates");
-    assert_ne!(shifted(1), shifted(2), "another seed, another shift");
+    assert_eq!(clean, walk(0.0, 0.0, 2));
+    let shifted = walk(0.0, 0.3, 1);
+    assert_eq!(shifted, walk(0.0, 0.3, 1), "same seed, same shift");
+    assert_ne!(shifted[0], clean[0], "the shift reaches the candidates");
+    assert_ne!(
+        shifted[0],
+        walk(0.0, 0.3, 2)[0],
+        "another seed, another shift"
+    );
 }
