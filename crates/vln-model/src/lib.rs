@@ -15,6 +15,7 @@
 pub mod activation;
 pub mod attention;
 pub mod bert;
+pub mod checkpoint_file;
 pub mod config;
 pub mod cpu_features;
 pub mod error;
