@@ -201,17 +201,11 @@ impl BertLayer {
     }
 
     fn split_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, t, _) = x.dims3()?;
-        x.reshape((b, t, self.heads, self.head_size))?
-            .transpose(1, 2)?
-            .contiguous()
+        split_heads(x, self.heads, self.head_size)
     }
 
     fn merge_heads(&self, x: &Tensor) -> Result<Tensor> {
-        let (b, _, t, _) = x.dims4()?;
-        x.transpose(1, 2)?
-            .contiguous()?
-            .reshape((b, t, self.heads * self.head_size))
+        merge_heads(x)
     }
 
     fn scale(&self) -> f64 {
@@ -308,23 +302,14 @@ impl BertLayer {
 
     /// Key/value projections of language rows `[B, T', H]`, cached for the whole episode.
     pub fn project_kv(&self, x: &Tensor) -> Result<LayerKv> {
-        let (k, v) = match &self.fused_kv {
-            Some(f) => {
-                let h = self.heads * self.head_size;
-                let y = f.forward(x)?;
-                (
-                    y.narrow(2, 0, h)?.contiguous()?,
-                    y.narrow(2, h, h)?.contiguous()?,
-                )
-            }
-            None => (self.key.forward(x)?, self.value.forward(x)?),
-        };
-        let k = self.split_heads(&k)?;
-        let v = self.split_heads(&v)?;
-        Ok(LayerKv {
-            keys_t: k.transpose(2, 3)?.contiguous()?,
-            values: v,
-        })
+        project_kv(
+            x,
+            self.fused_kv.as_ref(),
+            &self.key,
+            &self.value,
+            self.heads,
+            self.head_size,
+        )
     }
 
     /// Step-pass layer: queries, keys and values of the `Q` own rows (state and candidates) are
@@ -420,20 +405,7 @@ impl BertLayer {
             let (gom, lom) = om.storage_and_layout();
             let kt_guards: Vec<_> = kts.iter().map(|t| t.storage_and_layout()).collect();
             let vl_guards: Vec<_> = vls.iter().map(|t| t.storage_and_layout()).collect();
-            let (mut keys_t, mut values, mut lens) = (Vec::new(), Vec::new(), Vec::new());
-            for ((kt, (gkt, lkt)), (gvl, lvl)) in kts.iter().zip(&kt_guards).zip(&vl_guards) {
-                let (bi, _, _, ti) = kt.dims4()?;
-                let (ks, vs) = (f32_slice(gkt, lkt)?, f32_slice(gvl, lvl)?);
-                let per = h_all * ti;
-                if ks.len() != bi * per || vs.len() != bi * per {
-                    candle_core::bail!("step: a language cache does not match the model's shape");
-                }
-                for i in 0..bi {
-                    keys_t.push(&ks[i * per..(i + 1) * per]);
-                    values.push(&vs[i * per..(i + 1) * per]);
-                    lens.push(ti);
-                }
-            }
+            let (keys_t, values, lens) = episode_slices(&kts, &kt_guards, &vl_guards, h_all)?;
             let rows = f32_slice(&gq, lq)?;
             let inputs = CrossInputs {
                 q: rows,
@@ -483,6 +455,79 @@ impl BertPooler {
     pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
         self.dense.pack_for_inference_with(precision)
     }
+}
+
+/// `[B, T, heads * head_size]` -> `[B, heads, T, head_size]` (contiguous).
+pub(crate) fn split_heads(x: &Tensor, heads: usize, head_size: usize) -> Result<Tensor> {
+    let (b, t, _) = x.dims3()?;
+    x.reshape((b, t, heads, head_size))?
+        .transpose(1, 2)?
+        .contiguous()
+}
+
+/// `[B, heads, T, head_size]` -> `[B, T, heads * head_size]`.
+pub(crate) fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, heads, t, hd) = x.dims4()?;
+    x.transpose(1, 2)?.contiguous()?.reshape((b, t, heads * hd))
+}
+
+/// Key/value projections of language rows `[B, T', H]` in the cache's head layout, through
+/// the fused key/value product when there is one.
+pub(crate) fn project_kv(
+    x: &Tensor,
+    fused_kv: Option<&Linear>,
+    key: &Linear,
+    value: &Linear,
+    heads: usize,
+    head_size: usize,
+) -> Result<LayerKv> {
+    let (k, v) = match fused_kv {
+        Some(f) => {
+            let h = heads * head_size;
+            let y = f.forward(x)?;
+            (
+                y.narrow(2, 0, h)?.contiguous()?,
+                y.narrow(2, h, h)?.contiguous()?,
+            )
+        }
+        None => (key.forward(x)?, value.forward(x)?),
+    };
+    let k = split_heads(&k, heads, head_size)?;
+    let v = split_heads(&v, heads, head_size)?;
+    Ok(LayerKv {
+        keys_t: k.transpose(2, 3)?.contiguous()?,
+        values: v,
+    })
+}
+
+/// Per episode, its transposed language keys and values as slices of the caches `kts` (whose
+/// storages `kt_guards` / `vl_guards` hold, each cache `[b_i, heads, head_size, T_i]`), and
+/// `T_i`: what the fused attention kernels read in place.
+pub(crate) fn episode_slices<'a, G>(
+    kts: &[Tensor],
+    kt_guards: &'a [(G, &'a candle_core::Layout)],
+    vl_guards: &'a [(G, &'a candle_core::Layout)],
+    h_all: usize,
+) -> Result<(Vec<&'a [f32]>, Vec<&'a [f32]>, Vec<usize>)>
+where
+    G: std::ops::Deref<Target = candle_core::Storage>,
+{
+    use crate::attention::f32_slice;
+    let (mut keys_t, mut values, mut lens) = (Vec::new(), Vec::new(), Vec::new());
+    for ((kt, (gkt, lkt)), (gvl, lvl)) in kts.iter().zip(kt_guards).zip(vl_guards) {
+        let (bi, _, _, ti) = kt.dims4()?;
+        let (ks, vs) = (f32_slice(gkt, lkt)?, f32_slice(gvl, lvl)?);
+        let per = h_all * ti;
+        if ks.len() != bi * per || vs.len() != bi * per {
+            candle_core::bail!("step: a language cache does not match the model's shape");
+        }
+        for i in 0..bi {
+            keys_t.push(&ks[i * per..(i + 1) * per]);
+            values.push(&vs[i * per..(i + 1) * per]);
+            lens.push(ti);
+        }
+    }
+    Ok((keys_t, values, lens))
 }
 
 /// Additive attention mask `[B, 1, 1, T]` from a `[B, T]` 0/1 validity mask.

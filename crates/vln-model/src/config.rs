@@ -33,6 +33,56 @@ impl std::str::FromStr for StateUpdate {
     }
 }
 
+/// The backbone: how language and vision meet in the step pass.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize, Default)]
+#[serde(rename_all = "kebab-case")]
+pub enum Architecture {
+    /// Recurrent VLN-BERT's OSCAR variant: one stack of BERT layers for the language pass and
+    /// the step, whose queries (state and candidates) attend to the cached language keys/values
+    /// and to each other in one softmax (weights `encoder.layer.N.*`, `img_projection`).
+    #[default]
+    SingleStream,
+    /// Recurrent VLN-BERT's PREVALENT variant (the seed's backbone): `num_hidden_layers`
+    /// language layers (`lalayer.N.*`), then `num_cross_layers` LXMERT-style cross-modal
+    /// layers (`addlayer.N.*`) in which state and candidates first attend to the language rows
+    /// only, then to each other, then go through a feed-forward block; candidates enter
+    /// through `vision_encoder.*`.
+    TwoStream,
+}
+
+impl Architecture {
+    /// The name used in `config.json` and `ModelInfo.architecture`.
+    pub fn name(self) -> &'static str {
+        match self {
+            Architecture::SingleStream => "single-stream",
+            Architecture::TwoStream => "two-stream",
+        }
+    }
+}
+
+impl std::fmt::Display for Architecture {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl std::str::FromStr for Architecture {
+    type Err = ModelError;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "single-stream" => Ok(Architecture::SingleStream),
+            "two-stream" => Ok(Architecture::TwoStream),
+            other => Err(ModelError::Config(format!(
+                "architecture: expected single-stream or two-stream, got {other:?}"
+            ))),
+        }
+    }
+}
+
+fn default_cross_layers() -> usize {
+    4
+}
+
 fn default_layer_norm_eps() -> f64 {
     1e-12
 }
@@ -48,8 +98,16 @@ pub struct ModelConfig {
     pub hidden_size: usize,
     /// Attention heads per layer (H must be divisible by it).
     pub num_attention_heads: usize,
-    /// Number L of BERT layers (shared by the language pass and the step pass).
+    /// Single-stream or two-stream backbone (default single-stream, so older model
+    /// directories load unchanged).
+    #[serde(default)]
+    pub architecture: Architecture,
+    /// Number L of BERT layers: shared by the language pass and the step pass (single-stream),
+    /// or the language pass's layers alone (two-stream; 9 in PREVALENT).
     pub num_hidden_layers: usize,
+    /// Cross-modal layers of the step pass (two-stream only; 4 in PREVALENT).
+    #[serde(default = "default_cross_layers")]
+    pub num_cross_layers: usize,
     /// Width of each layer's feed-forward block.
     pub intermediate_size: usize,
     /// WordPiece vocabulary size.
@@ -86,9 +144,11 @@ impl Default for ModelConfig {
     /// 4 layers; D = 2048, 80 instruction tokens, GRU state update.
     fn default() -> Self {
         ModelConfig {
+            architecture: Architecture::SingleStream,
             hidden_size: 192,
             num_attention_heads: 6,
             num_hidden_layers: 4,
+            num_cross_layers: default_cross_layers(),
             intermediate_size: 768,
             vocab_size: 30522,
             max_position_embeddings: 512,
@@ -118,6 +178,26 @@ impl ModelConfig {
         }
     }
 
+    /// The PREVALENT two-stream configuration of the reference work (hidden 768, 12 heads,
+    /// 9 language layers, 4 cross-modal layers, 3072).
+    pub fn prevalent() -> Self {
+        ModelConfig {
+            architecture: Architecture::TwoStream,
+            num_hidden_layers: 9,
+            num_cross_layers: 4,
+            ..ModelConfig::bert_base()
+        }
+    }
+
+    /// Layers whose language keys/values an episode caches: every layer (single-stream) or
+    /// every cross-modal layer (two-stream).
+    pub fn cached_layers(&self) -> usize {
+        match self.architecture {
+            Architecture::SingleStream => self.num_hidden_layers,
+            Architecture::TwoStream => self.num_cross_layers,
+        }
+    }
+
     /// Width of one attention head.
     pub fn head_size(&self) -> usize {
         self.hidden_size / self.num_attention_heads.max(1)
@@ -142,6 +222,10 @@ impl ModelConfig {
             ("angle_feature_size", self.angle_feature_size),
             ("critic_hidden_size", self.critic_hidden_size),
         ];
+        let positive = positive.into_iter().chain(
+            (self.architecture == Architecture::TwoStream)
+                .then_some(("num_cross_layers", self.num_cross_layers)),
+        );
         for (name, v) in positive {
             if v == 0 {
                 return Err(ModelError::Config(format!(

@@ -28,9 +28,10 @@ pub mod nn;
 pub mod precision;
 pub mod state;
 pub mod tokenizer;
+pub mod two_stream;
 pub mod weights;
 
-pub use config::{ModelConfig, StateUpdate};
+pub use config::{Architecture, ModelConfig, StateUpdate};
 pub use error::{ModelError, Result};
 pub use kernels::Bf16Kernel;
 pub use model::{GrvlnBert, LanguageBatch, StepBatch, StepBatchOutput};

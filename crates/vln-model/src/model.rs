@@ -5,18 +5,24 @@
 //! [`Mode::TRAIN`]) and inference ([`crate::Navigator`] wraps it with [`Mode::INFERENCE`]).
 //!
 //! Weight names (the project's layout, Hugging Face BERT names for the language stream):
-//! `embeddings.*`, `encoder.layer.N.*`, `pooler.dense`, `action_state_project`,
-//! `action_LayerNorm`, `img_projection`, `cand_LayerNorm`, `vis_lang_LayerNorm`, `state_proj`,
-//! `state_LayerNorm`, `state_gru.{weight_ih,weight_hh,bias_ih,bias_hh}` (gru mode only),
-//! `critic.state2value.{0,3}`.
+//! `embeddings.*`, `pooler.dense`, `action_state_project`, `action_LayerNorm`,
+//! `vis_lang_LayerNorm`, `state_proj`, `state_LayerNorm`,
+//! `state_gru.{weight_ih,weight_hh,bias_ih,bias_hh}` (gru mode only), `critic.state2value.{0,3}`;
+//! then single-stream: `encoder.layer.N.*`, `img_projection`, `cand_LayerNorm`; two-stream
+//! (upstream PREVALENT's names without `vln_bert.`): `lalayer.N.*` (BERT layers),
+//! `addlayer.N.{visual_attention,visn_self_att,visn_inter,visn_output}.*`,
+//! `vision_encoder.{visn_fc,visn_layer_norm}`.
 
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::bert::{additive_mask, BertEmbeddings, BertLayer, BertPooler, LayerKv};
-use crate::config::{ModelConfig, StateUpdate};
+use crate::bert::{
+    additive_mask, BertEmbeddings, BertLayer, BertPooler, CrossLayerOutput, LayerKv,
+};
+use crate::config::{Architecture, ModelConfig, StateUpdate};
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode};
 use crate::state::{Critic, GruCell};
+use crate::two_stream::{CrossModalLayer, VisionEncoder};
 
 /// A batch of encoded instructions, everything a step needs from the language side.
 /// `T'` is the longest instruction's token count minus one (the `[CLS]` row is replaced by the
@@ -161,17 +167,41 @@ pub struct StepBatchOutput {
     pub language_attention: Tensor,
 }
 
-/// GRVLN-BERT: a BERT language stream plus the step-pass heads.
+/// The backbone: the layers that differ between the two architectures.
+#[derive(Clone, Debug)]
+enum Backbone {
+    /// `encoder.layer.N` for the language pass and the step; candidates through
+    /// `img_projection` + `cand_LayerNorm`.
+    Single {
+        layers: Vec<BertLayer>,
+        img_projection: Linear,
+        cand_norm: LayerNorm,
+    },
+    /// `lalayer.N` for the language pass, `addlayer.N` for the step; candidates through
+    /// `vision_encoder`.
+    Two {
+        language_layers: Vec<BertLayer>,
+        cross_layers: Vec<CrossModalLayer>,
+        vision: VisionEncoder,
+    },
+}
+
+/// One step-pass layer's language input: the batch's gathered cache, or each episode's own.
+enum LanguageKv<'a> {
+    Batch(&'a LayerKv),
+    Episodes(Vec<&'a LayerKv>),
+}
+
+/// GRVLN-BERT: a BERT language stream plus the step-pass heads, over either backbone
+/// ([`crate::Architecture`]).
 #[derive(Clone, Debug)]
 pub struct GrvlnBert {
     config: ModelConfig,
     embeddings: BertEmbeddings,
-    layers: Vec<BertLayer>,
+    backbone: Backbone,
     pooler: BertPooler,
     action_state_project: Linear,
     action_norm: LayerNorm,
-    img_projection: Linear,
-    cand_norm: LayerNorm,
     vis_lang_norm: LayerNorm,
     state_proj: Linear,
     state_norm: LayerNorm,
@@ -186,10 +216,29 @@ impl GrvlnBert {
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let h = cfg.hidden_size;
         let eps = cfg.layer_norm_eps;
-        let enc = vb.pp("encoder").pp("layer");
-        let layers = (0..cfg.num_hidden_layers)
-            .map(|i| BertLayer::load(enc.pp(i.to_string()), cfg))
-            .collect::<Result<Vec<_>>>()?;
+        let bert_layers = |prefix: VarBuilder, n: usize| {
+            (0..n)
+                .map(|i| BertLayer::load(prefix.pp(i.to_string()), cfg))
+                .collect::<Result<Vec<_>>>()
+        };
+        let backbone = match cfg.architecture {
+            Architecture::SingleStream => Backbone::Single {
+                layers: bert_layers(vb.pp("encoder").pp("layer"), cfg.num_hidden_layers)?,
+                img_projection: Linear::load(
+                    vb.pp("img_projection"),
+                    cfg.candidate_input_size(),
+                    h,
+                )?,
+                cand_norm: LayerNorm::load(vb.pp("cand_LayerNorm"), h, eps)?,
+            },
+            Architecture::TwoStream => Backbone::Two {
+                language_layers: bert_layers(vb.pp("lalayer"), cfg.num_hidden_layers)?,
+                cross_layers: (0..cfg.num_cross_layers)
+                    .map(|i| CrossModalLayer::load(vb.pp("addlayer").pp(i.to_string()), cfg))
+                    .collect::<Result<Vec<_>>>()?,
+                vision: VisionEncoder::load(vb.pp("vision_encoder"), cfg)?,
+            },
+        };
         let gru = match cfg.state_update {
             StateUpdate::Gru => Some(GruCell::load(vb.pp("state_gru"), h)?),
             _ => None,
@@ -197,7 +246,7 @@ impl GrvlnBert {
         Ok(GrvlnBert {
             config: cfg.clone(),
             embeddings: BertEmbeddings::load(vb.pp("embeddings"), cfg)?,
-            layers,
+            backbone,
             pooler: BertPooler::load(vb.pp("pooler"), cfg)?,
             action_state_project: Linear::load(
                 vb.pp("action_state_project"),
@@ -205,8 +254,6 @@ impl GrvlnBert {
                 h,
             )?,
             action_norm: LayerNorm::load(vb.pp("action_LayerNorm"), h, eps)?,
-            img_projection: Linear::load(vb.pp("img_projection"), cfg.candidate_input_size(), h)?,
-            cand_norm: LayerNorm::load(vb.pp("cand_LayerNorm"), h, eps)?,
             vis_lang_norm: LayerNorm::load(vb.pp("vis_lang_LayerNorm"), h, eps)?,
             state_proj: Linear::load(vb.pp("state_proj"), 2 * h, h)?,
             state_norm: LayerNorm::load(vb.pp("state_LayerNorm"), h, eps)?,
@@ -230,31 +277,51 @@ impl GrvlnBert {
     /// see later weight updates: call this only for no-grad inference ([`crate::Navigator`]
     /// does).
     ///
-    /// With bf16 packing, the last layer's query and key projections stay f32: the action
-    /// logits are that layer's attention scores, so rounding them to bf16 would move the
-    /// logits directly (by more than 1e-2 on a trained model), while they are only 2 of the
-    /// model's 6L + 5 dense layers.
+    /// With bf16 packing, the last step layer's query and key projections stay f32: the action
+    /// logits are that layer's attention scores (and the language attention that forms the new
+    /// state is the two-stream layer's cross-attention scores), so rounding them to bf16 would
+    /// move the logits directly (by more than 1e-2 on a trained model), while they are a small
+    /// share of the dense layers. The visual projection stays f32 too: its 2048+ non-negative
+    /// inputs make the largest bf16 rounding error of any layer, and it is a small share of the
+    /// work.
     pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
-        let last = self.layers.len().saturating_sub(1);
-        for (i, l) in self.layers.iter_mut().enumerate() {
-            let scores = match precision {
-                crate::kernels::PackedPrecision::Bf16(_) if i == last => {
-                    crate::kernels::PackedPrecision::F32
+        use crate::kernels::PackedPrecision;
+        let exact = match precision {
+            PackedPrecision::Bf16(_) => PackedPrecision::F32,
+            p => p,
+        };
+        match &mut self.backbone {
+            Backbone::Single {
+                layers,
+                img_projection,
+                ..
+            } => {
+                let last = layers.len().saturating_sub(1);
+                for (i, l) in layers.iter_mut().enumerate() {
+                    let scores = if i == last { exact } else { precision };
+                    l.pack_for_inference_with_scores(precision, scores)?;
                 }
-                p => p,
-            };
-            l.pack_for_inference_with_scores(precision, scores)?;
+                img_projection.pack_for_inference_with(exact)?;
+            }
+            Backbone::Two {
+                language_layers,
+                cross_layers,
+                vision,
+            } => {
+                for l in language_layers.iter_mut() {
+                    l.pack_for_inference(precision)?;
+                }
+                let last = cross_layers.len().saturating_sub(1);
+                for (i, l) in cross_layers.iter_mut().enumerate() {
+                    let scores = if i == last { exact } else { precision };
+                    l.pack_for_inference(precision, scores)?;
+                }
+                vision.pack_for_inference(exact)?;
+            }
         }
         self.pooler.pack_for_inference(precision)?;
         self.action_state_project
             .pack_for_inference_with(precision)?;
-        // The visual projection stays f32 too: its 2048+ non-negative inputs make the largest
-        // bf16 rounding error of any layer, and it is a small share of the work.
-        let visual = match precision {
-            crate::kernels::PackedPrecision::Bf16(_) => crate::kernels::PackedPrecision::F32,
-            p => p,
-        };
-        self.img_projection.pack_for_inference_with(visual)?;
         self.state_proj.pack_for_inference_with(precision)?;
         if let Some(g) = &mut self.gru {
             g.pack_for_inference(precision)?;
@@ -264,12 +331,28 @@ impl GrvlnBert {
 
     /// The language stream's transformer layers.
     pub fn layers(&self) -> &[BertLayer] {
-        &self.layers
+        match &self.backbone {
+            Backbone::Single { layers, .. } => layers,
+            Backbone::Two {
+                language_layers, ..
+            } => language_layers,
+        }
+    }
+
+    /// The two-stream backbone's cross-modal layers (empty for single-stream).
+    pub fn cross_layers(&self) -> &[CrossModalLayer] {
+        match &self.backbone {
+            Backbone::Single { .. } => &[],
+            Backbone::Two { cross_layers, .. } => cross_layers,
+        }
     }
 
     /// True when the dense layers use the packed inference kernel.
     pub fn is_packed(&self) -> bool {
-        self.img_projection.is_packed()
+        match &self.backbone {
+            Backbone::Single { img_projection, .. } => img_projection.is_packed(),
+            Backbone::Two { vision, .. } => vision.is_packed(),
+        }
     }
 
     /// Embedding output followed by every layer's output of the language pass (`L + 1` tensors
@@ -287,9 +370,10 @@ impl GrvlnBert {
         };
         let mask = additive_mask(&valid)?;
         let mut x = self.embeddings.forward(ids, mode)?;
-        let mut out = Vec::with_capacity(self.layers.len() + 1);
+        let layers = self.layers();
+        let mut out = Vec::with_capacity(layers.len() + 1);
         out.push(x.clone());
-        for layer in &self.layers {
+        for layer in layers {
             x = layer.forward(&x, &mask, mode)?;
             out.push(x.clone());
         }
@@ -297,8 +381,9 @@ impl GrvlnBert {
     }
 
     /// Language pass over a padded batch: `ids` `[B, T]` (each `[CLS] .. [SEP]`, padded after),
-    /// `valid` `[B, T]` 0/1. Returns X's rows after `[CLS]`, s_0 and every layer's cached
-    /// keys/values of those rows.
+    /// `valid` `[B, T]` 0/1. Returns X's rows after `[CLS]`, s_0 (X's `[CLS]` row, or for the
+    /// two-stream model the pooler of it, as upstream's PREVALENT navigator) and every step
+    /// layer's cached keys/values of those rows.
     pub fn encode_language(
         &self,
         ids: &Tensor,
@@ -317,14 +402,25 @@ impl GrvlnBert {
             .language_hidden_states(ids, Some(&valid), mode)?
             .pop()
             .ok_or_else(|| candle_core::Error::Msg("model has no layers".into()))?;
-        let initial_state = x.narrow(1, 0, 1)?.squeeze(1)?;
+        let cls = x.narrow(1, 0, 1)?.squeeze(1)?;
         let rows = x.narrow(1, 1, t - 1)?.contiguous()?;
         let valid_rows = valid.narrow(1, 1, t - 1)?.contiguous()?;
-        let kv = self
-            .layers
-            .iter()
-            .map(|l| l.project_kv(&rows))
-            .collect::<Result<Vec<_>>>()?;
+        let (initial_state, kv) = match &self.backbone {
+            Backbone::Single { layers, .. } => (
+                cls,
+                layers
+                    .iter()
+                    .map(|l| l.project_kv(&rows))
+                    .collect::<Result<Vec<_>>>()?,
+            ),
+            Backbone::Two { cross_layers, .. } => (
+                self.pooler.forward(&cls)?,
+                cross_layers
+                    .iter()
+                    .map(|l| l.project_kv(&rows))
+                    .collect::<Result<Vec<_>>>()?,
+            ),
+        };
         Ok(LanguageBatch {
             mask: additive_mask(&valid_rows)?,
             valid: valid_rows,
@@ -332,6 +428,53 @@ impl GrvlnBert {
             initial_state,
             kv,
         })
+    }
+
+    /// The candidate tokens `[B, C, H]` from their inputs `[B, C, D + A]`.
+    fn embed_candidates(&self, candidates: &Tensor, mode: Mode) -> Result<Tensor> {
+        match &self.backbone {
+            Backbone::Single {
+                img_projection,
+                cand_norm,
+                ..
+            } => cand_norm.forward(&img_projection.forward(candidates)?, mode),
+            Backbone::Two { vision, .. } => vision.forward(candidates, mode),
+        }
+    }
+
+    /// Step-pass layer `l` over the own rows `hidden` `[B, Q, H]`.
+    fn step_layer(
+        &self,
+        l: usize,
+        hidden: &Tensor,
+        own_mask: &Tensor,
+        language: LanguageKv<'_>,
+        language_mask: &Tensor,
+        mode: Mode,
+    ) -> Result<CrossLayerOutput> {
+        let missing = || candle_core::Error::Msg(format!("step: model has no step layer {l}"));
+        match (&self.backbone, language) {
+            (Backbone::Single { layers, .. }, LanguageKv::Batch(kv)) => layers
+                .get(l)
+                .ok_or_else(missing)?
+                .forward_cross(hidden, own_mask, kv, language_mask, mode),
+            (Backbone::Single { layers, .. }, LanguageKv::Episodes(kvs)) => layers
+                .get(l)
+                .ok_or_else(missing)?
+                .forward_cross_episodes(hidden, own_mask, &kvs, language_mask),
+            (Backbone::Two { cross_layers, .. }, LanguageKv::Batch(kv)) => {
+                let layer = cross_layers.get(l).ok_or_else(missing)?;
+                if !mode.differentiable && !mode.dropout && hidden.device().is_cpu() {
+                    layer.forward_episodes(hidden, own_mask, &[kv], language_mask)
+                } else {
+                    layer.forward(hidden, own_mask, kv, language_mask, mode)
+                }
+            }
+            (Backbone::Two { cross_layers, .. }, LanguageKv::Episodes(kvs)) => cross_layers
+                .get(l)
+                .ok_or_else(missing)?
+                .forward_episodes(hidden, own_mask, &kvs, language_mask),
+        }
     }
 
     /// The batched step pass.
@@ -343,7 +486,7 @@ impl GrvlnBert {
         let state_in = Tensor::cat(&[batch.state, batch.agent_angle], 1)?;
         let state_tok = self.action_state_project.forward(&state_in)?.tanh()?;
         let state_tok = self.action_norm.forward(&state_tok, mode)?;
-        // Candidate tokens: LayerNorm(W_e [f_c ; angle_c] + b_e); dropout on the visual part only.
+        // Candidate tokens; dropout on the visual part of their inputs only.
         let cand_in = if mode.dropout && cfg.feature_dropout_prob > 0.0 {
             let d = cfg.visual_feature_size;
             let vis = dropout(
@@ -356,8 +499,7 @@ impl GrvlnBert {
         } else {
             batch.candidates.clone()
         };
-        let cand_emb = self.img_projection.forward(&cand_in)?;
-        let cand_emb = self.cand_norm.forward(&cand_emb, mode)?;
+        let cand_emb = self.embed_candidates(&cand_in, mode)?;
         let mut hidden = Tensor::cat(&[&state_tok.unsqueeze(1)?, &cand_emb], 1)?;
         let own_valid = Tensor::cat(
             &[
@@ -371,25 +513,20 @@ impl GrvlnBert {
         if batch.language_parts.is_some() && (mode.differentiable || mode.dropout) {
             candle_core::bail!("step: language_parts is for the no-grad inference step only");
         }
-        for (l, layer) in self.layers.iter().enumerate() {
-            let out = match batch.language_parts {
-                Some(parts) => {
-                    let kvs = parts
+        let no_cache =
+            |l: usize| candle_core::Error::Msg(format!("step: no language cache of layer {l}"));
+        for l in 0..cfg.cached_layers() {
+            let language = match batch.language_parts {
+                Some(parts) => LanguageKv::Episodes(
+                    parts
                         .iter()
                         .map(|p| p.kv.get(l))
                         .collect::<Option<Vec<_>>>()
-                        .ok_or_else(|| {
-                            candle_core::Error::Msg(format!("step: no language cache of layer {l}"))
-                        })?;
-                    layer.forward_cross_episodes(&hidden, &own_mask, &kvs, &lang.mask)?
-                }
-                None => {
-                    let kv = lang.kv.get(l).ok_or_else(|| {
-                        candle_core::Error::Msg(format!("step: no language cache of layer {l}"))
-                    })?;
-                    layer.forward_cross(&hidden, &own_mask, kv, &lang.mask, mode)?
-                }
+                        .ok_or_else(|| no_cache(l))?,
+                ),
+                None => LanguageKv::Batch(lang.kv.get(l).ok_or_else(|| no_cache(l))?),
             };
+            let out = self.step_layer(l, &hidden, &own_mask, language, &lang.mask, mode)?;
             hidden = out.hidden.clone();
             last = Some(out);
         }

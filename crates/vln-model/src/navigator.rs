@@ -453,7 +453,7 @@ impl Navigator {
             token_ids: token_ids.to_vec(),
             initial_state,
             hidden_size: self.config.hidden_size,
-            layers: self.config.num_hidden_layers,
+            layers: self.config.cached_layers(),
             language,
         })
     }
@@ -462,14 +462,13 @@ impl Navigator {
     pub fn validate_step_input(&self, input: &StepInput<'_>) -> Result<()> {
         let h = self.config.hidden_size;
         let d = self.config.visual_feature_size;
-        if input.instruction.hidden_size != h
-            || input.instruction.layers != self.config.num_hidden_layers
-        {
+        let layers = self.config.cached_layers();
+        if input.instruction.hidden_size != h || input.instruction.layers != layers {
             return Err(ModelError::InvalidInput {
                 field: "instruction".into(),
                 message: format!(
-                    "cache was made by a different model (hidden {} x {} layers, expected {h} x {})",
-                    input.instruction.hidden_size, input.instruction.layers, self.config.num_hidden_layers
+                    "cache was made by a different model (hidden {} x {} layers, expected {h} x {layers})",
+                    input.instruction.hidden_size, input.instruction.layers
                 ),
             });
         }

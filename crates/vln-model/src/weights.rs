@@ -163,6 +163,12 @@ pub fn weight_shapes(config: &ModelConfig) -> Result<Vec<(String, Vec<usize>)>> 
     Ok(out)
 }
 
+/// True for a LayerNorm's scale (`*LayerNorm.weight`, or the two-stream vision encoder's
+/// `visn_layer_norm.weight`).
+pub fn is_layer_norm_weight(name: &str) -> bool {
+    name.ends_with("LayerNorm.weight") || name.ends_with("layer_norm.weight")
+}
+
 /// A deterministic random initialisation from a seed, BERT style: LayerNorm weights 1, biases 0
 /// (GRU biases uniform), GRU weights uniform(-1/sqrt(H), 1/sqrt(H)), every other weight
 /// normal(0, 0.02). Values are rounded to f16 when `precision` is F16, so the in-memory model is
@@ -181,7 +187,7 @@ pub fn random_tensors(
         let n: usize = shape.iter().product();
         let data: Vec<f32> = if name.contains("state_gru.") {
             (0..n).map(|_| uniform.sample(&mut rng)).collect()
-        } else if name.ends_with("LayerNorm.weight") {
+        } else if is_layer_norm_weight(&name) {
             vec![1.0; n]
         } else if name.ends_with(".bias") {
             vec![0.0; n]

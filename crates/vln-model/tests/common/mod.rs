@@ -4,6 +4,8 @@
 
 #![allow(dead_code)]
 
+pub mod naive_two_stream;
+
 use std::collections::HashMap;
 use std::path::Path;
 
@@ -31,13 +33,22 @@ pub fn tiny_config(state_update: StateUpdate) -> ModelConfig {
     }
 }
 
+/// The two-stream version of [`tiny_config`]: 2 language layers, 2 cross-modal layers.
+pub fn tiny_two_stream_config(state_update: StateUpdate) -> ModelConfig {
+    ModelConfig {
+        architecture: vln_model::Architecture::TwoStream,
+        num_cross_layers: 2,
+        ..tiny_config(state_update)
+    }
+}
+
 /// Random weights large enough to make attention far from uniform.
 pub fn random_weights(cfg: &ModelConfig, seed: u64) -> HashMap<String, Tensor> {
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
     let mut out = HashMap::new();
     for (name, shape) in weight_shapes(cfg).unwrap() {
         let n: usize = shape.iter().product();
-        let data: Vec<f32> = if name.ends_with("LayerNorm.weight") {
+        let data: Vec<f32> = if vln_model::weights::is_layer_norm_weight(&name) {
             (0..n).map(|_| 1.0 + rng.random_range(-0.2..0.2)).collect()
         } else {
             let fan_in = *shape.last().unwrap() as f32;

@@ -1,0 +1,232 @@
+//! A naive f64 implementation of the two-stream (PREVALENT) GRVLN-BERT, written with plain
+//! loops from upstream's description, independent of the model crate: every attention is
+//! recomputed from the raw weights (no cache, no batching, no fused kernels).
+
+use super::{angle, gelu, gru_reference, softmax, NaiveCandidate, NaiveStep, NaiveWeights};
+use vln_model::{ModelConfig, StateUpdate};
+
+/// Scores `[query][head][key]` of one attention.
+pub type Scores = Vec<Vec<Vec<f64>>>;
+
+pub struct NaiveTwoStream<'a> {
+    pub w: &'a NaiveWeights,
+    pub cfg: &'a ModelConfig,
+}
+
+impl NaiveTwoStream<'_> {
+    /// A BERT attention block: queries from `queries` (projections `{proj}.query`), keys and
+    /// values from `context` (`{proj}.key`, `{proj}.value`), then `{out}.dense`, the residual
+    /// (the queries) and `{out}.LayerNorm`. `mask` is added to each key's score.
+    fn attention(
+        &self,
+        proj: &str,
+        out: &str,
+        queries: &[Vec<f64>],
+        context: &[Vec<f64>],
+        mask: &[f64],
+    ) -> (Vec<Vec<f64>>, Scores) {
+        let heads = self.cfg.num_attention_heads;
+        let hs = self.cfg.head_size();
+        let k: Vec<Vec<f64>> = context
+            .iter()
+            .map(|x| self.w.linear(&format!("{proj}.key"), x))
+            .collect();
+        let v: Vec<Vec<f64>> = context
+            .iter()
+            .map(|x| self.w.linear(&format!("{proj}.value"), x))
+            .collect();
+        let mut outs = Vec::new();
+        let mut all = Vec::new();
+        for x in queries {
+            let q = self.w.linear(&format!("{proj}.query"), x);
+            let mut ctx = vec![0.0; heads * hs];
+            let mut per_head = Vec::new();
+            for h in 0..heads {
+                let scores: Vec<f64> = k
+                    .iter()
+                    .zip(mask)
+                    .map(|(kr, m)| {
+                        (0..hs).map(|j| q[h * hs + j] * kr[h * hs + j]).sum::<f64>()
+                            / (hs as f64).sqrt()
+                            + m
+                    })
+                    .collect();
+                let p = softmax(&scores);
+                for (kj, pv) in p.iter().enumerate() {
+                    for j in 0..hs {
+                        ctx[h * hs + j] += pv * v[kj][h * hs + j];
+                    }
+                }
+                per_head.push(scores);
+            }
+            all.push(per_head);
+            let a = self.w.linear(&format!("{out}.dense"), &ctx);
+            let a: Vec<f64> = a.iter().zip(x).map(|(p, r)| p + r).collect();
+            outs.push(
+                self.w
+                    .layer_norm(&format!("{out}.LayerNorm"), &a, self.cfg.layer_norm_eps),
+            );
+        }
+        (outs, all)
+    }
+
+    /// BERT's feed-forward block with residual and LayerNorm.
+    fn feed_forward(&self, inter: &str, out: &str, x: &[f64]) -> Vec<f64> {
+        let i: Vec<f64> = self
+            .w
+            .linear(&format!("{inter}.dense"), x)
+            .into_iter()
+            .map(gelu)
+            .collect();
+        let o = self.w.linear(&format!("{out}.dense"), &i);
+        let o: Vec<f64> = o.iter().zip(x).map(|(a, b)| a + b).collect();
+        self.w
+            .layer_norm(&format!("{out}.LayerNorm"), &o, self.cfg.layer_norm_eps)
+    }
+
+    /// Language pass: X (all rows, `[CLS]` first) and s_0 = pooler(X[0]).
+    pub fn language(&self, ids: &[u32]) -> (Vec<Vec<f64>>, Vec<f64>) {
+        let eps = self.cfg.layer_norm_eps;
+        let mut x: Vec<Vec<f64>> = ids
+            .iter()
+            .enumerate()
+            .map(|(i, &id)| {
+                let w = self.w.row("embeddings.word_embeddings.weight", id as usize);
+                let p = self.w.row("embeddings.position_embeddings.weight", i);
+                let t = self.w.row("embeddings.token_type_embeddings.weight", 0);
+                let e: Vec<f64> = (0..w.len()).map(|j| w[j] + p[j] + t[j]).collect();
+                self.w.layer_norm("embeddings.LayerNorm", &e, eps)
+            })
+            .collect();
+        let mask = vec![0.0; x.len()];
+        for l in 0..self.cfg.num_hidden_layers {
+            let p = format!("lalayer.{l}");
+            let (a, _) = self.attention(
+                &format!("{p}.attention.self"),
+                &format!("{p}.attention.output"),
+                &x,
+                &x,
+                &mask,
+            );
+            x = a
+                .iter()
+                .map(|r| self.feed_forward(&format!("{p}.intermediate"), &format!("{p}.output"), r))
+                .collect();
+        }
+        let s0 = self.pooler(&x[0]);
+        (x, s0)
+    }
+
+    fn pooler(&self, x: &[f64]) -> Vec<f64> {
+        self.w
+            .linear("pooler.dense", x)
+            .into_iter()
+            .map(f64::tanh)
+            .collect()
+    }
+
+    /// One step: `[state ; candidates + STOP]` through every cross-modal layer.
+    pub fn step(
+        &self,
+        x: &[Vec<f64>],
+        s0: &[f64],
+        state: &[f64],
+        heading: f32,
+        elevation: f32,
+        cands: &[NaiveCandidate],
+    ) -> NaiveStep {
+        let cfg = self.cfg;
+        let eps = cfg.layer_norm_eps;
+        let a = cfg.angle_feature_size;
+        let mut sa = state.to_vec();
+        sa.extend(angle(heading, elevation, a));
+        let st: Vec<f64> = self
+            .w
+            .linear("action_state_project", &sa)
+            .into_iter()
+            .map(f64::tanh)
+            .collect();
+        let st = self.w.layer_norm("action_LayerNorm", &st, eps);
+        let mut inputs: Vec<Vec<f64>> = cands
+            .iter()
+            .map(|c| {
+                let mut v: Vec<f64> = c.feature.iter().map(|f| *f as f64).collect();
+                v.extend(angle(c.heading, c.elevation, a));
+                v
+            })
+            .collect();
+        inputs.push(vec![0.0; cfg.candidate_input_size()]);
+        let vis: Vec<Vec<f64>> = inputs
+            .iter()
+            .map(|v| {
+                self.w.layer_norm(
+                    "vision_encoder.visn_layer_norm",
+                    &self.w.linear("vision_encoder.visn_fc", v),
+                    1e-12,
+                )
+            })
+            .collect();
+        let lang = &x[1..];
+        let mut own: Vec<Vec<f64>> = std::iter::once(st).chain(vis.iter().cloned()).collect();
+        let (mut lang_scores, mut own_scores) = (Vec::new(), Vec::new());
+        for l in 0..cfg.num_cross_layers {
+            let p = format!("addlayer.{l}");
+            let (c, ls) = self.attention(
+                &format!("{p}.visual_attention.att"),
+                &format!("{p}.visual_attention.output"),
+                &own,
+                lang,
+                &vec![0.0; lang.len()],
+            );
+            let (s, os) = self.attention(
+                &format!("{p}.visn_self_att.self"),
+                &format!("{p}.visn_self_att.output"),
+                &c,
+                &c,
+                &vec![0.0; c.len()],
+            );
+            own = s
+                .iter()
+                .map(|r| {
+                    self.feed_forward(&format!("{p}.visn_inter"), &format!("{p}.visn_output"), r)
+                })
+                .collect();
+            lang_scores = ls;
+            own_scores = os;
+        }
+        let heads = cfg.num_attention_heads as f64;
+        let head_mean = |rows: &[Vec<f64>], range: std::ops::Range<usize>| -> Vec<f64> {
+            range
+                .map(|k| rows.iter().map(|h| h[k]).sum::<f64>() / heads)
+                .collect()
+        };
+        let language = head_mean(&lang_scores[0], 0..lang.len());
+        let logits = head_mean(&own_scores[0], 1..1 + vis.len());
+        let lang_att = softmax(&language);
+        let vis_att = softmax(&logits);
+        let h = cfg.hidden_size;
+        let att_lang: Vec<f64> = (0..h)
+            .map(|j| (0..lang.len()).map(|i| lang_att[i] * lang[i][j]).sum())
+            .collect();
+        let att_vis: Vec<f64> = (0..h)
+            .map(|j| (0..vis.len()).map(|i| vis_att[i] * vis[i][j]).sum())
+            .collect();
+        let prod: Vec<f64> = att_lang.iter().zip(&att_vis).map(|(a, b)| a * b).collect();
+        let mut cat = self.pooler(&own[0]);
+        cat.extend(self.w.layer_norm("vis_lang_LayerNorm", &prod, eps));
+        let s_prime = self
+            .w
+            .layer_norm("state_LayerNorm", &self.w.linear("state_proj", &cat), eps);
+        let new_state = match cfg.state_update {
+            StateUpdate::Direct => s_prime,
+            StateUpdate::None => s0.to_vec(),
+            StateUpdate::Gru => gru_reference(self.w, "state_gru", &s_prime, state),
+        };
+        NaiveStep {
+            probabilities: softmax(&logits),
+            logits,
+            state: new_state,
+            language_attention: lang_att,
+        }
+    }
+}
