@@ -500,6 +500,9 @@ pub(crate) fn project_kv(
     })
 }
 
+/// Per episode: transposed language keys, values, language length.
+pub(crate) type EpisodeSlices<'a> = (Vec<&'a [f32]>, Vec<&'a [f32]>, Vec<usize>);
+
 /// Per episode, its transposed language keys and values as slices of the caches `kts` (whose
 /// storages `kt_guards` / `vl_guards` hold, each cache `[b_i, heads, head_size, T_i]`), and
 /// `T_i`: what the fused attention kernels read in place.
@@ -508,7 +511,7 @@ pub(crate) fn episode_slices<'a, G>(
     kt_guards: &'a [(G, &'a candle_core::Layout)],
     vl_guards: &'a [(G, &'a candle_core::Layout)],
     h_all: usize,
-) -> Result<(Vec<&'a [f32]>, Vec<&'a [f32]>, Vec<usize>)>
+) -> Result<EpisodeSlices<'a>>
 where
     G: std::ops::Deref<Target = candle_core::Storage>,
 {

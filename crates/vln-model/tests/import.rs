@@ -227,7 +227,8 @@ fn gru_import_without_gru_tensors_names_what_is_missing() {
     let dir = tempfile::tempdir().unwrap();
     let sd = dir.path().join("sd.safetensors");
     write_state_dict(&sd, false);
-    let err = vln_model::import::import_recurrent_vlnbert(&sd, StateUpdate::Gru, 4).unwrap_err();
+    let err =
+        vln_model::import::import_recurrent_vlnbert(&sd, None, StateUpdate::Gru, 4).unwrap_err();
     assert!(err.to_string().contains("state_gru."), "{err}");
 }
 

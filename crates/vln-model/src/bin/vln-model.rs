@@ -6,7 +6,9 @@ use std::path::{Path, PathBuf};
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand, ValueEnum};
 use vln_model::weights::{random_tensors, save_model_dir, StoragePrecision};
-use vln_model::{InstructionTokenizer, ModelConfig, ModelMetadata, Navigator, StateUpdate};
+use vln_model::{
+    Architecture, InstructionTokenizer, ModelConfig, ModelMetadata, Navigator, StateUpdate,
+};
 
 /// GRVLN-BERT model tools.
 #[derive(Parser)]
@@ -48,6 +50,24 @@ impl From<Update> for StateUpdate {
     }
 }
 
+/// The backbone (`config.json`'s `architecture`).
+#[derive(Clone, Copy, ValueEnum)]
+enum Arch {
+    /// Recurrent VLN-BERT's OSCAR variant: one BERT stack for language and steps.
+    SingleStream,
+    /// Recurrent VLN-BERT's PREVALENT variant: language layers, then cross-modal layers.
+    TwoStream,
+}
+
+impl From<Arch> for Architecture {
+    fn from(a: Arch) -> Self {
+        match a {
+            Arch::SingleStream => Architecture::SingleStream,
+            Arch::TwoStream => Architecture::TwoStream,
+        }
+    }
+}
+
 #[derive(Subcommand)]
 enum Command {
     /// Write a randomly initialised (untrained) model directory.
@@ -61,6 +81,15 @@ enum Command {
         /// Random seed.
         #[arg(long, env = "VLN_MODEL_SEED", default_value_t = 0)]
         seed: u64,
+        /// Backbone; overrides the configuration's `architecture` (two-stream without
+        /// --config: the PREVALENT size, 9 language + 4 cross-modal layers at hidden 768).
+        #[arg(long, value_enum)]
+        architecture: Option<Arch>,
+        /// Initialise a two-stream model's backbone from PREVALENT's pre-trained weights
+        /// (upstream's `pytorch_model.bin`: `bert.`-prefixed names; any torch.save or
+        /// safetensors file).
+        #[arg(long, env = "VLN_MODEL_INIT_PREVALENT")]
+        init_prevalent: Option<PathBuf>,
         /// Initialise the language stream from a Hugging Face BERT directory (config.json,
         /// model.safetensors, tokenizer.json); its shapes override the configuration's.
         #[arg(long, env = "VLN_MODEL_INIT_LANGUAGE")]
@@ -79,11 +108,17 @@ enum Command {
         #[arg(long, default_value = "0.1.0")]
         model_version: String,
     },
-    /// Import a published Recurrent VLN-BERT (OSCAR) state_dict (.pth or .safetensors).
+    /// Import a published Recurrent VLN-BERT navigator, single-stream (OSCAR) or two-stream
+    /// (PREVALENT): a safetensors file or any torch.save file (zip or legacy, any extension or
+    /// none), holding a state_dict, a dict with `state_dict`, or upstream's agent checkpoint
+    /// (`vln_bert.state_dict`, plus its critic).
     ImportRecurrentVlnbert {
-        /// The state_dict file.
+        /// The checkpoint file (e.g. upstream's `snap/<name>/state_dict/best_val_unseen`).
         #[arg(long)]
         state_dict: PathBuf,
+        /// Backbone of the checkpoint (default: detected from the tensor names).
+        #[arg(long, value_enum)]
+        architecture: Option<Arch>,
         /// Output model directory (created).
         #[arg(long)]
         out: PathBuf,
@@ -121,16 +156,25 @@ fn main() -> Result<()> {
             out,
             config,
             seed,
+            architecture,
+            init_prevalent,
             init_language,
             vocab,
             precision,
             name,
             model_version,
         } => {
-            let base = match &config {
-                Some(p) => ModelConfig::load(p)?,
-                None => ModelConfig::default(),
+            let mut base = match (&config, architecture.map(Architecture::from)) {
+                (Some(p), _) => ModelConfig::load(p)?,
+                (None, Some(Architecture::TwoStream)) => ModelConfig::prevalent(),
+                (None, _) => ModelConfig::default(),
             };
+            if let Some(a) = architecture {
+                base.architecture = a.into();
+            }
+            if init_prevalent.is_some() && base.architecture != Architecture::TwoStream {
+                bail!("--init-prevalent needs a two-stream model (--architecture two-stream)");
+            }
             let (cfg, tokenizer) = match &init_language {
                 Some(dir) => {
                     let cfg = vln_model::hf::language_config(dir, &base)?;
@@ -171,14 +215,31 @@ fn main() -> Result<()> {
                 )
                 .into();
             }
+            if let Some(file) = &init_prevalent {
+                let report = vln_model::import::init_prevalent(&mut tensors, &cfg, file)?;
+                source["initialisation"] = format!(
+                    "two-stream backbone ({} tensors) from PREVALENT's pre-trained weights, the rest random",
+                    report.replaced.len()
+                )
+                .into();
+                println!(
+                    "initialised {} backbone tensors from {}",
+                    report.replaced.len(),
+                    file.display()
+                );
+                if !report.ignored.is_empty() {
+                    println!("ignored: {}", report.ignored.join(", "));
+                }
+            }
             let meta = metadata(&name, &model_version, false, source);
             let sum = save_model_dir(&out, &cfg, &tokenizer, &meta, &tensors, precision.into())?;
             // Check that the directory loads.
             let nav =
                 Navigator::load(&out).with_context(|| format!("reloading {}", out.display()))?;
             println!(
-                "wrote {} (hidden {}, {} layers, {} heads, state update {:?}), sha256 {sum}",
+                "wrote {} ({}, hidden {}, {} layers, {} heads, state update {:?}), sha256 {sum}",
                 out.display(),
+                nav.config().architecture,
                 nav.config().hidden_size,
                 nav.config().num_hidden_layers,
                 nav.config().num_attention_heads,
@@ -187,6 +248,7 @@ fn main() -> Result<()> {
         }
         Command::ImportRecurrentVlnbert {
             state_dict,
+            architecture,
             out,
             state_update,
             heads,
@@ -195,9 +257,22 @@ fn main() -> Result<()> {
         } => {
             let (cfg, tensors, report) = vln_model::import::import_recurrent_vlnbert(
                 &state_dict,
+                architecture.map(Into::into),
                 state_update.into(),
                 heads,
             )?;
+            println!(
+                "read {} ({}, {}); architecture {} ({})",
+                state_dict.display(),
+                report.format,
+                report.layout,
+                report.architecture,
+                if report.detected {
+                    "detected from the names"
+                } else {
+                    "given by --architecture"
+                }
+            );
             let vocab = vocab.unwrap_or_else(default_vocab);
             let tokenizer = InstructionTokenizer::from_vocab(&vocab, cfg.max_instruction_tokens)?;
             let meta = metadata(
@@ -206,16 +281,18 @@ fn main() -> Result<()> {
                 true,
                 serde_json::json!({
                     "imported_from": state_dict.file_name().map(|s| s.to_string_lossy().to_string()),
+                    "architecture": report.architecture.name(),
                     "randomly_initialised": report.initialised,
                 }),
             );
             let sum = save_model_dir(&out, &cfg, &tokenizer, &meta, &tensors, precision.into())?;
             Navigator::load(&out).with_context(|| format!("reloading {}", out.display()))?;
             println!(
-                "imported {} tensors (hidden {}, {} layers, D {}, state update {:?}) into {}, sha256 {sum}",
+                "imported {} tensors (hidden {}, {} language layers, {} step layers, D {}, state update {:?}) into {}, sha256 {sum}",
                 report.imported.len(),
                 cfg.hidden_size,
                 cfg.num_hidden_layers,
+                cfg.cached_layers(),
                 cfg.visual_feature_size,
                 cfg.state_update,
                 out.display()
@@ -224,7 +301,10 @@ fn main() -> Result<()> {
                 println!("initialised randomly: {}", report.initialised.join(", "));
             }
             if !report.unused.is_empty() {
-                println!("ignored: {}", report.unused.join(", "));
+                println!("ignored ({}):", report.unused.len());
+                for u in &report.unused {
+                    println!("  {u}");
+                }
             }
         }
     }
