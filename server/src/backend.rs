@@ -1,9 +1,14 @@
 //! The adapter to the model crate: the only file of the server that names `vln_model`.
 //! It loads the model, tokenizes and encodes instructions, and runs batched steps for the
-//! compute threads; the rest of the server sees only its plain types.
+//! compute threads; the rest of the server sees only its plain types. It also measures what
+//! an encoded instruction holds, in bytes, from its tensors' storage (the session memory
+//! budget counts these bytes).
 
+use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
+
+use candle_core::{CpuStorage, Storage, Tensor};
 
 use vln_model::{
     CandidateInput, InferenceOptions, InstructionCache, Navigator, Precision, StepInput,
@@ -48,6 +53,94 @@ pub struct ModelDescription {
     pub precision: String,
     /// The dense-layer kernel in use, e.g. "amx-bf16", "avx512-bf16", "avx512-f32", "candle-f32".
     pub compute_path: String,
+    /// What an encoded instruction holds, by its length.
+    pub instruction_bytes: InstructionBytes,
+}
+
+/// The bytes an encoded instruction holds as a function of its length: `at_three_tokens +
+/// per_token * (tokens - 3)`, measured at load from two encoded instructions (3 and 4 tokens),
+/// so it follows the caches' real layout and dtype.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct InstructionBytes {
+    /// Bytes of the shortest instruction (`[CLS]`, one word, `[SEP]`).
+    pub at_three_tokens: usize,
+    /// Bytes per further token.
+    pub per_token: usize,
+}
+
+impl InstructionBytes {
+    /// Bytes for an instruction of `tokens` tokens (`[CLS]` and `[SEP]` included, at least 3).
+    pub fn for_tokens(&self, tokens: usize) -> usize {
+        self.at_three_tokens + self.per_token * tokens.saturating_sub(3)
+    }
+}
+
+/// Bytes candle allocates per tensor besides its data: the tensor itself (the `Arc` of its id,
+/// storage handle, layout, op and dtype); its shape and strides add 2 x 8 bytes per dimension
+/// (counted separately). Measured with a counting allocator (`server/tests/session_memory.rs`
+/// checks the whole session against it).
+pub const TENSOR_HEADER_BYTES: usize = 176;
+/// Bytes candle allocates per storage besides the data: the `Arc<RwLock<Storage>>`.
+pub const STORAGE_HEADER_BYTES: usize = 40;
+
+/// Bytes one encoded instruction holds: every distinct storage of its tensors (X's rows, the
+/// masks, each layer's keys and values, and the storage behind s_0, which is a view into the
+/// language pass's whole output X), the tensors' own headers, the token ids, s_0 as a vector and
+/// the cache's struct with its `Arc`.
+pub fn instruction_bytes(cache: &Instruction) -> usize {
+    let language = cache.language();
+    let mut tensors: Vec<&Tensor> = vec![
+        &language.rows,
+        &language.valid,
+        &language.mask,
+        &language.initial_state,
+    ];
+    for kv in &language.kv {
+        tensors.push(&kv.keys_t);
+        tensors.push(&kv.values);
+    }
+    let mut storages = HashSet::new();
+    let mut bytes = 0;
+    for t in tensors {
+        bytes += TENSOR_HEADER_BYTES + 2 * std::mem::size_of::<usize>() * t.rank();
+        let (storage, _) = t.storage_and_layout();
+        if storages.insert(std::ptr::from_ref::<Storage>(&storage).addr()) {
+            bytes += STORAGE_HEADER_BYTES + storage_bytes(&storage, t);
+        }
+    }
+    bytes += language.kv.capacity() * 2 * std::mem::size_of::<Tensor>();
+    // s_0 as a vector (H floats) and the token ids.
+    let hidden = language.initial_state.elem_count();
+    bytes += hidden * std::mem::size_of::<f32>() + std::mem::size_of_val(cache.token_ids());
+    // The struct in its Arc (strong and weak counts).
+    bytes + std::mem::size_of::<Instruction>() + 2 * std::mem::size_of::<usize>()
+}
+
+/// The bytes allocated for a storage's data.
+fn storage_bytes(storage: &Storage, t: &Tensor) -> usize {
+    fn cap<T>(v: &Vec<T>) -> usize {
+        v.capacity() * std::mem::size_of::<T>()
+    }
+    match storage {
+        Storage::Cpu(s) => match s {
+            CpuStorage::U8(v)
+            | CpuStorage::F6E2M3(v)
+            | CpuStorage::F6E3M2(v)
+            | CpuStorage::F4(v)
+            | CpuStorage::F8E8M0(v) => cap(v),
+            CpuStorage::U32(v) => cap(v),
+            CpuStorage::I16(v) => cap(v),
+            CpuStorage::I32(v) => cap(v),
+            CpuStorage::I64(v) => cap(v),
+            CpuStorage::BF16(v) => cap(v),
+            CpuStorage::F16(v) => cap(v),
+            CpuStorage::F32(v) => cap(v),
+            CpuStorage::F64(v) => cap(v),
+            CpuStorage::F8E4M3(v) => cap(v),
+        },
+        // Not on this CPU build; the tensor's own size is the best estimate.
+        _ => t.elem_count() * t.dtype().size_in_bytes(),
+    }
 }
 
 /// A tokenized instruction.
@@ -67,7 +160,7 @@ pub struct Encoded {
     pub instruction: Arc<Instruction>,
     /// s_0.
     pub initial_state: Vec<f32>,
-    /// Bytes the cache holds.
+    /// Bytes the cache holds ([`instruction_bytes`]).
     pub memory_bytes: usize,
 }
 
@@ -126,15 +219,49 @@ impl Backend {
             dir: dir.to_path_buf(),
             precision: precision.as_str().to_string(),
             compute_path: navigator.compute_path().to_string(),
+            instruction_bytes: InstructionBytes {
+                at_three_tokens: 0,
+                per_token: 0,
+            },
         };
         let cls = tokenizer.token_to_id("[CLS]");
         let sep = tokenizer.token_to_id("[SEP]");
-        Ok(Self {
+        let mut backend = Self {
             navigator,
             description,
             cls,
             sep,
+        };
+        backend.description.instruction_bytes = backend
+            .measure_instruction_bytes()
+            .map_err(|e| format!("measuring the instruction cache of {}: {e}", dir.display()))?;
+        Ok(backend)
+    }
+
+    /// Encodes two short instructions (3 and 4 tokens) and derives from them the bytes of an
+    /// encoded instruction by its length.
+    fn measure_instruction_bytes(&self) -> std::result::Result<InstructionBytes, String> {
+        let bytes = |n: usize| -> std::result::Result<usize, String> {
+            let cache = self
+                .navigator
+                .encode_instruction(&vec![0u32; n])
+                .map_err(|e| e.to_string())?;
+            Ok(instruction_bytes(&cache))
+        };
+        let (three, four) = (bytes(3)?, bytes(4)?);
+        let per_token = four.checked_sub(three).ok_or_else(|| {
+            format!("a 4-token instruction holds {four} bytes, fewer than a 3-token one ({three})")
+        })?;
+        Ok(InstructionBytes {
+            at_three_tokens: three,
+            per_token,
         })
+    }
+
+    /// The bytes an instruction of `tokens` tokens will hold once encoded (what a new session
+    /// reserves before its language pass).
+    pub fn instruction_bytes_for(&self, tokens: usize) -> usize {
+        self.description.instruction_bytes.for_tokens(tokens)
     }
 
     /// The model description.
@@ -221,7 +348,7 @@ impl Backend {
             .encode_instruction(ids)
             .map_err(|e| ServiceError::invalid("token_ids", e.to_string()))?;
         let initial_state = cache.initial_state();
-        let memory_bytes = cache.memory_bytes() + std::mem::size_of_val(ids);
+        let memory_bytes = instruction_bytes(&cache);
         Ok(Encoded {
             instruction: Arc::new(cache),
             initial_state,
@@ -279,5 +406,103 @@ impl StepBackend for Backend {
                 language_attention: o.language_attention,
             })
             .collect())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn f32_bytes(t: &Tensor) -> usize {
+        t.elem_count() * t.dtype().size_in_bytes()
+    }
+
+    /// The bytes of the storage behind a tensor (all of it, also for a view).
+    fn storage_of(t: &Tensor) -> usize {
+        let (storage, _) = t.storage_and_layout();
+        storage_bytes(&storage, t)
+    }
+
+    #[test]
+    fn the_accounting_is_the_tensors_sizes_and_the_readme_formula() {
+        let backend = Backend::load_with_precision(&bundled_model_dir(), "f32").unwrap();
+        let d = backend.description().clone();
+        let (h, l) = (d.hidden_size, d.num_layers);
+        let probe = backend.tokenize("go").unwrap();
+        let (cls, sep) = (probe.ids[0], probe.ids[probe.ids.len() - 1]);
+        for t in [3, 4, 5, 12, 33, d.max_tokens] {
+            let mut ids = vec![cls];
+            ids.extend((0..t - 2).map(|i| 1 + (i as u32 * 5) % (d.vocab_size as u32 - 1)));
+            ids.push(sep);
+            let encoded = backend.encode(&ids).unwrap();
+            // What a new session reserves before its language pass is what it then holds.
+            assert_eq!(
+                backend.instruction_bytes_for(t),
+                encoded.memory_bytes,
+                "{t} tokens"
+            );
+            let language = encoded.instruction.language();
+            assert_eq!(language.kv.len(), l);
+            // The tensors' own sizes: every layer's keys and values of the t - 1 language
+            // rows, X's rows, the two masks.
+            let kv: usize = language
+                .kv
+                .iter()
+                .map(|kv| f32_bytes(&kv.keys_t) + f32_bytes(&kv.values))
+                .sum();
+            assert_eq!(kv, 4 * 2 * l * (t - 1) * h, "{t} tokens");
+            assert_eq!(f32_bytes(&language.rows), 4 * (t - 1) * h);
+            // X's rows and s_0 are views into the language pass's whole output X (t rows):
+            // one storage of t x H floats, held once. The validity mask is a view of a
+            // t-long vector of ones; the additive mask has its own t - 1 floats.
+            assert_eq!(storage_of(&language.rows), 4 * t * h, "X behind the rows");
+            assert_eq!(
+                storage_of(&language.initial_state),
+                4 * t * h,
+                "X behind s_0"
+            );
+            assert_eq!(storage_of(&language.valid), 4 * t);
+            assert_eq!(storage_of(&language.mask), 4 * (t - 1));
+            for kv in &language.kv {
+                assert_eq!(storage_of(&kv.keys_t), f32_bytes(&kv.keys_t));
+                assert_eq!(storage_of(&kv.values), f32_bytes(&kv.values));
+            }
+            // The README's formula: 4 x (X + keys and values + masks + s_0 as a vector) + the
+            // token ids, plus candle's headers and the cache's own struct.
+            let data = 4 * (t * h + 2 * l * (t - 1) * h + t + (t - 1) + h) + 4 * t;
+            let tensors = 4 + 2 * l; // rows, valid, mask, s_0, keys and values per layer
+            let storages = 3 + 2 * l; // X, the ones, the mask, keys and values per layer
+            let ranks = 3 + 2 + 4 + 2 + 2 * l * 4;
+            let headers = tensors * TENSOR_HEADER_BYTES
+                + storages * STORAGE_HEADER_BYTES
+                + 16 * ranks
+                + language.kv.capacity() * 2 * std::mem::size_of::<Tensor>()
+                + std::mem::size_of::<Instruction>()
+                + 16;
+            assert_eq!(
+                encoded.memory_bytes,
+                data + headers,
+                "{t} tokens: the cache's layout changed; update the formula here and in \
+                 server/README.md (sizing)"
+            );
+            assert!(headers < 300 * (2 * l + 4), "{headers} bytes of headers");
+        }
+    }
+
+    #[test]
+    fn the_size_estimate_follows_the_precision() {
+        // Whatever dtype the caches are kept in (bf16 caches would halve them), the estimate
+        // is measured from encoded instructions, so it equals what a session holds.
+        for precision in ["f32", "bf16"] {
+            let backend = Backend::load_with_precision(&bundled_model_dir(), precision).unwrap();
+            let d = backend.description();
+            let ids: Vec<u32> = vec![0; d.max_tokens];
+            let encoded = backend.encode(&ids).unwrap();
+            assert_eq!(
+                backend.instruction_bytes_for(d.max_tokens),
+                encoded.memory_bytes,
+                "{precision}"
+            );
+        }
     }
 }

@@ -7,6 +7,7 @@ use std::time::Duration;
 use clap::{Parser, ValueEnum};
 
 use crate::batcher::BatchConfig;
+use crate::memory::{MemoryBudget, MemoryLimit};
 use crate::sessions::Limits;
 
 /// Default gRPC address.
@@ -53,6 +54,15 @@ pub struct ServerConfig {
     /// Most concurrent episode sessions; more StartEpisode calls get RESOURCE_EXHAUSTED.
     #[arg(long, env = "VLN_MAX_SESSIONS", default_value_t = 4096)]
     pub max_sessions: usize,
+
+    /// Most memory all open sessions together may hold (each keeps its instruction's keys and
+    /// values for every layer): a StartEpisode or resume that would pass it gets
+    /// RESOURCE_EXHAUSTED (after evicting sessions already past their idle TTL or lifetime, if
+    /// that makes room). A size (`512MiB`, `4GiB`; `4GB` is 10^9 bytes; a plain number is
+    /// bytes) or a share of the memory this process may use (`50%`): the tightest cgroup limit
+    /// (v2 memory.max, v1 memory.limit_in_bytes), else the machine's MemTotal.
+    #[arg(long, env = "VLN_MAX_SESSION_MEMORY", default_value = "50%")]
+    pub max_session_memory: MemoryBudget,
 
     /// Seconds a session may stay unused before the reaper evicts it.
     #[arg(long, env = "VLN_IDLE_TTL", default_value_t = 300.0)]
@@ -131,6 +141,7 @@ impl Default for ServerConfig {
             model: None,
             precision: "auto".into(),
             max_sessions: 4096,
+            max_session_memory: MemoryBudget::default(),
             idle_ttl: 300.0,
             max_lifetime: 3600.0,
             max_steps: 100,
@@ -180,8 +191,21 @@ impl ServerConfig {
         })
     }
 
-    /// The session limits.
-    pub fn limits(&self) -> Result<Limits, ConfigError> {
+    /// The session memory budget in bytes, resolved against `limit` (the memory the process
+    /// may use, [`MemoryLimit::detect`]).
+    pub fn session_memory_budget(&self, limit: &MemoryLimit) -> Result<usize, ConfigError> {
+        let bytes = self
+            .max_session_memory
+            .resolve(limit)
+            .map_err(|message| ConfigError {
+                flag: "max-session-memory",
+                message,
+            })?;
+        Ok(usize::try_from(bytes).unwrap_or(usize::MAX))
+    }
+
+    /// The session limits, the memory budget resolved against `limit`.
+    pub fn limits(&self, limit: &MemoryLimit) -> Result<Limits, ConfigError> {
         if self.max_sessions == 0 {
             return Err(ConfigError {
                 flag: "max-sessions",
@@ -190,6 +214,7 @@ impl ServerConfig {
         }
         Ok(Limits {
             max_sessions: self.max_sessions,
+            max_memory_bytes: self.session_memory_budget(limit)?,
             idle_ttl: seconds("idle-ttl", self.idle_ttl)?,
             max_lifetime: seconds("max-lifetime", self.max_lifetime)?,
             max_steps: self.max_steps,
@@ -303,9 +328,46 @@ mod tests {
         assert_eq!(c.resume_secret().unwrap(), None);
         c.idle_ttl = -1.0;
         assert!(c
-            .limits()
+            .limits(&MemoryLimit::detect())
             .unwrap_err()
             .to_string()
             .starts_with("--idle-ttl"));
+    }
+
+    #[test]
+    fn the_session_memory_budget_is_a_size_or_a_share_of_the_limit() {
+        use crate::memory::LimitSource;
+        let limit = MemoryLimit {
+            bytes: Some(16 << 30),
+            source: LimitSource::MemTotal,
+        };
+        let parsed =
+            ServerConfig::try_parse_from(["vln-server", "--max-session-memory", "512MiB"]).unwrap();
+        assert_eq!(parsed.limits(&limit).unwrap().max_memory_bytes, 512 << 20);
+        let parsed =
+            ServerConfig::try_parse_from(["vln-server", "--max-session-memory", "25%"]).unwrap();
+        assert_eq!(parsed.limits(&limit).unwrap().max_memory_bytes, 4 << 30);
+        // The default is half of the limit.
+        assert_eq!(
+            ServerConfig::default()
+                .limits(&limit)
+                .unwrap()
+                .max_memory_bytes,
+            8 << 30
+        );
+        let err = ServerConfig::try_parse_from(["vln-server", "--max-session-memory", "lots"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("--max-session-memory"), "{err}");
+        assert!(err.contains("expected a size such as `512MiB`"), "{err}");
+        let unknown = MemoryLimit {
+            bytes: None,
+            source: LimitSource::Unknown,
+        };
+        let err = ServerConfig::default()
+            .limits(&unknown)
+            .unwrap_err()
+            .to_string();
+        assert!(err.starts_with("--max-session-memory: "), "{err}");
     }
 }

@@ -235,12 +235,23 @@ impl Shared {
             Source::Token => crate::resume::FIELD,
         };
         self.check_record(&record, field)?;
+        // Room for the session, held while the instruction is re-encoded.
+        let reservation = match self.sessions.reserve(
+            Some(&record.episode_id),
+            self.backend.instruction_bytes_for(record.token_ids.len()),
+        ) {
+            Ok(r) => r,
+            // A concurrent call rebuilt it first: use that one.
+            Err(ServiceError::EpisodeExists { .. }) if source == Source::Store => return Ok(()),
+            Err(e) => return Err(e),
+        };
         let backend = self.backend.clone();
         let ids = record.token_ids.clone();
         let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
             .await
             .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
         let opened = self.sessions.open(
+            reservation,
             Some(record.episode_id.clone()),
             encoded.instruction,
             record.state,

@@ -17,6 +17,7 @@ pub mod batcher;
 pub mod config;
 pub mod error;
 pub mod failover;
+pub mod memory;
 pub mod metrics;
 pub mod record;
 pub mod remote;
@@ -132,7 +133,11 @@ pub async fn start(
     start_with_backend(config, backend, shutdown).await
 }
 
-fn model_info(backend: &Backend, config: &ServerConfig) -> vln_api::ModelInfo {
+fn model_info(
+    backend: &Backend,
+    config: &ServerConfig,
+    limits: &sessions::Limits,
+) -> vln_api::ModelInfo {
     let d = backend.description();
     vln_api::ModelInfo {
         name: d.name.clone(),
@@ -160,6 +165,7 @@ fn model_info(backend: &Backend, config: &ServerConfig) -> vln_api::ModelInfo {
             max_batch_size: config.max_batch_size as u32,
             max_queue_delay_micros: config.max_queue_delay_us,
             max_message_bytes: config.max_message_bytes as u64,
+            max_session_memory_bytes: limits.max_memory_bytes as u64,
         }),
         active_sessions: 0,
         session_memory_bytes: 0,
@@ -182,7 +188,8 @@ pub async fn start_with_backend(
     backend: Arc<Backend>,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> Result<RunningServer, ServerError> {
-    let limits = config.limits()?;
+    let memory_limit = memory::MemoryLimit::detect();
+    let limits = config.limits(&memory_limit)?;
     let batch = config.batch()?;
     let reap_interval = config.reap_interval()?;
     let grace = config.shutdown_grace()?;
@@ -213,6 +220,30 @@ pub async fn start_with_backend(
         max_message_bytes = config.max_message_bytes,
         "limits"
     );
+    let iec = |b: u64| bytesize::ByteSize(b).display().iec().to_string();
+    let per_session = d.instruction_bytes.for_tokens(d.max_tokens) as u64;
+    tracing::info!(
+        max_session_memory = %iec(limits.max_memory_bytes as u64),
+        max_session_memory_bytes = limits.max_memory_bytes,
+        requested = %config.max_session_memory,
+        process_memory_limit = %memory_limit.bytes.map_or_else(|| "unknown".to_string(), iec),
+        process_memory_limit_source = %memory_limit.source,
+        instruction_bytes_at_3_tokens = d.instruction_bytes.at_three_tokens,
+        instruction_bytes_per_token = d.instruction_bytes.per_token,
+        sessions_of_max_tokens_that_fit = limits.max_memory_bytes as u64 / per_session.max(1),
+        "session memory budget"
+    );
+    if let Some(limit) = memory_limit.bytes {
+        if limits.max_memory_bytes as u64 > limit {
+            tracing::warn!(
+                max_session_memory = %iec(limits.max_memory_bytes as u64),
+                process_memory_limit = %iec(limit),
+                source = %memory_limit.source,
+                "--max-session-memory is above the memory this process may use: sessions can \
+                 run it out of memory before the budget refuses one"
+            );
+        }
+    }
 
     let remote = match config
         .session_store
@@ -255,7 +286,7 @@ pub async fn start_with_backend(
         backend: backend.clone(),
         sessions: sessions.clone(),
         batcher,
-        info: model_info(&backend, &config),
+        info: model_info(&backend, &config, sessions.limits()),
         stop: stop_rx.clone(),
         remote,
         signer,
@@ -266,6 +297,7 @@ pub async fn start_with_backend(
     if let Some(addr) = metrics_addr {
         let handle = metrics::install().map_err(ServerError::Metrics)?;
         metrics::model_info(&d.compute_path, &d.precision, d.trained);
+        metrics::session_memory_budget(sessions.limits().max_memory_bytes);
         let listener = metrics::bind(addr)
             .await
             .map_err(|source| ServerError::Bind {

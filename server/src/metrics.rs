@@ -6,6 +6,7 @@
 //! | `vln_request_duration_seconds` | histogram | `method` |
 //! | `vln_sessions_active` | gauge | |
 //! | `vln_session_memory_bytes` | gauge | |
+//! | `vln_session_memory_budget_bytes` | gauge | |
 //! | `vln_sessions_started_total` | counter | |
 //! | `vln_sessions_ended_total` | counter | `reason` (ended, stream_closed, idle_ttl, max_lifetime, shutdown) |
 //! | `vln_episode_steps` | histogram | |
@@ -80,6 +81,10 @@ fn describe() {
     );
     metrics::describe_gauge!("vln_sessions_active", "Open episode sessions");
     metrics::describe_gauge!("vln_session_memory_bytes", "Memory held by open sessions");
+    metrics::describe_gauge!(
+        "vln_session_memory_budget_bytes",
+        "Most memory the open sessions may hold together (--max-session-memory)"
+    );
     metrics::describe_counter!("vln_sessions_started_total", "Episodes started");
     metrics::describe_counter!("vln_sessions_ended_total", "Episodes ended, by reason");
     metrics::describe_histogram!("vln_episode_steps", "Steps per ended episode");
@@ -140,6 +145,11 @@ pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
 pub fn request(method: &'static str, code: &'static str, elapsed: Duration) {
     counter!("vln_requests_total", "method" => method, "code" => code).increment(1);
     histogram!("vln_request_duration_seconds", "method" => method).record(elapsed.as_secs_f64());
+}
+
+/// The session memory budget (set once at start-up).
+pub fn session_memory_budget(bytes: usize) {
+    gauge!("vln_session_memory_budget_bytes").set(bytes as f64);
 }
 
 /// A session opened.

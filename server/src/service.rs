@@ -112,6 +112,11 @@ impl Shared {
                 ))
             }
         };
+        // Room for the session, held while the instruction is encoded.
+        let reservation = self.sessions.reserve(
+            requested.as_deref(),
+            self.backend.instruction_bytes_for(tokens.ids.len()),
+        )?;
         let backend = self.backend.clone();
         let ids = tokens.ids.clone();
         let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
@@ -128,6 +133,7 @@ impl Shared {
         );
         self.mirror_start(&record).await?;
         let opened = self.sessions.open(
+            reservation,
             Some(episode_id.clone()),
             encoded.instruction,
             encoded.initial_state,

@@ -28,6 +28,9 @@ const RECENTLY_ENDED: usize = 4096;
 pub struct Limits {
     /// Most concurrent sessions; more StartEpisode calls get RESOURCE_EXHAUSTED.
     pub max_sessions: usize,
+    /// Most bytes the open sessions (and those being started) may hold together; a session
+    /// that would pass it gets RESOURCE_EXHAUSTED.
+    pub max_memory_bytes: usize,
     /// A session unused for longer is evicted.
     pub idle_ttl: Duration,
     /// A session older than this is evicted.
@@ -98,6 +101,9 @@ struct Inner<I> {
     ended: HashMap<String, EndReason>,
     ended_order: VecDeque<String>,
     memory_bytes: usize,
+    /// Bytes and sessions held by reservations (sessions being started).
+    reserved_bytes: usize,
+    reserved_sessions: usize,
 }
 
 impl<I> Inner<I> {
@@ -130,6 +136,32 @@ pub struct SessionStore<I> {
     limits: Limits,
     closing: AtomicBool,
     active: Arc<AtomicUsize>,
+}
+
+/// Room for one session being started: counts against both limits from
+/// [`SessionStore::reserve`] until [`SessionStore::open`] turns it into the session, or until it
+/// is dropped (the start failed), which gives the room back.
+pub struct Reservation<I> {
+    store: Arc<SessionStore<I>>,
+    bytes: usize,
+    held: bool,
+}
+
+impl<I> Reservation<I> {
+    /// The bytes reserved.
+    pub fn bytes(&self) -> usize {
+        self.bytes
+    }
+}
+
+impl<I> Drop for Reservation<I> {
+    fn drop(&mut self) {
+        if self.held {
+            let mut inner = self.store.lock();
+            inner.reserved_bytes -= self.bytes;
+            inner.reserved_sessions -= 1;
+        }
+    }
 }
 
 /// What a step needs from its session, plus the right to update it.
@@ -225,6 +257,8 @@ impl<I> SessionStore<I> {
                 ended: HashMap::new(),
                 ended_order: VecDeque::new(),
                 memory_bytes: 0,
+                reserved_bytes: 0,
+                reserved_sessions: 0,
             }),
             limits,
             closing: AtomicBool::new(false),
@@ -274,8 +308,15 @@ impl<I> SessionStore<I> {
         self.closing.load(Ordering::SeqCst)
     }
 
-    /// Checks, before the (costly) instruction encoding, that a new episode could be
-    /// admitted with this client-chosen id (or none).
+    /// Bytes a session holds besides its instruction and its state: its slot in the session
+    /// map (the id's `String` and the entry, stored inline) and the id's text.
+    pub fn bookkeeping_bytes(episode_id: &str) -> usize {
+        std::mem::size_of::<(String, Entry<I>)>() + 1 + episode_id.len()
+    }
+
+    /// Checks, before the request is tokenized, that a new episode with this client-chosen id
+    /// (or none) could be admitted: not closing, a valid and unused id, a free session slot.
+    /// The memory budget is checked by [`SessionStore::reserve`], once the size is known.
     pub fn admit(&self, episode_id: Option<&str>) -> Result<()> {
         if self.is_closing() {
             return Err(ServiceError::Unavailable(
@@ -294,21 +335,105 @@ impl<I> SessionStore<I> {
                 });
             }
         }
-        if inner.entries.len() >= self.limits.max_sessions {
+        if inner.entries.len() + inner.reserved_sessions >= self.limits.max_sessions
+            && self.expired(&inner, Instant::now()).is_empty()
+        {
             return Err(capacity_error(self.limits.max_sessions));
         }
         Ok(())
     }
 
-    /// Opens a session; assigns an id when `episode_id` is `None`. Returns the id.
+    /// Reserves room for a new session that will hold about `bytes` (its instruction's cache;
+    /// the state and bookkeeping are added at [`SessionStore::open`]) with this client-chosen
+    /// id (or none), before the (costly) instruction encoding. Refuses when closing, for a bad
+    /// or duplicate id, or when either limit would be passed (after evicting the sessions past
+    /// their idle TTL or lifetime, if that makes enough room).
+    pub fn reserve(
+        self: &Arc<Self>,
+        episode_id: Option<&str>,
+        bytes: usize,
+    ) -> Result<Reservation<I>> {
+        self.admit(episode_id)?;
+        let mut inner = self.lock();
+        if let Some(id) = episode_id {
+            if inner.entries.contains_key(id) {
+                return Err(ServiceError::EpisodeExists {
+                    episode_id: id.to_string(),
+                });
+            }
+        }
+        self.make_room(&mut inner, bytes)?;
+        inner.reserved_bytes += bytes;
+        inner.reserved_sessions += 1;
+        Ok(Reservation {
+            store: self.clone(),
+            bytes,
+            held: true,
+        })
+    }
+
+    /// Checks that one more session of `bytes` fits both limits, next to the open sessions and
+    /// the reservations; when it does not, evicts the sessions past their idle TTL or lifetime
+    /// if (and only if) that makes enough room. A refusal changes nothing.
+    fn make_room(&self, inner: &mut Inner<I>, bytes: usize) -> Result<()> {
+        let fits = |inner: &Inner<I>, freed_sessions: usize, freed_bytes: usize| {
+            let sessions = inner.entries.len() + inner.reserved_sessions - freed_sessions;
+            let used = inner.memory_bytes + inner.reserved_bytes - freed_bytes;
+            (
+                sessions < self.limits.max_sessions,
+                used.saturating_add(bytes) <= self.limits.max_memory_bytes,
+            )
+        };
+        let (count_ok, memory_ok) = fits(inner, 0, 0);
+        if count_ok && memory_ok {
+            return Ok(());
+        }
+        let expired = self.expired(inner, Instant::now());
+        let freed_bytes: usize = expired
+            .iter()
+            .filter_map(|(id, _)| inner.entries.get(id))
+            .map(|e| e.memory_bytes)
+            .sum();
+        if fits(inner, expired.len(), freed_bytes) == (true, true) {
+            for (id, reason) in expired {
+                if let Some(entry) = inner.entries.remove(&id) {
+                    let ended = self.finish(inner, &id, entry, reason);
+                    tracing::info!(
+                        episode_id = %id,
+                        reason = reason.label(),
+                        steps = ended.steps,
+                        age_s = ended.age.as_secs_f64(),
+                        "session evicted early to make room for a new episode"
+                    );
+                }
+            }
+            return Ok(());
+        }
+        if !count_ok {
+            return Err(capacity_error(self.limits.max_sessions));
+        }
+        Err(memory_error(
+            bytes,
+            inner.memory_bytes,
+            inner.entries.len(),
+            inner.reserved_bytes,
+            inner.reserved_sessions,
+            self.limits.max_memory_bytes,
+        ))
+    }
+
+    /// Opens a session; assigns an id when `episode_id` is `None` (tests and tools: the
+    /// service reserves first and calls [`SessionStore::open`]). Returns the id.
     pub fn insert(
-        &self,
+        self: &Arc<Self>,
         episode_id: Option<String>,
         instruction: Arc<I>,
         initial_state: Vec<f32>,
         memory_bytes: usize,
     ) -> Result<String> {
+        let reservation = self.reserve(episode_id.as_deref(), memory_bytes)?;
         self.open(
+            reservation,
             episode_id,
             instruction,
             initial_state,
@@ -320,23 +445,32 @@ impl<I> SessionStore<I> {
         )
     }
 
-    /// Opens a session that continues an episode begun elsewhere (rebuilt from the session
-    /// store or a resume token): `state` is s_t after `resumed.steps` steps.
+    /// Opens a session in the room `reservation` holds; `memory_bytes` is what its instruction
+    /// holds (the state and the bookkeeping are added here). For an episode continued from
+    /// elsewhere (the session store or a resume token), `state` is s_t after `resumed.steps`
+    /// steps. Returns the id. Should the session turn out larger than reserved, the difference
+    /// must fit the budget too.
     pub fn open(
         &self,
+        reservation: Reservation<I>,
         episode_id: Option<String>,
         instruction: Arc<I>,
         initial_state: Vec<f32>,
         memory_bytes: usize,
         resumed: Resumed,
     ) -> Result<String> {
-        self.admit(episode_id.as_deref())?;
-        let mut inner = self.lock();
-        if inner.entries.len() >= self.limits.max_sessions {
-            return Err(capacity_error(self.limits.max_sessions));
+        let mut reservation = reservation;
+        debug_assert!(std::ptr::eq(Arc::as_ptr(&reservation.store), self));
+        if self.is_closing() {
+            return Err(ServiceError::Unavailable(
+                "the server is shutting down and accepts no new episodes; retry on another replica"
+                    .into(),
+            ));
         }
+        let mut inner = self.lock();
         let id = match episode_id {
             Some(id) => {
+                validate_episode_id(&id)?;
                 if inner.entries.contains_key(&id) {
                     return Err(ServiceError::EpisodeExists { episode_id: id });
                 }
@@ -349,12 +483,19 @@ impl<I> SessionStore<I> {
                 }
             },
         };
+        let memory_bytes = memory_bytes
+            + initial_state.capacity() * std::mem::size_of::<f32>()
+            + Self::bookkeeping_bytes(&id);
+        // The reservation becomes the session: give its room back and take the real size.
+        inner.reserved_bytes -= reservation.bytes;
+        inner.reserved_sessions -= 1;
+        reservation.held = false;
+        self.make_room(&mut inner, memory_bytes)?;
         let now = Instant::now();
         let age = Duration::from_millis(
             crate::record::now_unix_ms().saturating_sub(resumed.created_unix_ms),
         );
         let created = now.checked_sub(age).unwrap_or(now);
-        let memory_bytes = memory_bytes + initial_state.len() * std::mem::size_of::<f32>();
         inner.ended.remove(&id);
         inner.memory_bytes += memory_bytes;
         let generation = inner.next_generation;
@@ -461,7 +602,21 @@ impl<I> SessionStore<I> {
     /// `now`; a session with a step in flight is left for the next pass.
     pub fn reap(&self, now: Instant) -> Vec<(String, EndReason, Ended)> {
         let mut inner = self.lock();
-        let expired: Vec<(String, EndReason)> = inner
+        let expired = self.expired(&inner, now);
+        let mut out = Vec::with_capacity(expired.len());
+        for (id, reason) in expired {
+            if let Some(entry) = inner.entries.remove(&id) {
+                let ended = self.finish(&mut inner, &id, entry, reason);
+                out.push((id, reason, ended));
+            }
+        }
+        out
+    }
+
+    /// The sessions idle past the TTL or older than the lifetime as of `now`, without a step
+    /// in flight.
+    fn expired(&self, inner: &Inner<I>, now: Instant) -> Vec<(String, EndReason)> {
+        inner
             .entries
             .iter()
             .filter(|(_, e)| !e.in_flight)
@@ -474,15 +629,7 @@ impl<I> SessionStore<I> {
                     None
                 }
             })
-            .collect();
-        let mut out = Vec::with_capacity(expired.len());
-        for (id, reason) in expired {
-            if let Some(entry) = inner.entries.remove(&id) {
-                let ended = self.finish(&mut inner, &id, entry, reason);
-                out.push((id, reason, ended));
-            }
-        }
-        out
+            .collect()
     }
 
     /// Ends every session (at shutdown, after the in-flight steps finished).
@@ -527,6 +674,36 @@ pub async fn run_reaper<I: Send + Sync + 'static>(
     }
 }
 
+fn memory_error(
+    need: usize,
+    held: usize,
+    open: usize,
+    reserved: usize,
+    starting: usize,
+    budget: usize,
+) -> ServiceError {
+    let iec = |b: usize| bytesize::ByteSize(b as u64).display().iec().to_string();
+    let starting = if starting > 0 {
+        format!(" and {reserved} bytes by {starting} being started")
+    } else {
+        String::new()
+    };
+    let advice = if need > budget {
+        "this one episode is larger than the whole budget: shorten the instruction or raise \
+         --max-session-memory"
+    } else {
+        "end finished episodes, retry later, or raise --max-session-memory"
+    };
+    ServiceError::ResourceExhausted(format!(
+        "session memory budget reached: the new session needs {need} bytes ({}), and {} of the \
+         {budget} bytes ({}) that --max-session-memory allows are in use ({held} bytes held by \
+         {open} open sessions{starting}); {advice}",
+        iec(need),
+        held + reserved,
+        iec(budget),
+    ))
+}
+
 fn capacity_error(max: usize) -> ServiceError {
     ServiceError::ResourceExhausted(format!(
         "session capacity reached: {max} episodes are open (--max-sessions); end finished \
@@ -567,6 +744,7 @@ mod tests {
     fn limits() -> Limits {
         Limits {
             max_sessions: 2,
+            max_memory_bytes: usize::MAX,
             idle_ttl: Duration::from_secs(10),
             max_lifetime: Duration::from_secs(100),
             max_steps: 3,
@@ -588,7 +766,8 @@ mod tests {
             .insert(Some("mine".into()), Arc::new("x"), vec![0.0; 4], 100)
             .unwrap_err();
         assert!(matches!(err, ServiceError::EpisodeExists { .. }), "{err:?}");
-        assert_eq!(s.memory_bytes(), 2 * (100 + 16));
+        let book = |id: &str| SessionStore::<&'static str>::bookkeeping_bytes(id);
+        assert_eq!(s.memory_bytes(), 2 * (100 + 16) + book(&a) + book("mine"));
     }
 
     #[test]
@@ -603,7 +782,7 @@ mod tests {
             .unwrap_err();
         assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err:?}");
         assert!(matches!(
-            s.admit(None),
+            s.reserve(None, 0),
             Err(ServiceError::ResourceExhausted(_))
         ));
         s.end("a", EndReason::Ended).unwrap();
@@ -713,6 +892,7 @@ mod tests {
         let s = store();
         let created = crate::record::now_unix_ms() - 50_000;
         s.open(
+            s.reserve(Some("moved"), 0).unwrap(),
             Some("moved".into()),
             Arc::new("x"),
             vec![7.0],
@@ -754,5 +934,135 @@ mod tests {
         assert!(validate_episode_id("").is_err());
         assert!(validate_episode_id("has space").is_err());
         assert!(validate_episode_id(&"x".repeat(129)).is_err());
+    }
+
+    fn budget_store(
+        max_memory_bytes: usize,
+        idle_ttl: Duration,
+    ) -> Arc<SessionStore<&'static str>> {
+        Arc::new(SessionStore::new(Limits {
+            max_sessions: 100,
+            max_memory_bytes,
+            idle_ttl,
+            ..limits()
+        }))
+    }
+
+    /// The bytes one session of id `id` with a 4-float state and a 1000-byte instruction holds.
+    fn session_bytes(id: &str) -> usize {
+        1000 + 16 + SessionStore::<&'static str>::bookkeeping_bytes(id)
+    }
+
+    #[test]
+    fn the_memory_budget_refuses_a_session_that_would_pass_it_and_changes_nothing() {
+        let budget = 3 * session_bytes("a") + 10;
+        let s = budget_store(budget, Duration::from_secs(10));
+        for id in ["a", "b", "c"] {
+            s.insert(Some(id.into()), Arc::new("x"), vec![0.0; 4], 1000)
+                .unwrap();
+        }
+        let before = (s.len(), s.memory_bytes());
+        assert_eq!(before.1, 3 * session_bytes("a"));
+        let err = s
+            .insert(Some("d".into()), Arc::new("x"), vec![0.0; 4], 1000)
+            .unwrap_err();
+        let ServiceError::ResourceExhausted(message) = &err else {
+            panic!("expected RESOURCE_EXHAUSTED, got {err:?}");
+        };
+        // The message gives the budget and the current use.
+        assert!(
+            message.contains(&format!("of the {budget} bytes")),
+            "{message}"
+        );
+        assert!(
+            message.contains(&format!("{} bytes held by 3 open sessions", before.1)),
+            "{message}"
+        );
+        assert!(message.contains("--max-session-memory"), "{message}");
+        assert_eq!((s.len(), s.memory_bytes()), before);
+        // The existing sessions still step; ending one makes room.
+        s.checkout("a").unwrap().commit(vec![1.0; 4]);
+        s.end("b", EndReason::Ended).unwrap();
+        s.insert(Some("d".into()), Arc::new("x"), vec![0.0; 4], 1000)
+            .unwrap();
+        // A session larger than the whole budget says so.
+        let err = s.reserve(None, budget + 1).err().unwrap();
+        assert!(
+            err.to_string().contains("larger than the whole budget"),
+            "{err}"
+        );
+    }
+
+    #[test]
+    fn reservations_count_until_opened_or_dropped() {
+        let s = budget_store(2500, Duration::from_secs(10));
+        let r1 = s.reserve(Some("a"), 1000).unwrap();
+        let r2 = s.reserve(Some("b"), 1000).unwrap();
+        // Two encodings in flight hold 2000 bytes: a third does not fit.
+        let err = s.reserve(Some("c"), 1000).err().unwrap();
+        assert!(err.to_string().contains("being started"), "{err}");
+        drop(r2); // the start failed: its room comes back
+        let r3 = s.reserve(Some("c"), 1000).unwrap();
+        s.open(
+            r1,
+            Some("a".into()),
+            Arc::new("x"),
+            vec![],
+            900,
+            Resumed {
+                steps: 0,
+                created_unix_ms: crate::record::now_unix_ms(),
+            },
+        )
+        .unwrap();
+        // Larger than reserved: the difference must fit too.
+        let err = s
+            .open(
+                r3,
+                Some("c".into()),
+                Arc::new("x"),
+                vec![],
+                2000,
+                Resumed {
+                    steps: 0,
+                    created_unix_ms: crate::record::now_unix_ms(),
+                },
+            )
+            .unwrap_err();
+        assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err:?}");
+        assert_eq!(s.len(), 1);
+        assert_eq!(
+            s.memory_bytes(),
+            900 + SessionStore::<&'static str>::bookkeeping_bytes("a")
+        );
+        // Nothing is left reserved: the rest of the budget is free.
+        let rest = 2500 - s.memory_bytes();
+        drop(s.reserve(None, rest).unwrap());
+        assert!(s.reserve(None, rest + 1).is_err());
+    }
+
+    #[test]
+    fn sessions_past_their_idle_ttl_are_evicted_first_when_that_makes_room() {
+        let ttl = Duration::from_millis(50);
+        let s = budget_store(2 * session_bytes("a"), ttl);
+        s.insert(Some("a".into()), Arc::new("x"), vec![0.0; 4], 1000)
+            .unwrap();
+        s.insert(Some("b".into()), Arc::new("x"), vec![0.0; 4], 1000)
+            .unwrap();
+        // Both live: refused, and nothing is evicted.
+        assert!(s.reserve(Some("c"), 1000).is_err());
+        assert_eq!(s.len(), 2);
+        std::thread::sleep(ttl * 2);
+        // "a" has a step in flight: never evicted; "b" is idle past the TTL and goes.
+        let busy = s.checkout("a").unwrap();
+        s.insert(Some("c".into()), Arc::new("x"), vec![0.0; 4], 1000)
+            .unwrap();
+        assert!(s.contains("a") && s.contains("c") && !s.contains("b"));
+        assert_eq!(s.recently_ended("b"), Some(EndReason::Idle));
+        drop(busy);
+        // When evicting the expired ones would not make enough room, nothing is evicted.
+        std::thread::sleep(ttl * 2);
+        assert!(s.reserve(None, 3 * session_bytes("a")).is_err());
+        assert_eq!(s.len(), 2);
     }
 }
