@@ -133,7 +133,15 @@ fn max_diff(a: &[f32], b: &[f32]) -> f32 {
 
 #[test]
 fn every_available_path_is_chosen_reported_and_close_to_f32() {
-    let cfg = tiny_config(StateUpdate::Gru);
+    every_path_close_to_f32(tiny_config(StateUpdate::Gru));
+}
+
+#[test]
+fn every_available_path_is_close_to_f32_two_stream() {
+    every_path_close_to_f32(tiny_two_stream_config(StateUpdate::Gru));
+}
+
+fn every_path_close_to_f32(cfg: ModelConfig) {
     let reference = logits(
         &navigator(&cfg, 5, InferenceOptions::for_path(ComputePath::CandleF32)),
         9,
@@ -166,17 +174,38 @@ fn every_available_path_is_chosen_reported_and_close_to_f32() {
 /// with 2 layers instead of 12 to keep the test fast, random weights, 4 episodes, 2 steps.
 #[test]
 fn bf16_logits_within_1e_2_of_f32_at_bert_base_sizes() {
-    bert_base_check(2);
+    bert_base_check(ModelConfig {
+        num_hidden_layers: 2,
+        ..ModelConfig::bert_base()
+    });
 }
 
 /// The same with all 12 layers (slow; `cargo test --release -p vln-model --test bf16 -- --ignored`).
 #[test]
 #[ignore]
 fn bf16_logits_within_1e_2_of_f32_at_full_bert_base() {
-    bert_base_check(12);
+    bert_base_check(ModelConfig::bert_base());
 }
 
-fn bert_base_check(layers: usize) {
+/// The two-stream model at PREVALENT's sizes (hidden 768, 12 heads, 3072) with 2 language and
+/// 2 cross-modal layers instead of 9 and 4.
+#[test]
+fn bf16_logits_within_1e_2_of_f32_at_prevalent_sizes() {
+    bert_base_check(ModelConfig {
+        num_hidden_layers: 2,
+        num_cross_layers: 2,
+        ..ModelConfig::prevalent()
+    });
+}
+
+/// The same with all 9 + 4 layers (slow; `-- --ignored`).
+#[test]
+#[ignore]
+fn bf16_logits_within_1e_2_of_f32_at_full_prevalent() {
+    bert_base_check(ModelConfig::prevalent());
+}
+
+fn bert_base_check(cfg: ModelConfig) {
     let kernels: Vec<_> = [Bf16Kernel::Amx, Bf16Kernel::Avx512]
         .into_iter()
         .filter(|k| k.available())
@@ -186,10 +215,15 @@ fn bert_base_check(layers: usize) {
         return;
     }
     let cfg = ModelConfig {
-        num_hidden_layers: layers,
         vocab_size: 1000,
-        ..ModelConfig::bert_base()
+        ..cfg
     };
+    let layers = format!(
+        "{}, {} language / {} step layers",
+        cfg.architecture,
+        cfg.num_hidden_layers,
+        cfg.cached_layers()
+    );
     let f32_nav = navigator(&cfg, 21, InferenceOptions::for_path(ComputePath::Avx512F32));
     let reference = logits(&f32_nav, 4, 4, 80, 14);
     drop(f32_nav);
@@ -202,7 +236,7 @@ fn bert_base_check(layers: usize) {
         let nav = navigator(&cfg, 21, InferenceOptions::for_path(path));
         assert_eq!(nav.compute(), path);
         let d = max_diff(&logits(&nav, 4, 4, 80, 14), &reference);
-        eprintln!("bert-base sizes, {layers} layers, {path}: max |logit - f32| = {d:.2e}");
+        eprintln!("bert-base sizes, {layers}, {path}: max |logit - f32| = {d:.2e}");
         assert!(d <= 1e-2, "{path}: bf16 logits move by {d}");
         assert!(d > 0.0, "{path}: bf16 had no effect");
     }
