@@ -110,8 +110,9 @@ pub fn load_language_tensors(dir: &Path, device: &Device) -> Result<HashMap<Stri
 }
 
 /// Overwrites the language-stream tensors of `target` (a full model's named tensors) with a
-/// HF BERT's. Every `embeddings.*` and `encoder.*` tensor must be present with the same shape;
-/// a missing pooler keeps its initialisation. Returns the names that were replaced.
+/// HF BERT's. Every `embeddings.*` and `encoder.*` tensor (a two-stream model's `lalayer.N.*`,
+/// taken from the BERT's `encoder.layer.N.*`) must be present with the same shape; a missing
+/// pooler keeps its initialisation. Returns the names that were replaced.
 pub fn init_language(
     target: &mut HashMap<String, Tensor>,
     source: &HashMap<String, Tensor>,
@@ -122,12 +123,18 @@ pub fn init_language(
     names.sort();
     let names: Vec<String> = names.into_iter().cloned().collect();
     for name in names {
-        let in_stream = name.starts_with("embeddings.") || name.starts_with("encoder.");
+        let in_stream = name.starts_with("embeddings.")
+            || name.starts_with("encoder.")
+            || name.starts_with("lalayer.");
         let is_pooler = name.starts_with("pooler.");
         if !in_stream && !is_pooler {
             continue;
         }
-        match source.get(&name) {
+        let source_name = match name.strip_prefix("lalayer.") {
+            Some(rest) => format!("encoder.layer.{rest}"),
+            None => name.clone(),
+        };
+        match source.get(&source_name) {
             Some(t) => {
                 let want = target[&name].dims().to_vec();
                 if t.dims() != want.as_slice() {
@@ -142,7 +149,7 @@ pub fn init_language(
             None if in_stream => {
                 return Err(ModelError::weights(
                     source_path,
-                    format!("{name}: missing from the BERT checkpoint"),
+                    format!("{source_name}: missing from the BERT checkpoint"),
                 ))
             }
             None => {}

@@ -241,10 +241,24 @@ pub fn load_checkpoint(dir: &Path, expected: Option<&ModelConfig>) -> Result<Loa
     })
 }
 
+/// A two-stream model's cross-modal layer count ("-" for single-stream, which has none).
+fn cross_layers(c: &ModelConfig) -> String {
+    match c.architecture {
+        vln_model::Architecture::TwoStream => c.num_cross_layers.to_string(),
+        vln_model::Architecture::SingleStream => "-".into(),
+    }
+}
+
 /// The first field (as `name: a vs b`) where two configurations differ in shape or behaviour;
 /// dropout rates are training settings and may differ.
 pub fn config_difference(a: &ModelConfig, b: &ModelConfig) -> Option<String> {
-    let fields: [(&str, String, String); 11] = [
+    let fields: [(&str, String, String); 13] = [
+        (
+            "architecture",
+            a.architecture.to_string(),
+            b.architecture.to_string(),
+        ),
+        ("num_cross_layers", cross_layers(a), cross_layers(b)),
         (
             "hidden_size",
             a.hidden_size.to_string(),

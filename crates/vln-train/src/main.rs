@@ -4,7 +4,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::{bail, Context, Result};
 use clap::{Args, Parser, Subcommand};
-use vln_model::{InstructionTokenizer, ModelConfig, Navigator, StateUpdate, StoragePrecision};
+use vln_model::{
+    Architecture, InstructionTokenizer, ModelConfig, Navigator, StateUpdate, StoragePrecision,
+};
 use vln_train::checkpoint::load_checkpoint;
 use vln_train::curves::{plot_png, read_jsonl, write_csv};
 use vln_train::data::{default_tokenizer, DataSource, Dataset};
@@ -84,9 +86,16 @@ struct ModelArgs {
     /// Hidden size H.
     #[arg(long)]
     hidden_size: Option<usize>,
-    /// Number of layers.
+    /// Backbone: single-stream (one BERT stack) or two-stream (PREVALENT: language layers,
+    /// then cross-modal layers).
+    #[arg(long)]
+    architecture: Option<String>,
+    /// Number of layers (two-stream: the language layers).
     #[arg(long)]
     layers: Option<usize>,
+    /// Cross-modal layers of a two-stream model.
+    #[arg(long)]
+    cross_layers: Option<usize>,
     /// Attention heads.
     #[arg(long)]
     heads: Option<usize>,
@@ -107,7 +116,9 @@ struct ModelArgs {
 impl ModelArgs {
     fn any(&self) -> bool {
         self.hidden_size.is_some()
+            || self.architecture.is_some()
             || self.layers.is_some()
+            || self.cross_layers.is_some()
             || self.heads.is_some()
             || self.intermediate_size.is_some()
             || self.state_update.is_some()
@@ -119,8 +130,14 @@ impl ModelArgs {
         if let Some(v) = self.hidden_size {
             c.hidden_size = v;
         }
+        if let Some(v) = &self.architecture {
+            c.architecture = v.parse::<Architecture>()?;
+        }
         if let Some(v) = self.layers {
             c.num_hidden_layers = v;
+        }
+        if let Some(v) = self.cross_layers {
+            c.num_cross_layers = v;
         }
         if let Some(v) = self.heads {
             c.num_attention_heads = v;
@@ -153,8 +170,17 @@ struct TrainArgs {
     #[arg(long, env = "VLN_TRAIN_RUN_DIR")]
     run_dir: Option<PathBuf>,
     /// Continue from a checkpoint directory (a run's last/ or any model directory).
-    #[arg(long, conflicts_with = "init_language")]
+    #[arg(long, conflicts_with_all = ["init_language", "init_prevalent"])]
     resume: Option<PathBuf>,
+    /// Initialise a two-stream model's backbone from PREVALENT's pre-trained weights
+    /// (upstream's `pytorch_model.bin`, `bert.`-prefixed names); needs `--architecture
+    /// two-stream` and the file's shapes.
+    #[arg(
+        long,
+        env = "VLN_TRAIN_INIT_PREVALENT",
+        conflicts_with = "init_language"
+    )]
+    init_prevalent: Option<PathBuf>,
     /// Initialise the language stream from a Hugging Face BERT directory (config.json,
     /// model.safetensors, tokenizer.json), e.g. all-MiniLM-L6-v2; sets the shape of the model.
     #[arg(long, env = "VLN_TRAIN_INIT_LANGUAGE")]
@@ -372,17 +398,20 @@ fn run_train(a: &TrainArgs) -> Result<()> {
             .join(", ")
     );
     let base = a.model.apply(ModelConfig::default(), data.features.dim())?;
-    let init = match (&a.resume, &a.init_language) {
-        (Some(dir), _) => Init::Resume(dir.clone(), a.model.any().then(|| base.clone())),
-        (None, Some(dir)) => Init::Language(dir.clone()),
-        (None, None) => Init::Random,
+    let init = match (&a.resume, &a.init_language, &a.init_prevalent) {
+        (Some(dir), _, _) => Init::Resume(dir.clone(), a.model.any().then(|| base.clone())),
+        (None, Some(dir), _) => Init::Language(dir.clone()),
+        (None, None, Some(file)) => Init::Prevalent(file.clone()),
+        (None, None, None) => Init::Random,
     };
     let prepared = prepare(&init, &base, cfg.seed)?;
     let c = &prepared.trainable.config;
     eprintln!(
-        "model: hidden {} x {} layers, {} heads, state update {:?}, D = {}; {}",
+        "model: {}, hidden {} x {} layers ({} step layers), {} heads, state update {:?}, D = {}; {}",
+        c.architecture,
         c.hidden_size,
         c.num_hidden_layers,
+        c.cached_layers(),
         c.num_attention_heads,
         c.state_update,
         c.visual_feature_size,

@@ -34,6 +34,9 @@ pub enum Init {
     Random,
     /// The language stream from a Hugging Face BERT directory; the rest random.
     Language(PathBuf),
+    /// A two-stream model whose backbone comes from PREVALENT's pre-trained weights (a file
+    /// with `bert.`-prefixed names); the rest random.
+    Prevalent(PathBuf),
     /// Continue from a checkpoint directory; with `Some(config)`, the checkpoint must have it.
     Resume(PathBuf, Option<ModelConfig>),
 }
@@ -73,6 +76,17 @@ pub fn prepare(init: &Init, model_config: &ModelConfig, seed: u64) -> Result<Pre
                 .map(|s| s.to_string_lossy().into_owned())
                 .unwrap_or_else(|| "bert".into());
             (cfg, tok, t, None, format!("language stream from {name}"))
+        }
+        Init::Prevalent(file) => {
+            let tok = default_tokenizer(model_config.max_instruction_tokens)?;
+            let mut t = random_tensors(model_config, seed, StoragePrecision::F32)?;
+            let report = vln_model::import::init_prevalent(&mut t, model_config, file)?;
+            let init = format!(
+                "two-stream backbone ({} tensors) from PREVALENT weights {}",
+                report.replaced.len(),
+                file.display()
+            );
+            (model_config.clone(), tok, t, None, init)
         }
         Init::Resume(dir, expected) => {
             let ck = load_checkpoint(dir, expected.as_ref())?;
