@@ -1,9 +1,10 @@
 //! Step and language-pass benchmark: step time and steps/s at batch 1, 8, 32, 64 for the default
-//! and the bert-base configuration (80 instruction tokens, 14 candidates + STOP), achieved
-//! GFLOP/s, next to the f32 matmul peak (2048^3) and the memory bandwidth measured with candle
-//! in the same run.
+//! and the bert-base configuration (80 instruction tokens, 14 candidates + STOP) and the
+//! two-stream PREVALENT configuration (9 language + 4 cross-modal layers at hidden 768; 80
+//! tokens, 36 candidates + STOP as upstream pads), achieved GFLOP/s, next to the f32 matmul
+//! peak (2048^3) and the memory bandwidth measured with candle in the same run.
 //!
-//! `cargo bench -p vln-model --bench throughput [-- default|bert-base] [--batches 1,8] [--seconds S]
+//! `cargo bench -p vln-model --bench throughput [-- default|bert-base|prevalent] [--batches 1,8] [--seconds S]
 //! [--no-baseline] [--linear] [--kernels] [--steps-only] [--paths amx-bf16,avx512-f32]`
 //! (`--linear` adds single dense layers, candle matmul vs the packed kernel; `--kernels` the
 //! packed f32 / bf16 kernels on 2048^3 and the step's skinny products; `--steps-only` times the
@@ -17,12 +18,23 @@ use rand::{Rng, SeedableRng};
 use vln_model::kernels::{Bf16Kernel, PackedLinear, PackedPrecision};
 use vln_model::weights::{random_tensors, StoragePrecision};
 use vln_model::{
-    CandidateInput, ComputePath, InferenceOptions, InstructionTokenizer, ModelConfig,
+    Architecture, CandidateInput, ComputePath, InferenceOptions, InstructionTokenizer, ModelConfig,
     ModelMetadata, Navigator, StepInput,
 };
 
 const TOKENS: usize = 80;
+/// Candidates per step (plus STOP) for the single-stream configurations.
 const CANDIDATES: usize = 14;
+/// Candidates per step (plus STOP) for the two-stream configuration: upstream pads to 36.
+const PREVALENT_CANDIDATES: usize = 36;
+
+/// Candidates per step of a configuration.
+fn candidates_for(cfg: &ModelConfig) -> usize {
+    match cfg.architecture {
+        Architecture::SingleStream => CANDIDATES,
+        Architecture::TwoStream => PREVALENT_CANDIDATES,
+    }
+}
 
 fn median(mut v: Vec<f64>) -> f64 {
     v.sort_by(|a, b| a.total_cmp(b));
@@ -67,12 +79,21 @@ fn step_flops(cfg: &ModelConfig, tokens: usize, candidates: usize) -> f64 {
     let (h, i, l) = (
         cfg.hidden_size as f64,
         cfg.intermediate_size as f64,
-        cfg.num_hidden_layers as f64,
+        cfg.cached_layers() as f64,
     );
     let c = (candidates + 1) as f64; // + STOP
     let q = 1.0 + c;
-    let keys = (tokens - 1) as f64 + q;
-    let per_layer = 2.0 * q * (4.0 * h * h + 2.0 * h * i) + 4.0 * q * keys * h;
+    let lang = (tokens - 1) as f64;
+    let per_layer = match cfg.architecture {
+        // Queries over [language ; own] keys in one attention.
+        Architecture::SingleStream => {
+            2.0 * q * (4.0 * h * h + 2.0 * h * i) + 4.0 * q * (lang + q) * h
+        }
+        // Cross-attention (query, output), self-attention (q, k, v, output), feed-forward.
+        Architecture::TwoStream => {
+            2.0 * q * (6.0 * h * h + 2.0 * h * i) + 4.0 * q * lang * h + 4.0 * q * q * h
+        }
+    };
     let inputs = 2.0 * c * cfg.candidate_input_size() as f64 * h
         + 2.0 * (h + cfg.angle_feature_size as f64) * h;
     let heads = 2.0 * h * h + 4.0 * h * h + 12.0 * h * h; // pooler, state_proj, GRU
@@ -84,9 +105,13 @@ fn step_weight_bytes(cfg: &ModelConfig) -> f64 {
     let (h, i, l) = (
         cfg.hidden_size as f64,
         cfg.intermediate_size as f64,
-        cfg.num_hidden_layers as f64,
+        cfg.cached_layers() as f64,
     );
-    let floats = l * (4.0 * h * h + 2.0 * h * i)
+    let per_layer_hh = match cfg.architecture {
+        Architecture::SingleStream => 4.0,
+        Architecture::TwoStream => 6.0,
+    };
+    let floats = l * (per_layer_hh * h * h + 2.0 * h * i)
         + cfg.candidate_input_size() as f64 * h
         + (h + cfg.angle_feature_size as f64) * h
         + 9.0 * h * h;
@@ -143,6 +168,7 @@ fn bench_path(
     path: ComputePath,
 ) {
     let nav = navigator(cfg, path);
+    let n_cands = candidates_for(cfg);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let max_b = batches.iter().copied().max().unwrap_or(1);
     let ids: Vec<Vec<u32>> = (0..max_b.min(16))
@@ -161,7 +187,7 @@ fn bench_path(
         .map(|i| nav.encode_instruction(i).unwrap())
         .collect();
     let d = cfg.visual_feature_size;
-    let feats: Vec<Vec<f32>> = (0..CANDIDATES)
+    let feats: Vec<Vec<f32>> = (0..n_cands)
         .map(|_| (0..d).map(|_| rng.random_range(0.0..1.0)).collect())
         .collect();
     let cands: Vec<CandidateInput> = feats
@@ -174,11 +200,11 @@ fn bench_path(
         })
         .collect();
     let states: Vec<Vec<f32>> = caches.iter().map(|c| c.initial_state()).collect();
-    let flops = step_flops(cfg, TOKENS, CANDIDATES);
+    let flops = step_flops(cfg, TOKENS, n_cands);
     let wbytes = step_weight_bytes(cfg) / if path.is_bf16() { 2.0 } else { 1.0 };
     println!(
-        "\n## {name} [{path}]: hidden {}, {} layers, {} heads, intermediate {}; {TOKENS} tokens, {CANDIDATES} candidates + STOP",
-        cfg.hidden_size, cfg.num_hidden_layers, cfg.num_attention_heads, cfg.intermediate_size
+        "\n## {name} [{path}]: {}, hidden {}, {} language / {} step layers, {} heads, intermediate {}; {TOKENS} tokens, {n_cands} candidates + STOP",
+        cfg.architecture, cfg.hidden_size, cfg.num_hidden_layers, cfg.cached_layers(), cfg.num_attention_heads, cfg.intermediate_size
     );
     println!(
         "language pass (one instruction, incl. K/V cache): {:.2} ms; step work {:.3} GFLOP/episode; step weights {:.1} MB (streaming once at {bw:.1} GB/s: {:.2} ms)",
@@ -339,7 +365,7 @@ fn main() {
                 })
             }
             "--seconds" => seconds = it.next().and_then(|s| s.parse().ok()).unwrap_or(seconds),
-            "default" | "bert-base" => which.push(a.clone()),
+            "default" | "bert-base" | "prevalent" => which.push(a.clone()),
             _ => {} // cargo passes --bench
         }
     }
@@ -381,10 +407,10 @@ fn main() {
             .collect()
     });
     for w in which {
-        let cfg = if w == "default" {
-            ModelConfig::default()
-        } else {
-            ModelConfig::bert_base()
+        let cfg = match w.as_str() {
+            "default" => ModelConfig::default(),
+            "prevalent" => ModelConfig::prevalent(),
+            _ => ModelConfig::bert_base(),
         };
         bench_config(&w, &cfg, &batches, budget, peak, bw, steps_only, &paths);
     }

@@ -99,3 +99,41 @@ fn tiny_run_learns_and_writes_a_checkpoint_the_server_loads() {
         assert!(opts.run_dir.join(f).is_file(), "{f} missing");
     }
 }
+
+/// The two-stream (PREVALENT) backbone trains by imitation and PPO on the same pipeline, and
+/// its checkpoint loads as a two-stream model.
+#[test]
+fn tiny_two_stream_run_learns_and_ppo_runs() {
+    let data = small_world();
+    let dir = tempfile::tempdir().unwrap();
+    let cfg = quick_config(40);
+    let prepared = prepare(&Init::Random, &tiny_two_stream_model(StateUpdate::Gru), 7).unwrap();
+    let opts = run_options(dir.path(), 10);
+    let report = train(prepared, data, &cfg, &opts).unwrap();
+    assert!(
+        report.last_loss < report.first_loss - 0.05,
+        "loss did not fall: {} -> {}",
+        report.first_loss,
+        report.last_loss
+    );
+    let nav = Navigator::load(&opts.out).unwrap();
+    assert_eq!(
+        nav.config().architecture,
+        vln_model::Architecture::TwoStream
+    );
+    assert_eq!(nav.model().cross_layers().len(), 2);
+
+    let dir = tempfile::tempdir().unwrap();
+    let prepared = prepare(
+        &Init::Random,
+        &tiny_two_stream_model(StateUpdate::Direct),
+        4,
+    )
+    .unwrap();
+    let mut cfg = quick_config(4);
+    cfg.mode = vln_train::TrainMode::IlRl;
+    cfg.batch_size = 8;
+    cfg.eval_episodes = 8;
+    let report = train(prepared, data, &cfg, &run_options(dir.path(), 2)).unwrap();
+    assert!(report.last_loss.is_finite());
+}

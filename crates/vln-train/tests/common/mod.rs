@@ -23,6 +23,15 @@ pub fn tiny_model(state_update: StateUpdate) -> ModelConfig {
     }
 }
 
+/// The two-stream version of [`tiny_model`]: 2 language and 2 cross-modal layers.
+pub fn tiny_two_stream_model(state_update: StateUpdate) -> ModelConfig {
+    ModelConfig {
+        architecture: vln_model::Architecture::TwoStream,
+        num_cross_layers: 2,
+        ..tiny_model(state_update)
+    }
+}
+
 /// The small benchmark world, loaded once per test binary.
 pub fn small_world() -> &'static Dataset {
     static DATA: OnceLock<Dataset> = OnceLock::new();
