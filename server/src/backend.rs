@@ -53,6 +53,8 @@ pub struct ModelDescription {
     pub precision: String,
     /// The dense-layer kernel in use, e.g. "amx-bf16", "avx512-bf16", "avx512-f32", "candle-f32".
     pub compute_path: String,
+    /// "single-stream" or "two-stream".
+    pub architecture: String,
     /// What an encoded instruction holds, by its length.
     pub instruction_bytes: InstructionBytes,
 }
@@ -219,6 +221,7 @@ impl Backend {
             dir: dir.to_path_buf(),
             precision: precision.as_str().to_string(),
             compute_path: navigator.compute_path().to_string(),
+            architecture: cfg.architecture.name().to_string(),
             instruction_bytes: InstructionBytes {
                 at_three_tokens: 0,
                 per_token: 0,

@@ -179,6 +179,7 @@ fn model_info(
             .is_some_and(|s| !s.is_empty()),
         precision: d.precision.clone(),
         compute_path: d.compute_path.clone(),
+        architecture: d.architecture.clone(),
     }
 }
 
@@ -199,7 +200,7 @@ pub async fn start_with_backend(
 
     let d = backend.description();
     tracing::info!(
-        model = %d.name, version = %d.version, trained = d.trained, checksum = %d.checksum, compute_path = %d.compute_path,
+        model = %d.name, version = %d.version, trained = d.trained, checksum = %d.checksum, compute_path = %d.compute_path, architecture = %d.architecture,
         dir = %d.dir.display(), feature_size = d.feature_size, hidden_size = d.hidden_size,
         layers = d.num_layers, state_update = %d.state_update, "model loaded"
     );
