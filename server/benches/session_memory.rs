@@ -7,6 +7,10 @@
 //! `cargo bench -p vln-server --bench session_memory -- --model DIR [--sessions N]
 //! [--tokens T] [--precision f32|bf16|auto] [--json]`
 //!
+//! `--sizing` only prints the bytes one session holds at several instruction lengths (what
+//! the server accounts: its instruction, its state, its bookkeeping with a server-assigned id),
+//! without starting any: the rows of the sizing table in server/README.md.
+//!
 //! Defaults: the bundled model, 200 sessions, the model's longest instruction
 //! (`max_instruction_tokens`), f32. `server/bench/session_memory.sh` makes the bert-base model
 //! and runs this for it and for the bundled model. The baseline is taken after a few episodes
@@ -51,6 +55,7 @@ fn main() {
     let mut tokens: Option<usize> = None;
     let mut precision = "f32".to_string();
     let mut json = false;
+    let mut sizing = false;
     let mut it = args.iter();
     while let Some(a) = it.next() {
         match a.as_str() {
@@ -66,8 +71,13 @@ fn main() {
             }
             "--precision" => precision = it.next().cloned().expect("--precision f32|bf16|auto"),
             "--json" => json = true,
+            "--sizing" => sizing = true,
             _ => {} // cargo passes --bench
         }
+    }
+    if sizing {
+        print_sizing(&model, &precision);
+        return;
     }
     let runtime = tokio::runtime::Builder::new_multi_thread()
         .worker_threads(2)
@@ -75,6 +85,32 @@ fn main() {
         .build()
         .expect("tokio runtime");
     runtime.block_on(run(model, sessions, tokens, precision, json));
+}
+
+/// Bytes per session at several lengths, and how many fit in 1 GiB.
+fn print_sizing(model: &std::path::Path, precision: &str) {
+    let backend = Backend::load_with_precision(model, precision).unwrap_or_else(|e| panic!("{e}"));
+    let d = backend.description();
+    let id = vln_server::sessions::new_episode_id();
+    println!("| model | H | L | tokens | bytes per session | sessions per GiB | 4096 sessions |");
+    println!("|---|---:|---:|---:|---:|---:|---:|");
+    let mut lengths = vec![12, 40, 80, d.max_tokens];
+    lengths.retain(|&t| t >= 3 && t <= d.max_tokens);
+    lengths.dedup();
+    for t in lengths {
+        let bytes = backend.session_bytes_for(t)
+            + vln_server::sessions::SessionStore::<vln_server::backend::Instruction>::bookkeeping_bytes(&id);
+        println!(
+            "| {} ({}) | {} | {} | {t} | {bytes} ({}) | {} | {:.1} GiB |",
+            d.name,
+            model.display(),
+            d.hidden_size,
+            d.num_layers,
+            bytesize::ByteSize(bytes as u64).display().iec(),
+            (1u64 << 30) / bytes as u64,
+            4096.0 * bytes as f64 / (1u64 << 30) as f64
+        );
+    }
 }
 
 async fn run(

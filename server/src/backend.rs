@@ -261,10 +261,17 @@ impl Backend {
         })
     }
 
-    /// The bytes an instruction of `tokens` tokens will hold once encoded (what a new session
-    /// reserves before its language pass).
+    /// The bytes an instruction of `tokens` tokens will hold once encoded.
     pub fn instruction_bytes_for(&self, tokens: usize) -> usize {
         self.description.instruction_bytes.for_tokens(tokens)
+    }
+
+    /// The bytes a session with an instruction of `tokens` tokens holds in its instruction and
+    /// its state s_t (the session store adds its bookkeeping): what a new session reserves
+    /// before its language pass.
+    pub fn session_bytes_for(&self, tokens: usize) -> usize {
+        self.instruction_bytes_for(tokens)
+            + self.description.hidden_size * std::mem::size_of::<f32>()
     }
 
     /// The model description.

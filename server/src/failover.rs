@@ -238,7 +238,7 @@ impl Shared {
         // Room for the session, held while the instruction is re-encoded.
         let reservation = match self.sessions.reserve(
             Some(&record.episode_id),
-            self.backend.instruction_bytes_for(record.token_ids.len()),
+            self.backend.session_bytes_for(record.token_ids.len()),
         ) {
             Ok(r) => r,
             // A concurrent call rebuilt it first: use that one.

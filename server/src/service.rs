@@ -115,7 +115,7 @@ impl Shared {
         // Room for the session, held while the instruction is encoded.
         let reservation = self.sessions.reserve(
             requested.as_deref(),
-            self.backend.instruction_bytes_for(tokens.ids.len()),
+            self.backend.session_bytes_for(tokens.ids.len()),
         )?;
         let backend = self.backend.clone();
         let ids = tokens.ids.clone();

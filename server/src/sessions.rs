@@ -311,7 +311,11 @@ impl<I> SessionStore<I> {
     /// Bytes a session holds besides its instruction and its state: its slot in the session
     /// map (the id's `String` and the entry, stored inline) and the id's text.
     pub fn bookkeeping_bytes(episode_id: &str) -> usize {
-        std::mem::size_of::<(String, Entry<I>)>() + 1 + episode_id.len()
+        Self::bookkeeping_bytes_for_id_len(episode_id.len())
+    }
+
+    fn bookkeeping_bytes_for_id_len(id_len: usize) -> usize {
+        std::mem::size_of::<(String, Entry<I>)>() + 1 + id_len
     }
 
     /// Checks, before the request is tokenized, that a new episode with this client-chosen id
@@ -343,9 +347,9 @@ impl<I> SessionStore<I> {
         Ok(())
     }
 
-    /// Reserves room for a new session that will hold about `bytes` (its instruction's cache;
-    /// the state and bookkeeping are added at [`SessionStore::open`]) with this client-chosen
-    /// id (or none), before the (costly) instruction encoding. Refuses when closing, for a bad
+    /// Reserves room for a new session whose instruction and state will hold `bytes` (the
+    /// store adds its bookkeeping, for a server-assigned id when `episode_id` is `None`), with
+    /// this client-chosen id (or none), before the (costly) instruction encoding. Refuses when closing, for a bad
     /// or duplicate id, or when either limit would be passed (after evicting the sessions past
     /// their idle TTL or lifetime, if that makes enough room).
     pub fn reserve(
@@ -354,6 +358,8 @@ impl<I> SessionStore<I> {
         bytes: usize,
     ) -> Result<Reservation<I>> {
         self.admit(episode_id)?;
+        let bytes = bytes
+            + Self::bookkeeping_bytes_for_id_len(episode_id.map_or(NEW_EPISODE_ID_BYTES, str::len));
         let mut inner = self.lock();
         if let Some(id) = episode_id {
             if inner.entries.contains_key(id) {
@@ -431,7 +437,8 @@ impl<I> SessionStore<I> {
         initial_state: Vec<f32>,
         memory_bytes: usize,
     ) -> Result<String> {
-        let reservation = self.reserve(episode_id.as_deref(), memory_bytes)?;
+        let bytes = memory_bytes + initial_state.capacity() * std::mem::size_of::<f32>();
+        let reservation = self.reserve(episode_id.as_deref(), bytes)?;
         self.open(
             reservation,
             episode_id,
@@ -731,6 +738,9 @@ pub fn validate_episode_id(id: &str) -> Result<()> {
     Ok(())
 }
 
+/// Length of a server-assigned episode id.
+const NEW_EPISODE_ID_BYTES: usize = 35;
+
 /// A fresh server-assigned episode id (`ep-` and 32 hex digits).
 pub fn new_episode_id() -> String {
     let v: u128 = rand::rng().random();
@@ -986,7 +996,7 @@ mod tests {
         s.insert(Some("d".into()), Arc::new("x"), vec![0.0; 4], 1000)
             .unwrap();
         // A session larger than the whole budget says so.
-        let err = s.reserve(None, budget + 1).err().unwrap();
+        let err = s.reserve(Some("e"), budget).err().unwrap();
         assert!(
             err.to_string().contains("larger than the whole budget"),
             "{err}"
@@ -996,7 +1006,9 @@ mod tests {
     #[test]
     fn reservations_count_until_opened_or_dropped() {
         let s = budget_store(2500, Duration::from_secs(10));
+        let book = SessionStore::<&'static str>::bookkeeping_bytes;
         let r1 = s.reserve(Some("a"), 1000).unwrap();
+        assert_eq!(r1.bytes(), 1000 + book("a"));
         let r2 = s.reserve(Some("b"), 1000).unwrap();
         // Two encodings in flight hold 2000 bytes: a third does not fit.
         let err = s.reserve(Some("c"), 1000).err().unwrap();
@@ -1031,14 +1043,14 @@ mod tests {
             .unwrap_err();
         assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err:?}");
         assert_eq!(s.len(), 1);
-        assert_eq!(
-            s.memory_bytes(),
-            900 + SessionStore::<&'static str>::bookkeeping_bytes("a")
-        );
+        assert_eq!(s.memory_bytes(), 900 + book("a"));
         // Nothing is left reserved: the rest of the budget is free.
-        let rest = 2500 - s.memory_bytes();
-        drop(s.reserve(None, rest).unwrap());
-        assert!(s.reserve(None, rest + 1).is_err());
+        let rest = 2500 - s.memory_bytes() - book("z");
+        drop(s.reserve(Some("z"), rest).unwrap());
+        assert!(s.reserve(Some("z"), rest + 1).is_err());
+        // Without an id, the bookkeeping of a server-assigned one is reserved.
+        let r = s.reserve(None, 10).unwrap();
+        assert_eq!(r.bytes(), 10 + book(&new_episode_id()));
     }
 
     #[test]

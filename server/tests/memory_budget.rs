@@ -50,10 +50,7 @@ fn token_ids(seed: u32) -> Vec<u32> {
 /// Bytes one session with a TOKENS-long instruction and an id like `ep-00` holds, from the
 /// server's own parts: its instruction, its state, its bookkeeping.
 fn session_bytes() -> usize {
-    let d = backend().description().clone();
-    backend().instruction_bytes_for(TOKENS)
-        + 4 * d.hidden_size
-        + SessionStore::<Instruction>::bookkeeping_bytes("ep-00")
+    backend().session_bytes_for(TOKENS) + SessionStore::<Instruction>::bookkeeping_bytes("ep-00")
 }
 
 struct Server {
@@ -207,6 +204,11 @@ async fn the_budget_refuses_a_session_and_the_open_ones_still_step() {
         "{budget} bytes hold 5 sessions of {per_session}"
     );
     let message = refusal.message();
+    eprintln!("the refusal: {message}");
+    assert!(
+        message.contains(&format!("the new session needs {per_session} bytes")),
+        "{message}"
+    );
     assert!(
         message.contains(&format!("of the {budget} bytes")),
         "{message}"

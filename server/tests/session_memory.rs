@@ -79,7 +79,7 @@ fn the_bytes_counted_per_session_are_the_bytes_it_holds() {
         ids.push(sep);
         let id = format!("session-{s:05}");
         let reservation = store
-            .reserve(Some(&id), backend.instruction_bytes_for(tokens))
+            .reserve(Some(&id), backend.session_bytes_for(tokens))
             .expect("reserve");
         let encoded = backend.encode(&ids).expect("encode");
         store
