@@ -222,7 +222,7 @@ pub async fn start_with_backend(
         "limits"
     );
     let iec = |b: u64| bytesize::ByteSize(b).display().iec().to_string();
-    let per_session = d.instruction_bytes.for_tokens(d.max_tokens) as u64;
+    let per_session = backend.session_bytes_for(d.max_tokens) as u64;
     tracing::info!(
         max_session_memory = %iec(limits.max_memory_bytes as u64),
         max_session_memory_bytes = limits.max_memory_bytes,
@@ -234,6 +234,15 @@ pub async fn start_with_backend(
         sessions_of_max_tokens_that_fit = limits.max_memory_bytes as u64 / per_session.max(1),
         "session memory budget"
     );
+    if (limits.max_memory_bytes as u64) < per_session {
+        tracing::warn!(
+            max_session_memory = %iec(limits.max_memory_bytes as u64),
+            session_of_max_tokens = %iec(per_session),
+            max_tokens = d.max_tokens,
+            "--max-session-memory is smaller than one session with an instruction of the longest \
+             length: such episodes will all be refused"
+        );
+    }
     if let Some(limit) = memory_limit.bytes {
         if limits.max_memory_bytes as u64 > limit {
             tracing::warn!(

@@ -1054,6 +1054,49 @@ mod tests {
     }
 
     #[test]
+    fn a_start_that_fails_after_reserving_gives_its_room_back() {
+        let s = budget_store(10_000, Duration::from_secs(10));
+        // Two starts with the same id reserve; the second to open finds the id taken.
+        let first = s.reserve(Some("a"), 1000).unwrap();
+        let second = s.reserve(Some("a"), 1000).unwrap();
+        let resumed = || Resumed {
+            steps: 0,
+            created_unix_ms: crate::record::now_unix_ms(),
+        };
+        s.open(
+            first,
+            Some("a".into()),
+            Arc::new("x"),
+            vec![],
+            1000,
+            resumed(),
+        )
+        .unwrap();
+        let err = s
+            .open(
+                second,
+                Some("a".into()),
+                Arc::new("y"),
+                vec![],
+                1000,
+                resumed(),
+            )
+            .unwrap_err();
+        assert!(matches!(err, ServiceError::EpisodeExists { .. }), "{err:?}");
+        // Its reservation is gone: all but the open session's bytes can be reserved again.
+        let free = 10_000 - s.memory_bytes() - SessionStore::<&'static str>::bookkeeping_bytes("b");
+        drop(s.reserve(Some("b"), free).unwrap());
+        // And a closing store refuses at open too, giving the room back.
+        let r = s.reserve(Some("c"), 1000).unwrap();
+        s.close();
+        let err = s
+            .open(r, Some("c".into()), Arc::new("z"), vec![], 1000, resumed())
+            .unwrap_err();
+        assert!(matches!(err, ServiceError::Unavailable(_)), "{err:?}");
+        assert_eq!(s.len(), 1);
+    }
+
+    #[test]
     fn sessions_past_their_idle_ttl_are_evicted_first_when_that_makes_room() {
         let ttl = Duration::from_millis(50);
         let s = budget_store(2 * session_bytes("a"), ttl);
