@@ -8,6 +8,8 @@ use vln_server::{LogFormat, ServerConfig};
 #[tokio::main]
 async fn main() -> anyhow::Result<()> {
     let config = ServerConfig::parse();
+    // Freed step buffers stay in the heap for the next step (see vln_model::allocator).
+    vln_model::allocator::keep_freed_buffers();
     let filter = EnvFilter::try_from_default_env().unwrap_or_else(|_| EnvFilter::new("info"));
     match config.log_format {
         LogFormat::Human => tracing_subscriber::fmt().with_env_filter(filter).init(),

@@ -9,7 +9,8 @@
 //! (`--linear` adds single dense layers, candle matmul vs the packed kernel; `--kernels` the
 //! packed f32 / bf16 kernels on 2048^3 and the step's skinny products; `--steps-only` times the
 //! language pass only once; `--no-baseline` skips the matmul/bandwidth measurements, e.g. for
-//! profiling; `--paths` picks the compute paths, default the f32 kernel and every bf16 kernel).
+//! profiling; `--paths` picks the compute paths, default the f32 kernel and every bf16 kernel;
+//! `--system-malloc` leaves glibc's malloc thresholds as they are, see `vln_model::allocator`).
 
 use std::time::{Duration, Instant};
 
@@ -335,6 +336,9 @@ fn bench_kernels(budget: Duration) {
 
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
+    if !args.iter().any(|a| a == "--system-malloc") {
+        vln_model::allocator::keep_freed_buffers();
+    }
     let mut which = Vec::new();
     let mut batches = vec![1usize, 8, 32, 64];
     let mut seconds = 2.0f64;

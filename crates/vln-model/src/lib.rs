@@ -13,6 +13,7 @@
 //! to train; [`Navigator`] wraps the same code with [`Mode::INFERENCE`].
 
 pub mod activation;
+pub mod allocator;
 pub mod attention;
 pub mod bert;
 pub mod checkpoint_file;

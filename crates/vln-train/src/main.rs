@@ -529,6 +529,8 @@ fn print_table(run_dirs: &[PathBuf]) -> Result<()> {
 
 fn main() -> Result<()> {
     let cli = Cli::parse();
+    // Freed step buffers stay in the heap for the next step (see vln_model::allocator).
+    vln_model::allocator::keep_freed_buffers();
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
         // Before any compute thread pool exists.
         std::env::set_var("RAYON_NUM_THREADS", cli.threads.max(1).to_string());
