@@ -203,8 +203,11 @@ impl AttentionBlock {
         Ok((self.finish(&context, hidden, Mode::INFERENCE)?, scores))
     }
 
-    /// No-grad [`Self::attend_self`] on the fused attention kernel (no language keys). The
-    /// scores hold only the state query's row, `[B, heads, 1, Q]`.
+    /// No-grad [`Self::attend_self`] on the fused attention kernel. The own keys and values
+    /// are laid out as the kernel's "language" cache (keys transposed per head), so they go
+    /// through its blocked path (4 query rows x 16 keys per register block) rather than one
+    /// dot product per (query, key). The scores hold only the state query's row,
+    /// `[B, heads, 1, Q]`.
     pub fn attend_self_fused(
         &self,
         hidden: &Tensor,
@@ -212,6 +215,7 @@ impl AttentionBlock {
     ) -> Result<(Tensor, Tensor)> {
         use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
         let (b, nq, h_all) = hidden.dims3()?;
+        let (heads, hd) = (self.heads, self.head_size);
         let qkv = match &self.fused_qkv {
             Some(f) => f.forward(hidden)?.contiguous()?,
             None => Tensor::cat(
@@ -224,29 +228,43 @@ impl AttentionBlock {
             )?
             .contiguous()?,
         };
+        // Keys `[B, heads, hd, Q]`, values `[B, heads, Q, hd]`.
+        let keys_t = qkv
+            .narrow(2, h_all, h_all)?
+            .reshape((b, nq, heads, hd))?
+            .permute((0, 2, 3, 1))?
+            .contiguous()?;
+        let values = qkv
+            .narrow(2, 2 * h_all, h_all)?
+            .reshape((b, nq, heads, hd))?
+            .transpose(1, 2)?
+            .contiguous()?;
         let om = own_mask.contiguous()?;
         let shapes = CrossShapes {
             batch: b,
             queries: nq,
-            language: 0,
-            heads: self.heads,
-            head_size: self.head_size,
-            own_keys: true,
+            language: nq,
+            heads,
+            head_size: hd,
+            own_keys: false,
         };
         let (ctx, scores) = {
             let (gq, lq) = qkv.storage_and_layout();
+            let (gk, lk) = keys_t.storage_and_layout();
+            let (gv, lv) = values.storage_and_layout();
             let (gom, lom) = om.storage_and_layout();
-            let rows = f32_slice(&gq, lq)?;
+            let (ks, vs) = (f32_slice(&gk, lk)?, f32_slice(&gv, lv)?);
+            let per = h_all * nq;
             let inputs = CrossInputs {
-                q: rows,
-                k: &rows[h_all.min(rows.len())..],
-                v: &rows[(2 * h_all).min(rows.len())..],
+                q: f32_slice(&gq, lq)?,
+                k: &[],
+                v: &[],
                 own_stride: 3 * h_all,
-                keys_t: vec![&[]; b],
-                values: vec![&[]; b],
-                language_len: vec![0; b],
-                language_mask: &[],
-                own_mask: f32_slice(&gom, lom)?,
+                keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
+                values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
+                language_len: vec![nq; b],
+                language_mask: f32_slice(&gom, lom)?,
+                own_mask: &[],
             };
             cross_attention(&inputs, shapes, self.scale() as f32)?
         };
