@@ -80,7 +80,7 @@ fn step_flops(cfg: &ModelConfig, tokens: usize, candidates: usize) -> f64 {
     let (h, i, l) = (
         cfg.hidden_size as f64,
         cfg.intermediate_size as f64,
-        cfg.cached_layers() as f64,
+        cfg.step_layers() as f64,
     );
     let c = (candidates + 1) as f64; // + STOP
     let q = 1.0 + c;
@@ -106,7 +106,7 @@ fn step_weight_bytes(cfg: &ModelConfig) -> f64 {
     let (h, i, l) = (
         cfg.hidden_size as f64,
         cfg.intermediate_size as f64,
-        cfg.cached_layers() as f64,
+        cfg.step_layers() as f64,
     );
     let per_layer_hh = match cfg.architecture {
         Architecture::SingleStream => 4.0,
@@ -205,7 +205,7 @@ fn bench_path(
     let wbytes = step_weight_bytes(cfg) / if path.is_bf16() { 2.0 } else { 1.0 };
     println!(
         "\n## {name} [{path}]: {}, hidden {}, {} language / {} step layers, {} heads, intermediate {}; {TOKENS} tokens, {n_cands} candidates + STOP",
-        cfg.architecture, cfg.hidden_size, cfg.num_hidden_layers, cfg.cached_layers(), cfg.num_attention_heads, cfg.intermediate_size
+        cfg.architecture, cfg.hidden_size, cfg.num_hidden_layers, cfg.step_layers(), cfg.num_attention_heads, cfg.intermediate_size
     );
     println!(
         "language pass (one instruction, incl. K/V cache): {:.2} ms; step work {:.3} GFLOP/episode; step weights {:.1} MB (streaming once at {bw:.1} GB/s: {:.2} ms)",

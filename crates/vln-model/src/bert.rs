@@ -234,6 +234,18 @@ impl BertLayer {
         if !mode.differentiable && !mode.dropout && x.device().is_cpu() {
             return self.forward_fused(x, mask);
         }
+        Ok(self.forward_with_scores(x, mask, mode)?.0)
+    }
+
+    /// Full self-attention layer on plain tensor ops, also returning the attention scores
+    /// (scaled, mask added, before softmax) `[B, heads, T, T]`: the non-insKV step, and the
+    /// language pass off the fused path.
+    pub fn forward_with_scores(
+        &self,
+        x: &Tensor,
+        mask: &Tensor,
+        mode: Mode,
+    ) -> Result<(Tensor, Tensor)> {
         let q = self.split_heads(&self.query.forward(x)?)?;
         let k = self.split_heads(&self.key.forward(x)?)?;
         let v = self.split_heads(&self.value.forward(x)?)?;
@@ -241,7 +253,7 @@ impl BertLayer {
         let probs = softmax_last(&scores, mode)?;
         let probs = dropout(&probs, self.attention_dropout, mode)?;
         let context = self.merge_heads(&probs.matmul(&v)?)?;
-        self.finish(&context, x, mode)
+        Ok((self.finish(&context, x, mode)?, scores))
     }
 
     /// No-grad language-pass layer: the self-attention runs on the fused attention kernels of

@@ -128,6 +128,12 @@ pub struct ModelConfig {
     /// State-update mode.
     #[serde(default)]
     pub state_update: StateUpdate,
+    /// The seed's non-insKV ablation (single-stream only): in every layer of every step the
+    /// language rows are queries too and are updated with the state and the candidates (full
+    /// self-attention over `[state ; X[1:] ; candidates]`, starting from the episode's X at each
+    /// step), instead of entering only as cached keys/values. Default false (insKV).
+    #[serde(default)]
+    pub language_update: bool,
     /// Dropout after embeddings and inside each layer (training only).
     pub hidden_dropout_prob: f64,
     /// Dropout on attention probabilities (training only).
@@ -158,6 +164,7 @@ impl Default for ModelConfig {
             angle_feature_size: 128,
             max_instruction_tokens: 80,
             state_update: StateUpdate::Gru,
+            language_update: false,
             hidden_dropout_prob: 0.1,
             attention_probs_dropout_prob: 0.1,
             feature_dropout_prob: 0.4,
@@ -189,12 +196,22 @@ impl ModelConfig {
         }
     }
 
-    /// Layers whose language keys/values an episode caches: every layer (single-stream) or
-    /// every cross-modal layer (two-stream).
-    pub fn cached_layers(&self) -> usize {
+    /// Layers the step pass runs through: every layer (single-stream) or every cross-modal
+    /// layer (two-stream).
+    pub fn step_layers(&self) -> usize {
         match self.architecture {
             Architecture::SingleStream => self.num_hidden_layers,
             Architecture::TwoStream => self.num_cross_layers,
+        }
+    }
+
+    /// Layers whose language keys/values an episode caches: every step layer, or none with
+    /// [`Self::language_update`] (the language rows then change in every layer of every step).
+    pub fn cached_layers(&self) -> usize {
+        if self.language_update {
+            0
+        } else {
+            self.step_layers()
         }
     }
 
@@ -238,6 +255,11 @@ impl ModelConfig {
                 "hidden_size {} is not divisible by num_attention_heads {}",
                 self.hidden_size, self.num_attention_heads
             )));
+        }
+        if self.language_update && self.architecture != Architecture::SingleStream {
+            return Err(ModelError::Config(
+                "language_update: the non-insKV variant is single-stream only".into(),
+            ));
         }
         if !self.angle_feature_size.is_multiple_of(4) {
             return Err(ModelError::Config(format!(

@@ -406,6 +406,8 @@ impl GrvlnBert {
         let rows = x.narrow(1, 1, t - 1)?.contiguous()?;
         let valid_rows = valid.narrow(1, 1, t - 1)?.contiguous()?;
         let (initial_state, kv) = match &self.backbone {
+            // The non-insKV variant recomputes everything from X at each step: no cache.
+            Backbone::Single { .. } if self.config.language_update => (cls, Vec::new()),
             Backbone::Single { layers, .. } => (
                 cls,
                 layers
@@ -477,6 +479,94 @@ impl GrvlnBert {
         }
     }
 
+    /// The insKV step layers: queries from the own rows, language keys/values from the cache.
+    /// Returns the last hidden rows `[B, Q, H]` and the state row's head-mean scores over the
+    /// language rows `[B, T']` and over the candidates `[B, C]`.
+    fn step_cached(
+        &self,
+        mut hidden: Tensor,
+        own_mask: &Tensor,
+        batch: &StepBatch<'_>,
+        mode: Mode,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let lang = batch.language;
+        let c = batch.candidates.dim(1)?;
+        let no_cache =
+            |l: usize| candle_core::Error::Msg(format!("step: no language cache of layer {l}"));
+        let mut last = None;
+        for l in 0..self.config.step_layers() {
+            let language = match batch.language_parts {
+                Some(parts) => LanguageKv::Episodes(
+                    parts
+                        .iter()
+                        .map(|p| p.kv.get(l))
+                        .collect::<Option<Vec<_>>>()
+                        .ok_or_else(|| no_cache(l))?,
+                ),
+                None => LanguageKv::Batch(lang.kv.get(l).ok_or_else(|| no_cache(l))?),
+            };
+            let out = self.step_layer(l, &hidden, own_mask, language, &lang.mask, mode)?;
+            hidden = out.hidden.clone();
+            last = Some(out);
+        }
+        let last = last.ok_or_else(|| candle_core::Error::Msg("model has no layers".into()))?;
+        // State query row, averaged over heads.
+        let lang_scores = last.scores_language.narrow(2, 0, 1)?.mean(1)?.squeeze(1)?;
+        let vis_scores = last
+            .scores_own
+            .narrow(2, 0, 1)?
+            .narrow(3, 1, c)?
+            .mean(1)?
+            .squeeze(1)?;
+        Ok((hidden, lang_scores, vis_scores))
+    }
+
+    /// The non-insKV step (the seed's GRVLN-BERT-noninsKV): full self-attention over
+    /// `[state ; X[1:] ; candidates]` in every layer, the language rows updated too, starting
+    /// from the episode's X. Returns the own rows `[state ; candidates]` of the last layer and
+    /// the state row's head-mean scores over the language rows and the candidates.
+    fn step_language_update(
+        &self,
+        state_tok: &Tensor,
+        cand_emb: &Tensor,
+        own_valid: &Tensor,
+        lang: &LanguageBatch,
+        mode: Mode,
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let layers = match &self.backbone {
+            Backbone::Single { layers, .. } => layers,
+            Backbone::Two { .. } => {
+                candle_core::bail!("language_update: the non-insKV variant is single-stream only")
+            }
+        };
+        let t = lang.rows.dim(1)?;
+        let c = cand_emb.dim(1)?;
+        let mut seq = Tensor::cat(&[&state_tok.unsqueeze(1)?, &lang.rows, cand_emb], 1)?;
+        let valid = Tensor::cat(
+            &[
+                &own_valid.narrow(1, 0, 1)?,
+                &lang.valid.to_dtype(DType::F32)?,
+                &own_valid.narrow(1, 1, c)?,
+            ],
+            1,
+        )?;
+        let mask = additive_mask(&valid)?;
+        let mut scores = None;
+        for layer in layers {
+            let (out, s) = layer.forward_with_scores(&seq, &mask, mode)?;
+            seq = out;
+            scores = Some(s);
+        }
+        let scores = scores.ok_or_else(|| candle_core::Error::Msg("model has no layers".into()))?;
+        let state_row = scores.narrow(2, 0, 1)?.mean(1)?.squeeze(1)?; // [B, 1 + T' + C]
+        let own = Tensor::cat(&[&seq.narrow(1, 0, 1)?, &seq.narrow(1, 1 + t, c)?], 1)?;
+        Ok((
+            own,
+            state_row.narrow(1, 1, t)?.contiguous()?,
+            state_row.narrow(1, 1 + t, c)?.contiguous()?,
+        ))
+    }
+
     /// The batched step pass.
     pub fn step(&self, batch: &StepBatch<'_>, mode: Mode) -> Result<StepBatchOutput> {
         let cfg = &self.config;
@@ -500,7 +590,7 @@ impl GrvlnBert {
             batch.candidates.clone()
         };
         let cand_emb = self.embed_candidates(&cand_in, mode)?;
-        let mut hidden = Tensor::cat(&[&state_tok.unsqueeze(1)?, &cand_emb], 1)?;
+        let hidden = Tensor::cat(&[&state_tok.unsqueeze(1)?, &cand_emb], 1)?;
         let own_valid = Tensor::cat(
             &[
                 &Tensor::ones((b, 1), DType::F32, batch.state.device())?,
@@ -509,36 +599,14 @@ impl GrvlnBert {
             1,
         )?;
         let own_mask = additive_mask(&own_valid)?;
-        let mut last = None;
         if batch.language_parts.is_some() && (mode.differentiable || mode.dropout) {
             candle_core::bail!("step: language_parts is for the no-grad inference step only");
         }
-        let no_cache =
-            |l: usize| candle_core::Error::Msg(format!("step: no language cache of layer {l}"));
-        for l in 0..cfg.cached_layers() {
-            let language = match batch.language_parts {
-                Some(parts) => LanguageKv::Episodes(
-                    parts
-                        .iter()
-                        .map(|p| p.kv.get(l))
-                        .collect::<Option<Vec<_>>>()
-                        .ok_or_else(|| no_cache(l))?,
-                ),
-                None => LanguageKv::Batch(lang.kv.get(l).ok_or_else(|| no_cache(l))?),
-            };
-            let out = self.step_layer(l, &hidden, &own_mask, language, &lang.mask, mode)?;
-            hidden = out.hidden.clone();
-            last = Some(out);
-        }
-        let last = last.ok_or_else(|| candle_core::Error::Msg("model has no layers".into()))?;
-        // State query row, averaged over heads.
-        let lang_scores = last.scores_language.narrow(2, 0, 1)?.mean(1)?.squeeze(1)?; // [B, T']
-        let vis_scores = last
-            .scores_own
-            .narrow(2, 0, 1)?
-            .narrow(3, 1, c)?
-            .mean(1)?
-            .squeeze(1)?; // [B, C]
+        let (hidden, lang_scores, vis_scores) = if cfg.language_update {
+            self.step_language_update(&state_tok, &cand_emb, &own_valid, lang, mode)?
+        } else {
+            self.step_cached(hidden, &own_mask, batch, mode)?
+        };
         let valid_u8 = batch.candidate_valid.ne(0f32)?;
         let neg_inf = Tensor::full(f32::NEG_INFINITY, (b, c), vis_scores.device())?;
         let logits = valid_u8.where_cond(&vis_scores, &neg_inf)?;

@@ -222,7 +222,7 @@ fn bert_base_check(cfg: ModelConfig) {
         "{}, {} language / {} step layers",
         cfg.architecture,
         cfg.num_hidden_layers,
-        cfg.cached_layers()
+        cfg.step_layers()
     );
     let f32_nav = navigator(&cfg, 21, InferenceOptions::for_path(ComputePath::Avx512F32));
     let reference = logits(&f32_nav, 4, 4, 80, 14);

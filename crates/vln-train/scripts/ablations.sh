@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # The paper's ablations on the small benchmark world (6 scans, D = 64) with a small model, so
 # that the whole set runs on a laptop CPU. Usage: crates/vln-train/scripts/ablations.sh [GROUP...]
-# with GROUP among state, training, init, architecture (default: state, training, init).
+# with GROUP among state, training, init, inskv, architecture (default: state, training, init).
 # Results: .cache/ablations/<run>/, and a Markdown table printed at the end (vln-train table).
 # ABLATION_ARCHITECTURE=two-stream runs the state and training groups on the two-stream
 # (PREVALENT) backbone (ABLATION_CROSS_LAYERS cross-modal layers, default 2); the
@@ -44,6 +44,11 @@ for g in "${groups[@]}"; do
       done ;;
     training)
       for m in il rl il+rl; do train "mode-${m/+/-}$TAG" "${LR[@]}" "${SMALL_MODEL[@]}" --mode "$m"; done ;;
+    inskv)
+      # Table 4: the instruction as cached keys/values only, against the language rows updated
+      # in every layer at every step (same start, same episodes); wall time in each run's log.
+      train inskv "${LR[@]}" "${SMALL_MODEL[@]}"
+      train noninskv "${LR[@]}" "${SMALL_MODEL[@]}" --language-update ;;
     architecture)
       train arch-single-stream "${LR[@]}" "${SMALL_SHAPE[@]}" --architecture single-stream
       train arch-two-stream "${LR[@]}" "${SMALL_SHAPE[@]}" --architecture two-stream \
@@ -56,7 +61,7 @@ for g in "${groups[@]}"; do
           train "scratch-minilm-shape-$f$suffix" --lr "$lr" "${MINILM_SHAPE[@]}" --train-fraction "$f"
         done
       done ;;
-    *) echo "unknown group $g (state, training, init, architecture)" >&2; exit 2 ;;
+    *) echo "unknown group $g (state, training, init, inskv, architecture)" >&2; exit 2 ;;
   esac
 done
 "$BIN" table "${runs[@]}"

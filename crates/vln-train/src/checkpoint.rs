@@ -252,7 +252,12 @@ fn cross_layers(c: &ModelConfig) -> String {
 /// The first field (as `name: a vs b`) where two configurations differ in shape or behaviour;
 /// dropout rates are training settings and may differ.
 pub fn config_difference(a: &ModelConfig, b: &ModelConfig) -> Option<String> {
-    let fields: [(&str, String, String); 13] = [
+    let fields: [(&str, String, String); 14] = [
+        (
+            "language_update",
+            a.language_update.to_string(),
+            b.language_update.to_string(),
+        ),
         (
             "architecture",
             a.architecture.to_string(),

@@ -96,6 +96,10 @@ struct ModelArgs {
     /// Cross-modal layers of a two-stream model.
     #[arg(long)]
     cross_layers: Option<usize>,
+    /// The seed's non-insKV ablation (single-stream): the language rows are updated with the
+    /// state and candidates in every layer at every step instead of being cached keys/values.
+    #[arg(long)]
+    language_update: bool,
     /// Attention heads.
     #[arg(long)]
     heads: Option<usize>,
@@ -119,6 +123,7 @@ impl ModelArgs {
             || self.architecture.is_some()
             || self.layers.is_some()
             || self.cross_layers.is_some()
+            || self.language_update
             || self.heads.is_some()
             || self.intermediate_size.is_some()
             || self.state_update.is_some()
@@ -138,6 +143,9 @@ impl ModelArgs {
         }
         if let Some(v) = self.cross_layers {
             c.num_cross_layers = v;
+        }
+        if self.language_update {
+            c.language_update = true;
         }
         if let Some(v) = self.heads {
             c.num_attention_heads = v;
@@ -411,7 +419,7 @@ fn run_train(a: &TrainArgs) -> Result<()> {
         c.architecture,
         c.hidden_size,
         c.num_hidden_layers,
-        c.cached_layers(),
+        c.step_layers(),
         c.num_attention_heads,
         c.state_update,
         c.visual_feature_size,

@@ -292,7 +292,7 @@ fn main() -> Result<()> {
                 report.imported.len(),
                 cfg.hidden_size,
                 cfg.num_hidden_layers,
-                cfg.cached_layers(),
+                cfg.step_layers(),
                 cfg.visual_feature_size,
                 cfg.state_update,
                 out.display()

@@ -373,7 +373,13 @@ impl Naive<'_> {
         let mut seq: Vec<Vec<f64>> = vec![st];
         seq.extend(lang.iter().cloned());
         seq.extend(cand_emb.iter().cloned());
-        let queries: Vec<usize> = std::iter::once(0).chain(1 + nl..1 + nl + nc).collect();
+        // insKV: only the state and candidates are queries; non-insKV (`language_update`): every
+        // row is, and the language rows change too.
+        let queries: Vec<usize> = if cfg.language_update {
+            (0..seq.len()).collect()
+        } else {
+            std::iter::once(0).chain(1 + nl..1 + nl + nc).collect()
+        };
         let mut last_scores = Vec::new();
         for l in 0..cfg.num_hidden_layers {
             let (out, scores) = self.layer(l, &seq, &queries);
