@@ -21,7 +21,8 @@ pub struct BenchmarkArgs {
 
 #[derive(Debug, Subcommand)]
 enum BenchmarkCommand {
-    /// Generate the world: R2R_{train,val_seen,val_unseen}.json, features.f16.store, benchmark.json.
+    /// Generate the world: R2R_{train,val_seen,val_unseen}.json, the augmented training paths
+    /// R2R_train_aug.json, features.f16.store, benchmark.json.
     Generate(GenerateArgs),
     /// Score the random-walk, always-forward and shortest-path-oracle agents.
     Baselines(BaselinesArgs),
@@ -39,6 +40,11 @@ struct WorldArgs {
     /// Feature dimension of one view.
     #[arg(long, env = "VLN_BENCHMARK_DIM")]
     dim: Option<usize>,
+    /// Paths of the augmented training file R2R_train_aug.json (3 instructions each; training
+    /// scans only; 0: no file). Default: 20000 (full world: 60 000 episodes, each seen about
+    /// once by a 120 000-episode run at the trainer's default --aug-ratio 0.5), 600 with --small.
+    #[arg(long, env = "VLN_BENCHMARK_AUG_PATHS")]
+    aug_paths: Option<usize>,
     /// Restrict to these scans (comma-separated; they need R2R training scans and unseen ones).
     #[arg(long, value_delimiter = ',')]
     scans: Vec<String>,
@@ -59,6 +65,9 @@ impl WorldArgs {
         }
         if let Some(dim) = self.dim {
             c.dim = dim;
+        }
+        if let Some(n) = self.aug_paths {
+            c.aug_paths = n;
         }
         if !self.scans.is_empty() {
             c.scans = self.scans.clone();
@@ -84,7 +93,7 @@ struct GenerateArgs {
 struct BaselinesArgs {
     #[command(flatten)]
     world: WorldArgs,
-    /// Only this split (train, val_seen, val_unseen); default: all three.
+    /// Only this split (train, val_seen, val_unseen, train_aug); default: the standard three.
     #[arg(long)]
     split: Option<String>,
     /// Seed of the random walk.
@@ -168,7 +177,9 @@ fn run_baselines(args: BaselinesArgs) -> Result<()> {
         Some(name) => match Split::from_name(name) {
             Some(s) => vec![s],
             None => {
-                bail!("--split: unknown split '{name}' (expected train, val_seen or val_unseen)")
+                bail!(
+                    "--split: unknown split '{name}' (expected train, val_seen, val_unseen or train_aug)"
+                )
             }
         },
     };

@@ -5,7 +5,8 @@
 //! ([`layout`]: floors, rooms with types, objects, doors, steps), renders the 36 views of every
 //! viewpoint from what lies in each direction ([`render`]), writes instructions grounded in that
 //! layout over R2R-like paths ([`language`]), splits it like R2R ([`splits`]) and writes it all
-//! in the real formats: `R2R_{train,val_seen,val_unseen}.json`, one feature store
+//! in the real formats: `R2R_{train,val_seen,val_unseen}.json`, the augmented training paths
+//! `R2R_train_aug.json` (new paths and instructions in the training scans only), one feature store
 //! `features.f16.store`, and `benchmark.json` with the statistics and the ids of the
 //! instructions that need memory. [`baselines`] scores the classic reference agents on it.
 //!
@@ -30,12 +31,26 @@ pub use baselines::{run_baseline, Baseline};
 pub use render::RenderParams;
 pub use splits::Split;
 pub use stats::{BenchmarkSummary, SplitStats};
-pub use write::generate;
+pub use write::{generate, write_episodes};
 
 use crate::error::{EnvError, Result};
 
-/// Bumped whenever the generator's output for a given configuration changes.
-pub const GENERATOR_VERSION: u32 = 2;
+/// Bumped whenever the generator's output for a given configuration changes (3: the augmented
+/// training file `R2R_train_aug.json`; the three standard splits are byte-identical to 2's).
+pub const GENERATOR_VERSION: u32 = 3;
+
+/// Default size of the augmented training file of the full world, in paths (3 instructions
+/// each: 60 000 episodes). At the trainer's default `--aug-ratio 0.5` (half of every batch
+/// augmented, as the reference work alternates R2R and augmented batches), a run of 120 000
+/// episodes — the shipped default model's 87 200 plus a third — draws 60 000 augmented
+/// episodes: each augmented instruction-path pair about once.
+pub const DEFAULT_AUG_PATHS: usize = 20_000;
+
+/// Default size of the small world's augmented file, in paths (twice its 150 training paths).
+/// Its four training scans hold only about 2 900 start-goal pairs within the path limits, and
+/// few of them admit a counting clause, so its augmented file has fewer counting paths than
+/// `counting_share` asks (the full world's has the share).
+pub const SMALL_AUG_PATHS: usize = 300;
 
 /// Name of the feature store inside a benchmark folder.
 pub const FEATURES_FILE: &str = "features.f16.store";
@@ -67,6 +82,10 @@ pub struct BenchmarkConfig {
     pub val_seen_paths: usize,
     /// Paths of `val_unseen`.
     pub val_unseen_paths: usize,
+    /// Paths of the augmented training file `R2R_train_aug.json` (training scans only; 0: no
+    /// file). Absent from stamps written before it existed, which read as 0 and so are stale.
+    #[serde(default)]
+    pub aug_paths: usize,
     /// Instructions (phrasings) per path.
     pub instructions_per_path: usize,
     /// Share of each split's paths drawn so that they admit a counting clause.
@@ -89,6 +108,7 @@ impl Default for BenchmarkConfig {
             train_paths: 3400,
             val_seen_paths: 300,
             val_unseen_paths: 300,
+            aug_paths: DEFAULT_AUG_PATHS,
             instructions_per_path: 3,
             counting_share: 0.25,
             noise: render.noise,
@@ -116,6 +136,7 @@ impl BenchmarkConfig {
             train_paths: 150,
             val_seen_paths: 40,
             val_unseen_paths: 40,
+            aug_paths: SMALL_AUG_PATHS,
             ..Self::default()
         }
     }
@@ -175,6 +196,7 @@ pub fn default_dir(config: &BenchmarkConfig) -> PathBuf {
 /// Whether `dir` holds a complete world generated from `config` by this generator version.
 pub fn is_current(dir: &Path, config: &BenchmarkConfig) -> bool {
     let complete = Split::ALL.iter().all(|s| split_file(dir, *s).is_file())
+        && (config.aug_paths == 0 || split_file(dir, Split::TrainAug).is_file())
         && dir.join(FEATURES_FILE).is_file();
     complete
         && BenchmarkSummary::read(&dir.join(SUMMARY_FILE))

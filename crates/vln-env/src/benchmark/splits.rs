@@ -8,6 +8,11 @@
 //! - `val_unseen`: the Matterport3D scans in neither R2R file (never used for training), with
 //!   sampled shortest paths.
 //!
+//! - `train_aug`: augmented training data (the counterpart of R2R's speaker-generated
+//!   augmented paths): sampled shortest paths in the training scans only, planned after the
+//!   three standard splits so that they repeat none of their start-goal pairs and leave them
+//!   byte-identical.
+//!
 //! A share of every split (`counting_share`) is drawn from sampled paths that admit a counting
 //! clause, so the history-dependent instructions are not left to chance.
 
@@ -36,11 +41,22 @@ pub enum Split {
     ValSeen,
     /// Validation on scans never used for training.
     ValUnseen,
+    /// Augmented training paths in the training scans (`R2R_train_aug.json`); not one of the
+    /// standard splits of [`Split::ALL`].
+    TrainAug,
 }
 
 impl Split {
-    /// Every split.
+    /// The three standard splits (R2R's train / val_seen / val_unseen).
     pub const ALL: [Split; 3] = [Split::Train, Split::ValSeen, Split::ValUnseen];
+
+    /// The standard splits and the augmented training file.
+    pub const WITH_AUGMENTED: [Split; 4] = [
+        Split::Train,
+        Split::ValSeen,
+        Split::ValUnseen,
+        Split::TrainAug,
+    ];
 
     /// Its name, as in `R2R_<name>.json`.
     pub fn name(self) -> &'static str {
@@ -48,12 +64,13 @@ impl Split {
             Split::Train => "train",
             Split::ValSeen => "val_seen",
             Split::ValUnseen => "val_unseen",
+            Split::TrainAug => "train_aug",
         }
     }
 
-    /// The split called `name`.
+    /// The split called `name` (`train_aug` included).
     pub fn from_name(name: &str) -> Option<Split> {
-        Split::ALL.into_iter().find(|s| s.name() == name)
+        Split::WITH_AUGMENTED.into_iter().find(|s| s.name() == name)
     }
 
     /// First path id of the sampled paths of this split (real R2R ids are far below).
@@ -62,6 +79,7 @@ impl Split {
             Split::Train => 1_000_000,
             Split::ValSeen => 2_000_000,
             Split::ValUnseen => 3_000_000,
+            Split::TrainAug => 4_000_000,
         }
     }
 }

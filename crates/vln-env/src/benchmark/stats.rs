@@ -62,12 +62,16 @@ pub struct BenchmarkSummary {
     pub objects: usize,
     /// Doors placed.
     pub doors: usize,
-    /// Statistics per split.
+    /// Statistics per split (the standard three, then `train_aug` when there is one).
     pub splits: Vec<SplitStats>,
-    /// Number of distinct words over all instructions.
+    /// Number of distinct words over the instructions of the three standard splits.
     pub vocabulary_size: usize,
-    /// The distinct words, sorted.
+    /// Those distinct words, sorted.
     pub vocabulary: Vec<String>,
+    /// Words of the augmented training file (`R2R_train_aug.json`) that are not in
+    /// `vocabulary`, sorted (the same grammar, so few or none).
+    #[serde(default)]
+    pub aug_new_words: Vec<String>,
     /// Per split, the instruction ids that need memory (counting clauses).
     pub memory_instr_ids: BTreeMap<String, Vec<String>>,
     /// Wall-clock seconds the generation took.

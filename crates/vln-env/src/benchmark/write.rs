@@ -91,37 +91,38 @@ struct SplitOutput {
     memory_ids: Vec<String>,
 }
 
-fn write_split(
-    split: Split,
-    planned: &[PlannedPath],
+/// One path's entry with its instructions, and which of them need memory.
+struct PathOutput {
+    entry: R2rPath,
+    memory: Vec<usize>,
+    words: Vec<usize>,
+    length: f64,
+    hops: usize,
+}
+
+fn describe_path(
+    p: &PlannedPath,
     contexts: &BTreeMap<&str, ScanContext<'_>>,
     config: &BenchmarkConfig,
-) -> SplitOutput {
-    let mut entries = Vec::with_capacity(planned.len());
-    let mut memory_ids = Vec::new();
-    let (mut hops, mut lengths, mut word_counts) = (Vec::new(), Vec::new(), Vec::new());
-    let mut scans = BTreeSet::new();
-    for p in planned {
-        let Some(ctx) = contexts.get(p.scan.as_str()) else {
-            continue;
-        };
-        scans.insert(p.scan.as_str());
-        let facts = PathFacts::new(ctx.graph, ctx.layout, &p.path, p.heading);
-        let mut instructions = Vec::with_capacity(config.instructions_per_path);
-        for k in 0..config.instructions_per_path {
-            let mut rng =
-                SplitMix64::for_tag(config.seed, &format!("instr/{}/{}/{k}", p.scan, p.path_id));
-            let ins = facts.describe(&mut rng);
-            if ins.needs_memory {
-                memory_ids.push(format!("{}_{k}", p.path_id));
-            }
-            word_counts.push(words(&ins.text).count());
-            instructions.push(ins.text);
+) -> Option<PathOutput> {
+    let ctx = contexts.get(p.scan.as_str())?;
+    let facts = PathFacts::new(ctx.graph, ctx.layout, &p.path, p.heading);
+    let mut instructions = Vec::with_capacity(config.instructions_per_path);
+    let mut memory = Vec::new();
+    let mut word_counts = Vec::with_capacity(config.instructions_per_path);
+    for k in 0..config.instructions_per_path {
+        let mut rng =
+            SplitMix64::for_tag(config.seed, &format!("instr/{}/{}/{k}", p.scan, p.path_id));
+        let ins = facts.describe(&mut rng);
+        if ins.needs_memory {
+            memory.push(k);
         }
-        let length = path_length(ctx.graph, &p.path);
-        hops.push(p.path.len() - 1);
-        lengths.push(length);
-        entries.push(R2rPath {
+        word_counts.push(words(&ins.text).count());
+        instructions.push(ins.text);
+    }
+    let length = path_length(ctx.graph, &p.path);
+    Some(PathOutput {
+        entry: R2rPath {
             distance: Some((length * 100.0).round() / 100.0),
             scan: p.scan.clone(),
             path_id: p.path_id,
@@ -132,7 +133,37 @@ fn write_split(
                 .collect(),
             heading: p.heading,
             instructions,
-        });
+        },
+        memory,
+        words: word_counts,
+        length,
+        hops: p.path.len() - 1,
+    })
+}
+
+fn write_split(
+    split: Split,
+    planned: &[PlannedPath],
+    contexts: &BTreeMap<&str, ScanContext<'_>>,
+    config: &BenchmarkConfig,
+) -> SplitOutput {
+    // Every path's phrasings come from their own streams: the order of the work is free.
+    let described = par_map(planned, |p| describe_path(p, contexts, config));
+    let mut entries = Vec::with_capacity(planned.len());
+    let mut memory_ids = Vec::new();
+    let (mut hops, mut lengths, mut word_counts) = (Vec::new(), Vec::new(), Vec::new());
+    let mut scans = BTreeSet::new();
+    for out in described.into_iter().flatten() {
+        scans.insert(out.entry.scan.clone());
+        memory_ids.extend(
+            out.memory
+                .iter()
+                .map(|k| format!("{}_{k}", out.entry.path_id)),
+        );
+        word_counts.extend(out.words);
+        hops.push(out.hops);
+        lengths.push(out.length);
+        entries.push(out.entry);
     }
     let mean = |v: &[f64]| {
         if v.is_empty() {
@@ -244,54 +275,89 @@ fn io_err(path: &Path) -> impl Fn(std::io::Error) -> EnvError + '_ {
     move |e| EnvError::io(path, e)
 }
 
-/// Generates the world of `config` into `out` (replacing what is there) and returns its summary.
-///
-/// The files are first written to a sibling temporary folder which then replaces `out`, so a
-/// reader never sees a half-written world.
-pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary> {
-    config.validate()?;
-    let started = Instant::now();
-    let conn = if config.scans.is_empty() {
-        Connectivity::load_bundled()?
-    } else {
-        let scans: Vec<&str> = config.scans.iter().map(String::as_str).collect();
-        Connectivity::load_scans(&bundled_connectivity_dir(), &scans)?
-    };
-    let r2r = bundled_r2r_dir();
-    let (train_src, train_scans) = read_source(&r2r.join("R2R_train.json"), &conn)?;
-    let (val_src, val_scans) = read_source(&r2r.join("R2R_val_seen.json"), &conn)?;
+/// The graphs, layouts and real R2R paths a world is planned on.
+struct Sources {
+    conn: Connectivity,
+    scan_ids: Vec<String>,
+    layouts: Vec<SceneLayout>,
+    train_src: Vec<SourcePath>,
+    val_src: Vec<SourcePath>,
+    train_scans: BTreeSet<String>,
+    val_scans: BTreeSet<String>,
+}
 
-    let mut scan_ids: Vec<&str> = conn.scans().collect();
-    scan_ids.sort_unstable();
-    let graphs: Vec<_> = scan_ids
-        .iter()
-        .map(|s| conn.get(s))
-        .collect::<Result<Vec<_>>>()?;
-    let layouts: Vec<SceneLayout> = par_map(&graphs, |g| SceneLayout::build(g, config.seed));
-    let contexts: Vec<ScanContext<'_>> = scan_ids
-        .iter()
-        .zip(&graphs)
-        .zip(&layouts)
-        .map(|((scan, graph), layout)| ScanContext {
-            scan,
-            graph,
-            layout,
+impl Sources {
+    fn load(config: &BenchmarkConfig) -> Result<Self> {
+        config.validate()?;
+        let conn = if config.scans.is_empty() {
+            Connectivity::load_bundled()?
+        } else {
+            let scans: Vec<&str> = config.scans.iter().map(String::as_str).collect();
+            Connectivity::load_scans(&bundled_connectivity_dir(), &scans)?
+        };
+        let r2r = bundled_r2r_dir();
+        let (train_src, train_scans) = read_source(&r2r.join("R2R_train.json"), &conn)?;
+        let (val_src, val_scans) = read_source(&r2r.join("R2R_val_seen.json"), &conn)?;
+        let mut scan_ids: Vec<String> = conn.scans().map(String::from).collect();
+        scan_ids.sort_unstable();
+        let graphs: Vec<_> = scan_ids
+            .iter()
+            .map(|s| conn.get(s))
+            .collect::<Result<Vec<_>>>()?;
+        let layouts: Vec<SceneLayout> = par_map(&graphs, |g| SceneLayout::build(g, config.seed));
+        Ok(Sources {
+            conn,
+            scan_ids,
+            layouts,
+            train_src,
+            val_src,
+            train_scans,
+            val_scans,
         })
-        .collect();
+    }
 
+    /// Every scan with its graph and layout, in scan order.
+    fn contexts(&self) -> Result<Vec<ScanContext<'_>>> {
+        self.scan_ids
+            .iter()
+            .zip(&self.layouts)
+            .map(|(scan, layout)| {
+                Ok(ScanContext {
+                    scan,
+                    graph: self.conn.get(scan)?,
+                    layout,
+                })
+            })
+            .collect()
+    }
+}
+
+fn copy_context<'a>(c: &ScanContext<'a>) -> ScanContext<'a> {
+    ScanContext {
+        scan: c.scan,
+        graph: c.graph,
+        layout: c.layout,
+    }
+}
+
+/// Plans and phrases every split: the three standard ones first, in their fixed order and with
+/// their own random streams, then the augmented training paths (`config.aug_paths`, training
+/// scans only, no start-goal pair of a standard split), so that the standard splits do not
+/// depend on whether or how many augmented paths there are.
+fn plan_outputs(
+    config: &BenchmarkConfig,
+    src: &Sources,
+    contexts: &[ScanContext<'_>],
+) -> Result<Vec<SplitOutput>> {
     let pick = |keep: &dyn Fn(&str) -> bool| -> Vec<ScanContext<'_>> {
         contexts
             .iter()
             .filter(|c| keep(c.scan))
-            .map(|c| ScanContext {
-                scan: c.scan,
-                graph: c.graph,
-                layout: c.layout,
-            })
+            .map(copy_context)
             .collect()
     };
-    let seen = pick(&|s| train_scans.contains(s));
-    let unseen = pick(&|s| !train_scans.contains(s) && !val_scans.contains(s));
+    let seen = pick(&|s| src.train_scans.contains(s));
+    let unseen = pick(&|s| !src.train_scans.contains(s) && !src.val_scans.contains(s));
     if seen.is_empty() || unseen.is_empty() {
         return Err(EnvError::Invalid(format!(
             "benchmark config '{}': needs at least one R2R training scan and one scan in neither \
@@ -307,13 +373,13 @@ pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary
         paths,
         counting_share: config.counting_share,
     };
-    let plans = [
+    let mut plans = vec![
         (
             Split::Train,
             plan_split(
                 Split::Train,
                 &seen,
-                &train_src,
+                &src.train_src,
                 sizes(config.train_paths),
                 &mut exclude,
                 config.seed,
@@ -324,7 +390,7 @@ pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary
             plan_split(
                 Split::ValSeen,
                 &seen,
-                &val_src,
+                &src.val_src,
                 sizes(config.val_seen_paths),
                 &mut exclude,
                 config.seed,
@@ -342,23 +408,53 @@ pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary
             ),
         ),
     ];
-    let by_scan: BTreeMap<&str, ScanContext<'_>> = contexts
-        .iter()
-        .map(|c| {
-            (
-                c.scan,
-                ScanContext {
-                    scan: c.scan,
-                    graph: c.graph,
-                    layout: c.layout,
-                },
-            )
-        })
-        .collect();
-    let outputs: Vec<SplitOutput> = plans
+    if config.aug_paths > 0 {
+        // `exclude` now holds every standard start-goal pair.
+        plans.push((
+            Split::TrainAug,
+            plan_split(
+                Split::TrainAug,
+                &seen,
+                &[],
+                sizes(config.aug_paths),
+                &mut exclude,
+                config.seed,
+            ),
+        ));
+    }
+    let by_scan: BTreeMap<&str, ScanContext<'_>> =
+        contexts.iter().map(|c| (c.scan, copy_context(c))).collect();
+    Ok(plans
         .iter()
         .map(|(split, planned)| write_split(*split, planned, &by_scan, config))
-        .collect();
+        .collect())
+}
+
+/// Writes only the R2R files of `config`'s world (the three standard splits and, when
+/// `config.aug_paths > 0`, `R2R_train_aug.json`) into `dir`, without features or summary, and
+/// returns their statistics: what a check of the episode files needs, in a fraction of the
+/// time of [`generate`] (no rendering).
+pub fn write_episodes(config: &BenchmarkConfig, dir: &Path) -> Result<Vec<SplitStats>> {
+    let src = Sources::load(config)?;
+    let contexts = src.contexts()?;
+    let outputs = plan_outputs(config, &src, &contexts)?;
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    for o in &outputs {
+        write_r2r(&split_file(dir, o.split), &o.entries)?;
+    }
+    Ok(outputs.into_iter().map(|o| o.stats).collect())
+}
+
+/// Generates the world of `config` into `out` (replacing what is there) and returns its summary.
+///
+/// The files are first written to a sibling temporary folder which then replaces `out`, so a
+/// reader never sees a half-written world.
+pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary> {
+    let started = Instant::now();
+    let src = Sources::load(config)?;
+    let contexts = src.contexts()?;
+    let outputs = plan_outputs(config, &src, &contexts)?;
+    let layouts = &src.layouts;
 
     // write into a temporary sibling, then swap it in
     let parent = out
@@ -381,11 +477,21 @@ pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary
     }
     let viewpoints = write_features(&tmp.join(FEATURES_FILE), &contexts, config)?;
 
-    let vocabulary: BTreeSet<String> = outputs
-        .iter()
-        .flat_map(|o| o.entries.iter())
-        .flat_map(|e| e.instructions.iter())
-        .flat_map(|t| words(t).collect::<Vec<_>>())
+    // The vocabulary of the standard splits (what the statistics quote); the augmented file
+    // uses the same grammar, and the words it adds are listed apart.
+    let vocab_of = |keep: &dyn Fn(Split) -> bool| -> BTreeSet<String> {
+        outputs
+            .iter()
+            .filter(|o| keep(o.split))
+            .flat_map(|o| o.entries.iter())
+            .flat_map(|e| e.instructions.iter())
+            .flat_map(|t| words(t).collect::<Vec<_>>())
+            .collect()
+    };
+    let vocabulary = vocab_of(&|s| s != Split::TrainAug);
+    let aug_new_words: Vec<String> = vocab_of(&|s| s == Split::TrainAug)
+        .difference(&vocabulary)
+        .cloned()
         .collect();
     let summary = BenchmarkSummary {
         version: GENERATOR_VERSION,
@@ -398,6 +504,7 @@ pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary
         splits: outputs.iter().map(|o| o.stats.clone()).collect(),
         vocabulary_size: vocabulary.len(),
         vocabulary: vocabulary.into_iter().collect(),
+        aug_new_words,
         memory_instr_ids: outputs
             .iter()
             .map(|o| (o.split.name().to_string(), o.memory_ids.clone()))
