@@ -183,6 +183,10 @@ fn bench_path(
     let lang_t = time(if steps_only { Duration::ZERO } else { budget }, || {
         nav.encode_instruction(&ids[0]).unwrap();
     });
+    let refs: Vec<&[u32]> = ids.iter().take(8).map(|v| v.as_slice()).collect();
+    let lang_batched_t = time(if steps_only { Duration::ZERO } else { budget }, || {
+        nav.encode_instructions(&refs).unwrap();
+    }) / refs.len() as f64;
     let caches: Vec<_> = ids
         .iter()
         .map(|i| nav.encode_instruction(i).unwrap())
@@ -208,8 +212,10 @@ fn bench_path(
         cfg.architecture, cfg.hidden_size, cfg.num_hidden_layers, cfg.step_layers(), cfg.num_attention_heads, cfg.intermediate_size
     );
     println!(
-        "language pass (one instruction, incl. K/V cache): {:.2} ms; step work {:.3} GFLOP/episode; step weights {:.1} MB (streaming once at {bw:.1} GB/s: {:.2} ms)",
+        "language pass (one instruction, incl. K/V cache): {:.2} ms; {} in one call: {:.2} ms per instruction; step work {:.3} GFLOP/episode; step weights {:.1} MB (streaming once at {bw:.1} GB/s: {:.2} ms)",
         lang_t * 1e3,
+        refs.len(),
+        lang_batched_t * 1e3,
         flops / 1e9,
         wbytes / 1e6,
         wbytes / (bw * 1e9) * 1e3

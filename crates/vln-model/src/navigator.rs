@@ -415,9 +415,9 @@ impl Navigator {
         &self.tensors
     }
 
-    /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
-    /// layer's keys/values of X's language rows.
-    pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
+    /// Checks one tokenized instruction: `[CLS] word [SEP]` at least, at most
+    /// `max_position_embeddings` ids, every id below the vocabulary size.
+    fn check_token_ids(&self, token_ids: &[u32]) -> Result<()> {
         let n = token_ids.len();
         if n < 3 {
             return Err(ModelError::Shape {
@@ -446,8 +446,10 @@ impl Navigator {
                 ),
             });
         }
-        let ids = Tensor::from_slice(token_ids, (1, n), &self.device)?;
-        let language = self.model.encode_language(&ids, None, Mode::INFERENCE)?;
+        Ok(())
+    }
+
+    fn cache(&self, token_ids: &[u32], language: LanguageBatch) -> Result<InstructionCache> {
         let initial_state = language.initial_state.flatten_all()?.to_vec1::<f32>()?;
         Ok(InstructionCache {
             token_ids: token_ids.to_vec(),
@@ -456,6 +458,73 @@ impl Navigator {
             layers: self.config.cached_layers(),
             language,
         })
+    }
+
+    /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
+    /// step layer's keys/values of X's language rows.
+    pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
+        self.check_token_ids(token_ids)?;
+        let ids = Tensor::from_slice(token_ids, (1, token_ids.len()), &self.device)?;
+        let language = self.model.encode_language(&ids, None, Mode::INFERENCE)?;
+        self.cache(token_ids, language)
+    }
+
+    /// [`Self::encode_instruction`] for several instructions in one padded language pass (every
+    /// dense layer multiplies all their rows as one matrix; padded positions are masked, so each
+    /// cache equals the one-by-one result to rounding). Each returned cache holds its own
+    /// instruction's rows only. Errors name the instruction (`batch[2].token_ids[5]`).
+    pub fn encode_instructions(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
+        for (i, ids) in batch.iter().enumerate() {
+            self.check_token_ids(ids)
+                .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
+        }
+        match batch {
+            [] => return Ok(Vec::new()),
+            [one] => return Ok(vec![self.encode_instruction(one)?]),
+            _ => {}
+        }
+        let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
+        let (mut ids, mut valid) = (Vec::with_capacity(batch.len() * t), Vec::new());
+        for b in batch {
+            ids.extend(
+                b.iter()
+                    .copied()
+                    .chain(std::iter::repeat(0).take(t - b.len())),
+            );
+            valid.extend((0..t).map(|j| if j < b.len() { 1f32 } else { 0.0 }));
+        }
+        let dev = &self.device;
+        let ids = Tensor::from_vec(ids, (batch.len(), t), dev)?;
+        let valid = Tensor::from_vec(valid, (batch.len(), t), dev)?;
+        let all = self
+            .model
+            .encode_language(&ids, Some(&valid), Mode::INFERENCE)?;
+        batch
+            .iter()
+            .enumerate()
+            .map(|(i, token_ids)| {
+                let rows = token_ids.len() - 1;
+                let kv = all
+                    .kv
+                    .iter()
+                    .map(|l| {
+                        Ok(crate::bert::LayerKv {
+                            keys_t: l.keys_t.narrow(0, i, 1)?.narrow(3, 0, rows)?.contiguous()?,
+                            values: l.values.narrow(0, i, 1)?.narrow(2, 0, rows)?.contiguous()?,
+                        })
+                    })
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                let valid_rows = Tensor::ones((1, rows), DType::F32, dev)?;
+                let language = LanguageBatch {
+                    rows: all.rows.narrow(0, i, 1)?.narrow(1, 0, rows)?.contiguous()?,
+                    mask: crate::bert::additive_mask(&valid_rows)?,
+                    valid: valid_rows,
+                    initial_state: all.initial_state.narrow(0, i, 1)?.contiguous()?,
+                    kv,
+                };
+                self.cache(token_ids, language)
+            })
+            .collect()
     }
 
     /// Checks one step input (field names like `candidates[3].feature`).

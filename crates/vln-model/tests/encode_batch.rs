@@ -1,0 +1,92 @@
+//! `Navigator::encode_instructions`: one padded language pass over several instructions gives
+//! the caches (and so the steps) of one pass per instruction, for both backbones.
+
+mod common;
+
+use common::*;
+use rand::{Rng, SeedableRng};
+use vln_model::{ModelConfig, ModelError, StateUpdate, StepInput};
+
+fn flat(t: &candle_core::Tensor) -> Vec<f32> {
+    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+}
+
+fn diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len(), "sizes differ");
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+fn check(cfg: ModelConfig) {
+    let nav = tiny_navigator(&cfg, 31);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(2);
+    let instructions: Vec<Vec<u32>> = [9usize, 4, 17, 3]
+        .iter()
+        .map(|&n| {
+            let mut ids = vec![101u32];
+            ids.extend((0..n - 2).map(|_| rng.random_range(103..cfg.vocab_size as u32)));
+            ids.push(102);
+            ids
+        })
+        .collect();
+    let refs: Vec<&[u32]> = instructions.iter().map(|v| v.as_slice()).collect();
+    let batched = nav.encode_instructions(&refs).unwrap();
+    assert_eq!(batched.len(), refs.len());
+    let feature = vec![0.5f32; cfg.visual_feature_size];
+    let cands = [vln_model::CandidateInput {
+        feature: &feature,
+        heading: 0.4,
+        elevation: 0.0,
+    }];
+    for (ids, b) in refs.iter().zip(&batched) {
+        let one = nav.encode_instruction(ids).unwrap();
+        assert_eq!(b.token_ids(), one.token_ids());
+        assert_eq!(b.memory_bytes(), one.memory_bytes());
+        let (lb, lo) = (b.language(), one.language());
+        assert_eq!(
+            lb.rows.dims(),
+            lo.rows.dims(),
+            "the cache keeps only its own rows"
+        );
+        let d = diff(&b.initial_state(), &one.initial_state());
+        assert!(d <= 1e-6, "s_0 differs by {d}");
+        assert!(diff(&flat(&lb.rows), &flat(&lo.rows)) <= 1e-6);
+        assert_eq!(lb.kv.len(), cfg.cached_layers());
+        for (kb, ko) in lb.kv.iter().zip(&lo.kv) {
+            assert!(diff(&flat(&kb.keys_t), &flat(&ko.keys_t)) <= 1e-6);
+            assert!(diff(&flat(&kb.values), &flat(&ko.values)) <= 1e-6);
+        }
+        let step = |c: &vln_model::InstructionCache| {
+            let s = c.initial_state();
+            nav.step(&[StepInput {
+                instruction: c,
+                state: &s,
+                heading: 0.2,
+                elevation: 0.0,
+                candidates: &cands,
+            }])
+            .unwrap()
+            .remove(0)
+        };
+        let d = diff(&step(b).probabilities, &step(&one).probabilities);
+        assert!(d <= 1e-6, "steps on the two caches differ by {d}");
+    }
+    assert!(nav.encode_instructions(&[]).unwrap().is_empty());
+    let bad = [instructions[0].as_slice(), &[101, 5000, 102]];
+    match nav.encode_instructions(&bad) {
+        Err(ModelError::InvalidInput { field, .. }) => assert_eq!(field, "batch[1].token_ids[1]"),
+        other => panic!("expected an invalid-input error, got {other:?}"),
+    }
+}
+
+#[test]
+fn batched_language_pass_equals_one_by_one_single_stream() {
+    check(tiny_config(StateUpdate::Gru));
+}
+
+#[test]
+fn batched_language_pass_equals_one_by_one_two_stream() {
+    check(tiny_two_stream_config(StateUpdate::Gru));
+}
