@@ -486,11 +486,7 @@ impl Navigator {
         let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
         let (mut ids, mut valid) = (Vec::with_capacity(batch.len() * t), Vec::new());
         for b in batch {
-            ids.extend(
-                b.iter()
-                    .copied()
-                    .chain(std::iter::repeat(0).take(t - b.len())),
-            );
+            ids.extend(b.iter().copied().chain(std::iter::repeat_n(0, t - b.len())));
             valid.extend((0..t).map(|j| if j < b.len() { 1f32 } else { 0.0 }));
         }
         let dev = &self.device;
