@@ -43,6 +43,9 @@ pub struct EpisodeArgs {
     /// Candidates printed per step.
     #[arg(long, default_value_t = 3)]
     pub top: usize,
+
+    #[command(flatten)]
+    pub retry: rpc::RetryArgs,
 }
 
 /// Runs `vln-client episode`.
@@ -74,16 +77,20 @@ pub async fn run(args: &EpisodeArgs) -> Result<()> {
     };
     let mut client = rpc::connect(&args.server).await?;
     let info = rpc::model_info(&mut client).await?;
-    let run = rpc::run_episode(
-        &mut client,
-        &loaded.world,
-        &episode,
-        "",
-        args.max_steps,
-        Transport::Unary,
-        false,
-    )
-    .await?;
+    let options = rpc::RunOptions {
+        max_steps: args.max_steps,
+        transport: Transport::Unary,
+        return_attention: false,
+        ignore_stop: false,
+        retry: args.retry.policy(),
+    };
+    let run = rpc::run_episode_with(&mut client, &loaded.world, &episode, "", &options).await?;
+    if run.retries > 0 {
+        eprintln!(
+            "note: {} calls were retried (the server was unreachable)",
+            run.retries
+        );
+    }
     let mut out = std::io::stdout().lock();
     let io = |e| ClientError::Io {
         path: "stdout".into(),

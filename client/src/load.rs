@@ -57,6 +57,9 @@ pub struct LoadArgs {
     #[arg(long, value_enum, default_value_t = Transport::Unary)]
     pub transport: Transport,
 
+    #[command(flatten)]
+    pub retry: rpc::RetryArgs,
+
     /// Print the summary as one JSON object.
     #[arg(long)]
     pub json: bool,
@@ -147,8 +150,12 @@ pub async fn load(
         let episodes: Vec<vln_env::Episode> = episodes.to_vec();
         let (next_episode, steps_started, tally) =
             (next_episode.clone(), steps_started.clone(), tally.clone());
-        let (max_steps, transport, ignore_stop) =
-            (args.max_steps, args.transport, args.ignore_stop);
+        let (max_steps, transport, ignore_stop, retry) = (
+            args.max_steps,
+            args.transport,
+            args.ignore_stop,
+            args.retry.policy(),
+        );
         workers.push(tokio::spawn(async move {
             loop {
                 if deadline.is_some_and(|d| Instant::now() >= d)
@@ -170,6 +177,7 @@ pub async fn load(
                     transport,
                     return_attention: false,
                     ignore_stop,
+                    retry,
                 };
                 let result =
                     rpc::run_episode_with(&mut client, &world, episode, "", &options).await;

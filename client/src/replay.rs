@@ -44,6 +44,9 @@ pub struct ReplayArgs {
     #[arg(long, value_enum, default_value_t = Transport::Unary)]
     pub transport: Transport,
 
+    #[command(flatten)]
+    pub retry: rpc::RetryArgs,
+
     /// Write the trajectories here (R2R submission JSON; .gz compresses).
     #[arg(long)]
     pub out: Option<PathBuf>,
@@ -90,6 +93,8 @@ pub struct ReplayOutcome {
     pub latency: LatencyMs,
     /// Wall time.
     pub elapsed: Duration,
+    /// Calls retried because the server could not be reached.
+    pub retries: usize,
 }
 
 /// JSON form of the outcome: the metric keys of `score --json` plus the step figures.
@@ -102,7 +107,8 @@ struct ReplayJson<'a> {
     seconds: f64,
 }
 
-/// Replays `episodes` against `client` with `concurrency` episodes in flight.
+/// Replays `episodes` against `client` with `concurrency` episodes in flight, retrying
+/// unreachable-server failures with the default [`rpc::RetryPolicy`].
 #[allow(clippy::too_many_arguments)]
 pub async fn replay(
     client: &Client,
@@ -113,14 +119,31 @@ pub async fn replay(
     transport: Transport,
     progress: &ProgressBar,
 ) -> Result<ReplayOutcome> {
+    let options = rpc::RunOptions {
+        max_steps,
+        transport,
+        return_attention: false,
+        ignore_stop: false,
+        retry: rpc::RetryPolicy::default(),
+    };
+    replay_with(client, world, episodes, concurrency, &options, progress).await
+}
+
+/// [`replay`] with every option of an episode run.
+pub async fn replay_with(
+    client: &Client,
+    world: &World,
+    episodes: &[Episode],
+    concurrency: usize,
+    options: &rpc::RunOptions,
+    progress: &ProgressBar,
+) -> Result<ReplayOutcome> {
     let started = Instant::now();
     let runs: Vec<Result<rpc::EpisodeRun>> = stream::iter(episodes.iter())
         .map(|episode| {
             let mut client = client.clone();
             async move {
-                let r =
-                    rpc::run_episode(&mut client, world, episode, "", max_steps, transport, false)
-                        .await;
+                let r = rpc::run_episode_with(&mut client, world, episode, "", options).await;
                 progress.inc(1);
                 r
             }
@@ -131,8 +154,10 @@ pub async fn replay(
     let elapsed = started.elapsed();
     let mut entries = Vec::with_capacity(runs.len());
     let mut latencies = Vec::new();
+    let mut retries = 0;
     for run in runs {
         let run = run?;
+        retries += run.retries;
         latencies.extend(run.step_latencies);
         entries.push(run.entry);
     }
@@ -143,6 +168,7 @@ pub async fn replay(
         entries,
         summary,
         elapsed,
+        retries,
     })
 }
 
@@ -179,17 +205,29 @@ pub async fn run(args: &ReplayArgs) -> Result<()> {
     {
         progress.set_style(style);
     }
-    let outcome = replay(
+    let options = rpc::RunOptions {
+        max_steps: args.max_steps,
+        transport: args.transport,
+        return_attention: false,
+        ignore_stop: false,
+        retry: args.retry.policy(),
+    };
+    let outcome = replay_with(
         &client,
         &loaded.world,
         &episodes,
         args.concurrency,
-        args.max_steps,
-        args.transport,
+        &options,
         &progress,
     )
     .await?;
     progress.finish_and_clear();
+    if outcome.retries > 0 {
+        eprintln!(
+            "note: {} calls were retried (the server was unreachable); every step was taken once",
+            outcome.retries
+        );
+    }
     if let Some(out) = &args.out {
         write_submission(out, &outcome.entries)?;
     }

@@ -9,7 +9,7 @@ use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
 use tonic::metadata::MetadataValue;
 use tonic::transport::{Channel, Endpoint};
-use tonic::Request;
+use tonic::{Code, Request};
 
 use vln_api::episode_request::Message as In;
 use vln_api::episode_response::Message as Out;
@@ -90,6 +90,8 @@ pub struct EpisodeRun {
     pub step_ends: Vec<Instant>,
     /// True when the agent chose STOP (false: it hit the step limit).
     pub stopped: bool,
+    /// Calls retried (the server was unreachable, or a stream was reopened).
+    pub retries: usize,
 }
 
 /// A fresh client-chosen episode id: the R2R instruction id (printable, at most 64 bytes)
@@ -126,6 +128,7 @@ pub async fn run_episode(
         transport,
         return_attention,
         ignore_stop: false,
+        retry: RetryPolicy::default(),
     };
     run_episode_with(client, world, episode, episode_id, &options).await
 }
@@ -142,6 +145,91 @@ pub struct RunOptions {
     /// Load testing: when the server answers STOP, move to its most probable candidate instead
     /// (STOP only at a dead end), so every episode runs `max_steps` steps.
     pub ignore_stop: bool,
+    /// How calls that could not reach the server are retried.
+    pub retry: RetryPolicy,
+}
+
+/// How calls that failed because the server could not be reached (UNAVAILABLE, or the
+/// connection broke) are retried: up to `retries` times, waiting `initial_backoff`, then twice
+/// as long each time up to `max_backoff` (each wait between 50% and 100% of that, at random).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RetryPolicy {
+    /// Retries after the first try; 0: none.
+    pub retries: u32,
+    /// The first wait.
+    pub initial_backoff: Duration,
+    /// The longest wait.
+    pub max_backoff: Duration,
+}
+
+impl Default for RetryPolicy {
+    /// 8 retries from 100 ms, at most 2 s apart: about 9 s in all, enough for a replica
+    /// restart or a balancer noticing a lost one.
+    fn default() -> Self {
+        Self {
+            retries: 8,
+            initial_backoff: Duration::from_millis(100),
+            max_backoff: Duration::from_secs(2),
+        }
+    }
+}
+
+impl RetryPolicy {
+    /// No retries.
+    pub fn none() -> Self {
+        Self {
+            retries: 0,
+            ..Self::default()
+        }
+    }
+
+    /// The wait before retry number `attempt` (from 0).
+    pub fn backoff(&self, attempt: u32) -> Duration {
+        use std::hash::{BuildHasher, Hasher};
+        let full = self
+            .initial_backoff
+            .saturating_mul(1u32 << attempt.min(20))
+            .min(self.max_backoff);
+        let mut h = std::collections::hash_map::RandomState::new().build_hasher();
+        h.write_u32(attempt);
+        let jitter = 0.5 + 0.5 * (h.finish() % 1024) as f64 / 1023.0;
+        full.mul_f64(jitter)
+    }
+}
+
+/// The retry flags of `replay`, `episode` and `load`.
+#[derive(Debug, Clone, Copy, clap::Args)]
+pub struct RetryArgs {
+    /// Retries of a call that could not reach the server (UNAVAILABLE, a broken connection),
+    /// with exponential backoff; steps carry their number, so a retried step is never taken
+    /// twice. 0: fail at once.
+    #[arg(long, default_value_t = 8)]
+    pub retries: u32,
+
+    /// The first retry's wait, milliseconds (doubling, at most 2 s).
+    #[arg(long, default_value_t = 100)]
+    pub retry_backoff_ms: u64,
+}
+
+impl RetryArgs {
+    /// The policy these flags describe.
+    pub fn policy(&self) -> RetryPolicy {
+        RetryPolicy {
+            retries: self.retries,
+            initial_backoff: Duration::from_millis(self.retry_backoff_ms),
+            max_backoff: Duration::from_secs(2).max(Duration::from_millis(self.retry_backoff_ms)),
+        }
+    }
+}
+
+/// True for a failure worth retrying: UNAVAILABLE, or a status made on this side from a
+/// broken connection (a transport error carries its cause; a server's status does not).
+pub fn is_retryable(status: &tonic::Status) -> bool {
+    status.code() == Code::Unavailable
+        || (matches!(
+            status.code(),
+            Code::Unknown | Code::Internal | Code::Cancelled
+        ) && std::error::Error::source(status).is_some())
 }
 
 /// The action the client takes: the server's, or with `ignore_stop` the most probable move
@@ -168,19 +256,342 @@ pub async fn run_episode_with(
     episode_id: &str,
     options: &RunOptions,
 ) -> Result<EpisodeRun> {
-    let RunOptions {
-        max_steps,
-        transport,
-        return_attention,
-        ignore_stop,
-    } = *options;
     let mut walker = Walker::start(world, episode)?;
     let chosen;
-    let episode_id = if episode_id.is_empty() && transport == Transport::Unary {
+    let episode_id = if episode_id.is_empty() && options.transport == Transport::Unary {
         chosen = client_episode_id(&episode.instr_id);
         chosen.as_str()
     } else {
         episode_id
+    };
+    let mut trace = Trace::default();
+    match options.transport {
+        Transport::Unary => {
+            run_unary(
+                client,
+                &mut walker,
+                episode,
+                episode_id,
+                options,
+                &mut trace,
+            )
+            .await?
+        }
+        Transport::Stream => {
+            run_stream(
+                client,
+                &mut walker,
+                episode,
+                episode_id,
+                options,
+                &mut trace,
+            )
+            .await?
+        }
+    }
+    Ok(EpisodeRun {
+        entry: walker.entry(&episode.instr_id),
+        stopped: walker.stopped(),
+        steps: trace.steps,
+        step_latencies: trace.latencies,
+        step_ends: trace.ends,
+        retries: trace.retries,
+    })
+}
+
+/// What an episode produced so far.
+#[derive(Default)]
+struct Trace {
+    steps: Vec<StepResponse>,
+    latencies: Vec<Duration>,
+    ends: Vec<Instant>,
+    retries: usize,
+}
+
+impl Trace {
+    /// Records a step's reply; returns the action the client takes.
+    fn answered(
+        &mut self,
+        reply: StepResponse,
+        took: Duration,
+        walker: &Walker,
+        ignore_stop: bool,
+    ) -> usize {
+        self.latencies.push(took);
+        self.ends.push(Instant::now());
+        let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
+        self.steps.push(reply);
+        action
+    }
+}
+
+/// Waits before retry number `attempt` (from 0) and counts it; `false` when no retry is left.
+async fn back_off(policy: &RetryPolicy, attempt: &mut u32, trace: &mut Trace) -> bool {
+    if *attempt >= policy.retries {
+        return false;
+    }
+    tokio::time::sleep(policy.backoff(*attempt)).await;
+    *attempt += 1;
+    trace.retries += 1;
+    true
+}
+
+/// StartEpisode, Step..., EndEpisode, each retried under the policy. A step carries its
+/// number, so a retry after a lost reply gets the recorded reply instead of a second step; a
+/// step whose episode is gone after a failure continues from the last resume token, if any.
+async fn run_unary(
+    client: &mut Client,
+    walker: &mut Walker,
+    episode: &Episode,
+    episode_id: &str,
+    options: &RunOptions,
+    trace: &mut Trace,
+) -> Result<()> {
+    let policy = options.retry;
+    let start = StartEpisodeRequest {
+        episode_id: episode_id.to_string(),
+        instruction: episode.instruction.clone(),
+        token_ids: Vec::new(),
+        resume_token: Vec::new(),
+    };
+    let mut attempt = 0;
+    let mut failed = false;
+    let (id, mut token) = loop {
+        let request = if episode_id.is_empty() {
+            Request::new(start.clone())
+        } else {
+            with_episode_header(start.clone(), episode_id)
+        };
+        match client.start_episode(request).await {
+            Ok(r) => {
+                let r = r.into_inner();
+                break (r.episode_id, r.resume_token);
+            }
+            // The first try reached the server and only its reply was lost: the episode
+            // (whose id this client chose) is open.
+            Err(s) if s.code() == Code::AlreadyExists && failed && !episode_id.is_empty() => {
+                break (episode_id.to_string(), Vec::new())
+            }
+            Err(s) if is_retryable(&s) && back_off(&policy, &mut attempt, trace).await => {
+                failed = true;
+            }
+            Err(s) => {
+                return Err(ClientError::rpc(
+                    format!("StartEpisode of {}", episode.instr_id),
+                    s,
+                ))
+            }
+        }
+    };
+    let outcome = async {
+        while trace.steps.len() < options.max_steps {
+            let number = trace.steps.len() as u32 + 1;
+            let (mut attempt, mut failed, mut resumed) = (0, false, false);
+            let (reply, took) = loop {
+                let request = StepRequest {
+                    episode_id: id.clone(),
+                    observation: Some(walker.observation()?),
+                    return_attention: options.return_attention,
+                    step: number,
+                };
+                let t = Instant::now();
+                match client.step(with_episode_header(request, &id)).await {
+                    Ok(r) => break (r.into_inner(), t.elapsed()),
+                    Err(s) if is_retryable(&s) && back_off(&policy, &mut attempt, trace).await => {
+                        failed = true;
+                    }
+                    // The replica that held the episode is gone and no other has it: go on
+                    // from the last resume token.
+                    Err(s)
+                        if s.code() == Code::NotFound
+                            && failed
+                            && !resumed
+                            && !token.is_empty() =>
+                    {
+                        resumed = true;
+                        trace.retries += 1;
+                        resume_unary(client, &id, &token, &policy, trace).await?;
+                    }
+                    Err(s) => {
+                        return Err(ClientError::rpc(
+                            format!("Step {number} of episode {id}"),
+                            s,
+                        ))
+                    }
+                }
+            };
+            if !reply.resume_token.is_empty() {
+                token = reply.resume_token.clone();
+            }
+            let action = trace.answered(reply, took, walker, options.ignore_stop);
+            if walker.apply(action)? {
+                break;
+            }
+        }
+        Ok::<(), ClientError>(())
+    }
+    .await;
+    // End the episode even when a step failed, so the server frees the session.
+    let (mut attempt, mut failed) = (0, false);
+    let ended = loop {
+        let request = with_episode_header(
+            EndEpisodeRequest {
+                episode_id: id.clone(),
+            },
+            &id,
+        );
+        match client.end_episode(request).await {
+            Ok(_) => break Ok(()),
+            // A try before reached the server and only its reply was lost.
+            Err(s) if s.code() == Code::NotFound && failed => break Ok(()),
+            Err(s) if is_retryable(&s) && back_off(&policy, &mut attempt, trace).await => {
+                failed = true;
+            }
+            Err(s) => break Err(ClientError::rpc(format!("EndEpisode of {id}"), s)),
+        }
+    };
+    outcome?;
+    ended
+}
+
+/// StartEpisode with a resume token (unary), retried under the policy.
+async fn resume_unary(
+    client: &mut Client,
+    id: &str,
+    token: &[u8],
+    policy: &RetryPolicy,
+    trace: &mut Trace,
+) -> Result<()> {
+    let mut attempt = 0;
+    loop {
+        let request = with_episode_header(
+            StartEpisodeRequest {
+                episode_id: id.to_string(),
+                resume_token: token.to_vec(),
+                ..Default::default()
+            },
+            id,
+        );
+        match client.start_episode(request).await {
+            Ok(_) => return Ok(()),
+            Err(s) if is_retryable(&s) && back_off(policy, &mut attempt, trace).await => {}
+            Err(s) => {
+                return Err(ClientError::rpc(
+                    format!("StartEpisode (resume) of {id}"),
+                    s,
+                ))
+            }
+        }
+    }
+}
+
+/// Why a step over the stream got no reply.
+enum StreamFailure {
+    /// The stream ended with this status (or broke, as a client-side status).
+    Status(tonic::Status),
+    /// The server answered something other than a step reply.
+    Invalid(String),
+}
+
+/// An open `Episode` stream.
+struct EpisodeStream {
+    tx: mpsc::Sender<EpisodeRequest>,
+    inbound: tonic::Streaming<vln_api::EpisodeResponse>,
+}
+
+impl EpisodeStream {
+    /// Opens a stream and starts (or resumes) its episode.
+    async fn open(
+        client: &mut Client,
+        header_id: &str,
+        start: StartEpisodeRequest,
+    ) -> std::result::Result<(Self, StartEpisodeResponse), StreamFailure> {
+        let (tx, rx) = mpsc::channel::<EpisodeRequest>(2);
+        let mut request = Request::new(ReceiverStream::new(rx));
+        if !header_id.is_empty() {
+            if let Ok(v) = MetadataValue::try_from(header_id) {
+                request.metadata_mut().insert(vln_api::EPISODE_ID_HEADER, v);
+            }
+        }
+        // The channel has room: this cannot wait, and the receiver is alive.
+        let _ = tx
+            .send(EpisodeRequest {
+                message: Some(In::Start(start)),
+            })
+            .await;
+        let inbound = client
+            .episode(request)
+            .await
+            .map_err(StreamFailure::Status)?
+            .into_inner();
+        let mut stream = Self { tx, inbound };
+        match stream.inbound.message().await {
+            Ok(Some(vln_api::EpisodeResponse {
+                message: Some(Out::Started(started)),
+            })) => Ok((stream, started)),
+            Ok(None) => Err(StreamFailure::Status(tonic::Status::unavailable(
+                "the Episode stream ended before `started`",
+            ))),
+            Ok(other) => Err(StreamFailure::Invalid(format!(
+                "expected `started` first, got {other:?}"
+            ))),
+            Err(s) => Err(StreamFailure::Status(s)),
+        }
+    }
+
+    /// Sends one step and waits for its reply.
+    async fn step(
+        &mut self,
+        step: StepRequest,
+    ) -> std::result::Result<StepResponse, StreamFailure> {
+        let sent = self
+            .tx
+            .send(EpisodeRequest {
+                message: Some(In::Step(step)),
+            })
+            .await;
+        match self.inbound.message().await {
+            Ok(Some(vln_api::EpisodeResponse {
+                message: Some(Out::Step(r)),
+            })) => Ok(r),
+            Ok(None) if sent.is_err() => Err(StreamFailure::Status(tonic::Status::unavailable(
+                "the Episode stream closed",
+            ))),
+            Ok(None) => Err(StreamFailure::Status(tonic::Status::unavailable(
+                "the Episode stream ended before the step's reply",
+            ))),
+            Ok(other) => Err(StreamFailure::Invalid(format!(
+                "expected a step reply, got {other:?}"
+            ))),
+            Err(s) => Err(StreamFailure::Status(s)),
+        }
+    }
+
+    /// Closes the client's side (which ends the episode) and drains the replies.
+    async fn close(self) -> std::result::Result<(), tonic::Status> {
+        let Self { tx, mut inbound } = self;
+        drop(tx);
+        while inbound.message().await?.is_some() {}
+        Ok(())
+    }
+}
+
+/// One `Episode` stream per episode. When the stream breaks (the server is unreachable), a
+/// new stream continues the episode from the last resume token (servers with
+/// `--resume-secret`) and the step is sent again; without a token the episode fails.
+async fn run_stream(
+    client: &mut Client,
+    walker: &mut Walker,
+    episode: &Episode,
+    episode_id: &str,
+    options: &RunOptions,
+    trace: &mut Trace,
+) -> Result<()> {
+    let policy = options.retry;
+    let call = format!("Episode of {}", episode.instr_id);
+    let fail = |f: StreamFailure| match f {
+        StreamFailure::Status(s) => ClientError::rpc(call.clone(), s),
+        StreamFailure::Invalid(m) => ClientError::Invalid(m),
     };
     let start = StartEpisodeRequest {
         episode_id: episode_id.to_string(),
@@ -188,136 +599,77 @@ pub async fn run_episode_with(
         token_ids: Vec::new(),
         resume_token: Vec::new(),
     };
-    let mut steps = Vec::new();
-    let mut latencies = Vec::new();
-    let mut ends = Vec::new();
-    match transport {
-        Transport::Unary => {
-            let request = if episode_id.is_empty() {
-                Request::new(start)
-            } else {
-                with_episode_header(start, episode_id)
-            };
-            let started: StartEpisodeResponse = client
-                .start_episode(request)
-                .await
-                .map_err(|s| ClientError::rpc(format!("StartEpisode of {}", episode.instr_id), s))?
-                .into_inner();
-            let id = started.episode_id;
-            let outcome = async {
-                while steps.len() < max_steps {
-                    let observation = walker.observation()?;
-                    let request = StepRequest {
-                        episode_id: id.clone(),
-                        observation: Some(observation),
-                        return_attention,
-                    };
-                    let t = Instant::now();
-                    let reply = client
-                        .step(with_episode_header(request, &id))
-                        .await
-                        .map_err(|s| {
-                            ClientError::rpc(format!("Step {} of episode {id}", steps.len() + 1), s)
-                        })?
-                        .into_inner();
-                    latencies.push(t.elapsed());
-                    ends.push(Instant::now());
-                    let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
-                    steps.push(reply);
-                    if walker.apply(action)? {
-                        break;
-                    }
-                }
-                Ok::<(), ClientError>(())
-            }
-            .await;
-            // End the episode even when a step failed, so the server frees the session.
-            let ended = client
-                .end_episode(with_episode_header(
-                    EndEpisodeRequest {
-                        episode_id: id.clone(),
-                    },
-                    &id,
-                ))
-                .await
-                .map_err(|s| ClientError::rpc(format!("EndEpisode of {id}"), s));
-            outcome?;
-            ended?;
+    let mut attempt = 0;
+    let (mut stream, started) = loop {
+        match EpisodeStream::open(client, episode_id, start.clone()).await {
+            Ok(opened) => break opened,
+            Err(StreamFailure::Status(s))
+                if is_retryable(&s) && back_off(&policy, &mut attempt, trace).await => {}
+            Err(f) => return Err(fail(f)),
         }
-        Transport::Stream => {
-            let (tx, rx) = mpsc::channel::<EpisodeRequest>(2);
-            let mut request = Request::new(ReceiverStream::new(rx));
-            if !episode_id.is_empty() {
-                if let Ok(v) = MetadataValue::try_from(episode_id) {
-                    request.metadata_mut().insert(vln_api::EPISODE_ID_HEADER, v);
-                }
-            }
-            tx.send(EpisodeRequest {
-                message: Some(In::Start(start)),
-            })
-            .await
-            .map_err(|_| {
-                ClientError::Invalid("the Episode stream closed before it started".into())
-            })?;
-            let mut inbound = client
-                .episode(request)
-                .await
-                .map_err(|s| ClientError::rpc(format!("Episode of {}", episode.instr_id), s))?
-                .into_inner();
-            let rpc = |s| ClientError::rpc(format!("Episode of {}", episode.instr_id), s);
-            match inbound.message().await.map_err(rpc)? {
-                Some(vln_api::EpisodeResponse {
-                    message: Some(Out::Started(_)),
-                }) => {}
-                other => {
+    };
+    let id = started.episode_id;
+    let mut token = started.resume_token;
+    while trace.steps.len() < options.max_steps {
+        let number = trace.steps.len() as u32 + 1;
+        let mut attempt = 0;
+        let (reply, took) = loop {
+            let step = StepRequest {
+                episode_id: String::new(),
+                observation: Some(walker.observation()?),
+                return_attention: options.return_attention,
+                step: number,
+            };
+            let t = Instant::now();
+            let status = match stream.step(step).await {
+                Ok(r) => break (r, t.elapsed()),
+                Err(StreamFailure::Status(s)) if is_retryable(&s) && !token.is_empty() => s,
+                Err(StreamFailure::Status(s)) if is_retryable(&s) => {
                     return Err(ClientError::Invalid(format!(
-                        "expected `started` first, got {other:?}"
+                        "{call}: the stream broke at step {number} ({}: {}) and the server \
+                         issues no resume tokens to continue it (--resume-secret); use \
+                         --transport unary with a session store to ride through a lost server",
+                        s.code(),
+                        s.message()
                     )))
                 }
-            }
-            while steps.len() < max_steps {
-                let observation = walker.observation()?;
-                let step = StepRequest {
-                    episode_id: String::new(),
-                    observation: Some(observation),
-                    return_attention,
+                Err(f) => return Err(fail(f)),
+            };
+            // Reopen: continue the episode from the last token on a new stream.
+            loop {
+                if !back_off(&policy, &mut attempt, trace).await {
+                    return Err(ClientError::rpc(format!("Step {number} of {call}"), status));
+                }
+                let resume = StartEpisodeRequest {
+                    episode_id: id.clone(),
+                    resume_token: token.clone(),
+                    ..Default::default()
                 };
-                let t = Instant::now();
-                tx.send(EpisodeRequest {
-                    message: Some(In::Step(step)),
-                })
-                .await
-                .map_err(|_| ClientError::Invalid("the Episode stream closed".into()))?;
-                let reply = match inbound.message().await.map_err(rpc)? {
-                    Some(vln_api::EpisodeResponse {
-                        message: Some(Out::Step(r)),
-                    }) => r,
-                    other => {
-                        return Err(ClientError::Invalid(format!(
-                            "expected a step reply, got {other:?}"
-                        )))
+                match EpisodeStream::open(client, &id, resume).await {
+                    Ok((reopened, _)) => {
+                        stream = reopened;
+                        break;
                     }
-                };
-                latencies.push(t.elapsed());
-                ends.push(Instant::now());
-                let action = chosen_action(&reply, walker.candidates().len(), ignore_stop);
-                steps.push(reply);
-                if walker.apply(action)? {
-                    break;
+                    Err(StreamFailure::Status(s)) if is_retryable(&s) => {}
+                    Err(f) => return Err(fail(f)),
                 }
             }
-            // Closing our side ends the episode.
-            drop(tx);
-            while let Some(_extra) = inbound.message().await.map_err(rpc)? {}
+        };
+        if !reply.resume_token.is_empty() {
+            token = reply.resume_token.clone();
+        }
+        let action = trace.answered(reply, took, walker, options.ignore_stop);
+        if walker.apply(action)? {
+            break;
         }
     }
-    Ok(EpisodeRun {
-        entry: walker.entry(&episode.instr_id),
-        stopped: walker.stopped(),
-        steps,
-        step_latencies: latencies,
-        step_ends: ends,
-    })
+    // Closing our side ends the episode. Every step is answered: a server lost now only
+    // leaves the session to its idle TTL.
+    match stream.close().await {
+        Ok(()) => Ok(()),
+        Err(s) if is_retryable(&s) => Ok(()),
+        Err(s) => Err(ClientError::rpc(call, s)),
+    }
 }
 
 /// Latency percentiles (nearest rank) of a sample, in the same unit.

@@ -9,13 +9,15 @@
 
 use std::sync::Arc;
 
+use prost::Message;
+
 use crate::backend::Instruction;
 use crate::error::{Result, ServiceError};
 use crate::metrics;
 use crate::record::{now_unix_ms, SessionRecord};
 use crate::remote::{StepWrite, StoreError};
 use crate::service::Shared;
-use crate::sessions::{Checkout, EndReason, Resumed};
+use crate::sessions::{EndReason, Resumed, StepSlot};
 
 /// The outcome of mirroring a step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -57,7 +59,9 @@ fn store_warning(e: &StoreError, episode_id: &str) {
 }
 
 impl Shared {
-    /// The portable record of a session after `steps` steps with state `state`.
+    /// The portable record of a session after `steps` steps with state `state`;
+    /// `last_reply` is the encoded reply of step `steps` without its resume token (empty
+    /// before the first step).
     pub(crate) fn record(
         &self,
         episode_id: &str,
@@ -65,6 +69,7 @@ impl Shared {
         created_unix_ms: u64,
         instruction: &Instruction,
         state: &[f32],
+        last_reply: Vec<u8>,
     ) -> SessionRecord {
         SessionRecord {
             model_checksum: self.backend.description().checksum.clone(),
@@ -73,6 +78,30 @@ impl Shared {
             created_unix_ms,
             token_ids: instruction.token_ids().to_vec(),
             state: state.to_vec(),
+            last_reply,
+        }
+    }
+
+    /// The reply a rebuilt session keeps for a retry of its last step: the record's, with a
+    /// resume token for the record when tokens are enabled (as the lost replica sent it). A
+    /// reply that does not decode is dropped (a retry then says the reply is not kept).
+    fn kept_reply(&self, record: &SessionRecord) -> Vec<u8> {
+        if record.last_reply.is_empty() || self.signer.is_none() {
+            return record.last_reply.clone();
+        }
+        match vln_api::StepResponse::decode(record.last_reply.as_slice()) {
+            Ok(mut reply) => {
+                reply.resume_token = self.resume_token(record);
+                reply.encode_to_vec()
+            }
+            Err(e) => {
+                tracing::warn!(
+                    episode_id = %record.episode_id,
+                    error = %e,
+                    "the record's last reply does not decode; a retry of its step will be refused"
+                );
+                Vec::new()
+            }
         }
     }
 
@@ -250,6 +279,7 @@ impl Shared {
         let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
             .await
             .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
+        let last_reply = self.kept_reply(&record);
         let opened = self.sessions.open(
             reservation,
             Some(record.episode_id.clone()),
@@ -259,6 +289,7 @@ impl Shared {
             Resumed {
                 steps: record.steps,
                 created_unix_ms: record.created_unix_ms,
+                last_reply,
             },
         );
         match opened {
@@ -277,12 +308,15 @@ impl Shared {
         Ok(())
     }
 
-    /// Checks out a session; on a miss, rebuilds it from the session store when there is one.
+    /// Checks out a session for step number `step` (0: unchecked; see
+    /// [`crate::sessions::SessionStore::checkout_step`]); on a miss, rebuilds it from the
+    /// session store when there is one.
     pub(crate) async fn checkout_or_restore(
         self: &Arc<Self>,
         episode_id: &str,
-    ) -> Result<Checkout<Instruction>> {
-        let not_found = match self.sessions.checkout(episode_id) {
+        step: u32,
+    ) -> Result<StepSlot<Instruction>> {
+        let not_found = match self.sessions.checkout_step(episode_id, step) {
             Ok(c) => return Ok(c),
             Err(e @ ServiceError::EpisodeNotFound { .. }) => e,
             Err(e) => return Err(e),
@@ -300,7 +334,7 @@ impl Shared {
         match remote.load(episode_id).await {
             Ok(Some(record)) => {
                 self.restore(record, Source::Store).await?;
-                self.sessions.checkout(episode_id)
+                self.sessions.checkout_step(episode_id, step)
             }
             Ok(None) => Err(not_found),
             Err(e) => {

@@ -16,6 +16,7 @@
 //! | `vln_session_store_errors_total` | counter | `op` (create, put, step, load, delete, ping) |
 //! | `vln_sessions_restored_total` | counter | `source` (store, token) |
 //! | `vln_session_store_conflicts_total` | counter | |
+//! | `vln_steps_replayed_total` | counter | |
 //! | `vln_model_info` | gauge (1) | `compute_path`, `precision`, `trained` |
 
 use std::net::SocketAddr;
@@ -100,6 +101,10 @@ fn describe() {
         "Sessions rebuilt on this replica from the session store or a resume token"
     );
     metrics::describe_counter!(
+        "vln_steps_replayed_total",
+        "Retried steps (StepRequest.step = the last answered step) answered with their recorded reply"
+    );
+    metrics::describe_counter!(
         "vln_session_store_conflicts_total",
         "Steps whose local session was stale (another replica had advanced the episode)"
     );
@@ -159,6 +164,11 @@ pub fn session_started(active: usize, memory_bytes: usize) {
     gauge!("vln_session_memory_bytes").set(memory_bytes as f64);
 }
 
+/// The memory the open sessions hold changed (a step kept a reply of another size).
+pub fn session_memory(memory_bytes: usize) {
+    gauge!("vln_session_memory_bytes").set(memory_bytes as f64);
+}
+
 /// A session closed.
 pub fn session_ended(reason: &'static str, steps: u32, active: usize, memory_bytes: usize) {
     counter!("vln_sessions_ended_total", "reason" => reason).increment(1);
@@ -190,6 +200,11 @@ pub fn session_store_error(op: &'static str) {
 /// A session was rebuilt here from `source` (`store` or `token`).
 pub fn session_restored(source: &'static str) {
     counter!("vln_sessions_restored_total", "source" => source).increment(1);
+}
+
+/// A retried step was answered with its recorded reply.
+pub fn step_replayed() {
+    counter!("vln_steps_replayed_total").increment(1);
 }
 
 /// A local session was found stale at a step write.

@@ -1,18 +1,24 @@
 //! The portable form of a session: everything another replica needs to rebuild it (the model
 //! checksum, the episode id, the step count, when it was created, the instruction's token ids
-//! and the recurrent state s_t). The Redis session store keeps it as is; a resume token is
-//! this record signed (`resume.rs`).
+//! and the recurrent state s_t), plus the reply of the last answered step, so that a retry of
+//! that step is answered on any replica exactly as it was the first time (`StepRequest.step`).
+//! The Redis session store keeps it as is; a resume token is this record signed (`resume.rs`).
 //!
-//! Binary layout, little endian: `b"VLNS"`, version `1u8`, checksum (`u16` length + UTF-8),
+//! Binary layout, little endian: `b"VLNS"`, version `2u8`, checksum (`u16` length + UTF-8),
 //! episode id (`u16` length + UTF-8), steps `u32`, created `u64` (Unix milliseconds), token
-//! ids (`u32` count + `u32` each), state (`u32` count + `f32` each).
+//! ids (`u32` count + `u32` each), state (`u32` count + `f32` each), last reply (`u32` length +
+//! the protobuf `StepResponse` of step `steps`, its `resume_token` empty; length 0 before the
+//! first step). Version 1 (written before the last reply was kept) ends after the state and
+//! still decodes, with no last reply.
 
 use std::time::{SystemTime, UNIX_EPOCH};
 
 /// Magic bytes of an encoded record.
 pub const MAGIC: &[u8; 4] = b"VLNS";
 /// Layout version.
-pub const VERSION: u8 = 1;
+pub const VERSION: u8 = 2;
+/// The first layout version (no last reply), still read.
+pub const VERSION_1: u8 = 1;
 
 /// Most token ids or state floats a record may carry (a sanity bound against garbage).
 const MAX_ITEMS: u32 = 1 << 20;
@@ -32,6 +38,9 @@ pub struct SessionRecord {
     pub token_ids: Vec<u32>,
     /// The recurrent state s_t after `steps` steps.
     pub state: Vec<f32>,
+    /// The encoded `StepResponse` of step `steps` (its `resume_token` empty); empty before the
+    /// first step or when the record came from a version-1 writer.
+    pub last_reply: Vec<u8>,
 }
 
 /// Why bytes are not a record.
@@ -85,7 +94,8 @@ impl SessionRecord {
         let mut out = Vec::with_capacity(
             32 + self.model_checksum.len()
                 + self.episode_id.len()
-                + 4 * (self.token_ids.len() + self.state.len()),
+                + 4 * (self.token_ids.len() + self.state.len())
+                + self.last_reply.len(),
         );
         out.extend_from_slice(MAGIC);
         out.push(VERSION);
@@ -101,6 +111,8 @@ impl SessionRecord {
         for x in &self.state {
             out.extend_from_slice(&x.to_le_bytes());
         }
+        out.extend_from_slice(&(self.last_reply.len() as u32).to_le_bytes());
+        out.extend_from_slice(&self.last_reply);
         out
     }
 
@@ -108,7 +120,8 @@ impl SessionRecord {
     pub fn decode(bytes: &[u8]) -> Result<Self, RecordError> {
         let mut r = Reader { bytes, at: 0 };
         let magic = r.take(MAGIC.len() + 1, "magic")?;
-        if &magic[..4] != MAGIC || magic[4] != VERSION {
+        let version = magic[4];
+        if &magic[..4] != MAGIC || !(version == VERSION || version == VERSION_1) {
             return Err(RecordError::Format {
                 expected: "VLNS",
                 version: VERSION,
@@ -127,6 +140,12 @@ impl SessionRecord {
         let state = (0..n)
             .map(|_| r.u32("state").map(f32::from_bits))
             .collect::<Result<_, _>>()?;
+        let last_reply = if version == VERSION_1 {
+            Vec::new()
+        } else {
+            let n = r.count("last reply")? as usize;
+            r.take(n, "last reply")?.to_vec()
+        };
         if r.at != bytes.len() {
             return Err(RecordError::Trailing(bytes.len() - r.at));
         }
@@ -137,6 +156,7 @@ impl SessionRecord {
             created_unix_ms,
             token_ids,
             state,
+            last_reply,
         })
     }
 }
@@ -211,13 +231,14 @@ mod tests {
             created_unix_ms: 1_700_000_000_123,
             token_ids: vec![101, 2000, 102],
             state: vec![0.5, -1.25, f32::MIN_POSITIVE],
+            last_reply: vec![8, 3],
         }
     }
 
     #[test]
     fn layout_is_the_documented_one_byte_for_byte() {
         let bytes = record().encode();
-        let mut expected = b"VLNS\x01".to_vec();
+        let mut expected = b"VLNS\x02".to_vec();
         expected.extend_from_slice(&[4, 0]);
         expected.extend_from_slice(b"ab12");
         expected.extend_from_slice(&[4, 0]);
@@ -227,15 +248,30 @@ mod tests {
         expected.extend_from_slice(&[3, 0, 0, 0, 101, 0, 0, 0, 0xd0, 0x07, 0, 0, 102, 0, 0, 0]);
         expected.extend_from_slice(&[3, 0, 0, 0]);
         expected.extend_from_slice(&[0, 0, 0, 0x3f, 0, 0, 0xa0, 0xbf, 0, 0, 0x80, 0]);
+        expected.extend_from_slice(&[2, 0, 0, 0, 8, 3]);
         assert_eq!(bytes, expected);
         assert_eq!(SessionRecord::decode(&bytes).unwrap(), record());
+    }
+
+    #[test]
+    fn a_version_1_record_decodes_without_a_last_reply() {
+        let mut bytes = record().encode();
+        bytes.truncate(bytes.len() - 6);
+        bytes[4] = VERSION_1;
+        let old = SessionRecord::decode(&bytes).unwrap();
+        assert_eq!(old.last_reply, Vec::<u8>::new());
+        assert_eq!(old.state, record().state);
+        // A version-2 record without its last reply is cut short.
+        bytes[4] = VERSION;
+        let err = SessionRecord::decode(&bytes).unwrap_err();
+        assert!(err.to_string().contains("last reply"), "{err}");
     }
 
     #[test]
     fn damaged_bytes_are_refused_with_the_place() {
         let bytes = record().encode();
         let err = SessionRecord::decode(&bytes[..bytes.len() - 1]).unwrap_err();
-        assert!(err.to_string().contains("state"), "{err}");
+        assert!(err.to_string().contains("last reply"), "{err}");
         let mut extra = bytes.clone();
         extra.push(0);
         assert_eq!(

@@ -112,6 +112,7 @@ mod tests {
             created_unix_ms: 5,
             token_ids: vec![101, 7, 102],
             state: vec![1.0, 2.0],
+            last_reply: vec![1, 2, 3],
         }
     }
 

@@ -6,6 +6,7 @@ use std::pin::Pin;
 use std::sync::Arc;
 use std::time::Instant;
 
+use prost::Message;
 use tokio::sync::{mpsc, watch};
 use tokio_stream::wrappers::ReceiverStream;
 use tokio_stream::Stream;
@@ -26,7 +27,7 @@ use crate::failover::{Mirrored, Source};
 use crate::record::now_unix_ms;
 use crate::remote::RemoteStore;
 use crate::resume::ResumeSigner;
-use crate::sessions::{EndReason, Resumed, SessionStore};
+use crate::sessions::{EndReason, Resumed, SessionStore, StepSlot};
 use crate::status::code_label;
 use crate::{metrics, validate};
 
@@ -130,6 +131,7 @@ impl Shared {
             created_unix_ms,
             &encoded.instruction,
             &encoded.initial_state,
+            Vec::new(),
         );
         self.mirror_start(&record).await?;
         let opened = self.sessions.open(
@@ -141,6 +143,7 @@ impl Shared {
             Resumed {
                 steps: 0,
                 created_unix_ms,
+                last_reply: Vec::new(),
             },
         );
         if let Err(e) = opened {
@@ -238,11 +241,17 @@ impl Shared {
         let (mut observation, viewpoint_ids) =
             validate::observation(req.observation, self.backend.description().feature_size)?;
         let candidates = observation.candidates.clone();
-        let mut checkout = self.checkout_or_restore(&episode_id).await?;
+        let requested = req.step;
+        let mut slot = self.checkout_or_restore(&episode_id, requested).await?;
         // At most one redo: when the store shows that another replica advanced the episode,
-        // the local copy is dropped, rebuilt from the store and the step computed again.
+        // the local copy is dropped, rebuilt from the store and the step computed again (or,
+        // when the store holds the very step asked for, its recorded reply sent).
         let mut redone = false;
-        let (result, record) = loop {
+        loop {
+            let checkout = match slot {
+                StepSlot::Run(checkout) => checkout,
+                StepSlot::Replay(bytes) => return self.replay(&episode_id, requested, &bytes),
+            };
             let job = StepJob {
                 episode_id: episode_id.clone(),
                 instruction: checkout.instruction().clone(),
@@ -262,8 +271,29 @@ impl Shared {
                     candidates.len()
                 )));
             }
+            let action = validate::argmax(&result.probabilities);
+            let stop = action == candidates.len();
+            let mut reply = StepResponse {
+                episode_id: episode_id.clone(),
+                view_probabilities: validate::view_probabilities(
+                    &candidates,
+                    &result.probabilities,
+                ),
+                probabilities: result.probabilities,
+                action: action as u32,
+                step: checkout.step(),
+                language_attention: if req.return_attention {
+                    result.language_attention
+                } else {
+                    Vec::new()
+                },
+                action_viewpoint_id: viewpoint_ids.get(action).cloned().unwrap_or_default(),
+                stop,
+                resume_token: Vec::new(),
+            };
             if self.remote.is_none() && self.signer.is_none() {
-                break (result, None);
+                checkout.commit_with_reply(result.state, reply.encode_to_vec().into());
+                return Ok(reply);
             }
             let record = self.record(
                 &episode_id,
@@ -271,9 +301,14 @@ impl Shared {
                 checkout.created_unix_ms(),
                 checkout.instruction(),
                 &result.state,
+                reply.encode_to_vec(),
             );
             match self.mirror_step(checkout.step() - 1, &record).await {
-                Mirrored::Stored => break (result, Some(record)),
+                Mirrored::Stored => {
+                    reply.resume_token = self.resume_token(&record);
+                    checkout.commit_with_reply(result.state, reply.encode_to_vec().into());
+                    return Ok(reply);
+                }
                 Mirrored::Ended => {
                     drop(checkout);
                     self.sessions.discard(&episode_id);
@@ -293,31 +328,20 @@ impl Shared {
                 )));
             }
             redone = true;
-            checkout = self.checkout_or_restore(&episode_id).await?;
-        };
-        let action = validate::argmax(&result.probabilities);
-        let step = checkout.step();
-        let view_probabilities = validate::view_probabilities(&candidates, &result.probabilities);
-        let stop = action == candidates.len();
-        let action_viewpoint_id = viewpoint_ids.get(action).cloned().unwrap_or_default();
-        let language_attention = if req.return_attention {
-            result.language_attention
-        } else {
-            Vec::new()
-        };
-        checkout.commit(result.state);
-        let resume_token = record.map(|r| self.resume_token(&r)).unwrap_or_default();
-        Ok(StepResponse {
-            episode_id,
-            probabilities: result.probabilities,
-            action: action as u32,
-            step,
-            view_probabilities,
-            language_attention,
-            action_viewpoint_id,
-            stop,
-            resume_token,
-        })
+            slot = self.checkout_or_restore(&episode_id, requested).await?;
+        }
+    }
+
+    /// The recorded reply of a retried step, sent again as it was.
+    fn replay(&self, episode_id: &str, step: u32, bytes: &[u8]) -> Result<StepResponse> {
+        let reply = StepResponse::decode(bytes).map_err(|e| {
+            ServiceError::Internal(format!(
+                "the recorded reply of step {step} of episode {episode_id:?} does not decode: {e}"
+            ))
+        })?;
+        metrics::step_replayed();
+        tracing::info!(step, "step retried: its recorded reply is sent again");
+        Ok(reply)
     }
 
     async fn end_episode(

@@ -6,6 +6,10 @@
 //! returns a [`Checkout`] guard; [`Checkout::commit`] stores the new state and counts the
 //! step, and dropping the guard without committing (an error, a cancelled call) leaves the
 //! session exactly as it was. The store never calls the model.
+//!
+//! A session also keeps the encoded reply of its last answered step, so that a retry of that
+//! step ([`SessionStore::checkout_step`] with the step's number) gets the same reply again
+//! instead of advancing the episode a second time.
 
 use std::collections::{HashMap, VecDeque};
 use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
@@ -90,6 +94,8 @@ struct Entry<I> {
     last_used: Instant,
     in_flight: bool,
     memory_bytes: usize,
+    /// The encoded reply of step `steps` (empty before the first step).
+    last_reply: Arc<[u8]>,
     /// Distinguishes this session from an earlier one with the same id, so a step still in
     /// flight when its episode ended never writes into a later session of that id.
     generation: u64,
@@ -198,18 +204,32 @@ impl<I> Checkout<I> {
         self.created_unix_ms
     }
     /// Stores s_{t+1}, counts the step and frees the session for the next one.
-    pub fn commit(mut self, new_state: Vec<f32>) {
+    pub fn commit(self, new_state: Vec<f32>) {
+        self.commit_with_reply(new_state, Arc::from(Vec::new()));
+    }
+
+    /// Like [`Checkout::commit`], keeping `reply` (the encoded reply of this step) for a retry
+    /// of the step; its bytes count as the session's memory.
+    pub fn commit_with_reply(mut self, new_state: Vec<f32>, reply: Arc<[u8]>) {
         self.done = true;
         let mut inner = self.store.lock();
+        let inner = &mut *inner;
         if let Some(entry) = inner
             .entries
             .get_mut(&self.episode_id)
             .filter(|e| e.generation == self.generation)
         {
+            let (old, new) = (entry.last_reply.len(), reply.len());
+            entry.memory_bytes = entry.memory_bytes + new - old;
+            inner.memory_bytes = inner.memory_bytes + new - old;
             entry.state = new_state;
             entry.steps = self.step;
+            entry.last_reply = reply;
             entry.in_flight = false;
             entry.last_used = Instant::now();
+            if new != old {
+                metrics::session_memory(inner.memory_bytes);
+            }
         }
     }
 }
@@ -230,12 +250,33 @@ impl<I> Drop for Checkout<I> {
 }
 
 /// Where a continued episode stands.
-#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[derive(Debug, Clone, PartialEq, Eq)]
 pub struct Resumed {
     /// Steps already taken.
     pub steps: u32,
     /// When the episode started, Unix milliseconds.
     pub created_unix_ms: u64,
+    /// The encoded reply of step `steps`, when known (empty otherwise).
+    pub last_reply: Vec<u8>,
+}
+
+impl Resumed {
+    /// A new episode, started now.
+    pub fn new_episode() -> Self {
+        Self {
+            steps: 0,
+            created_unix_ms: crate::record::now_unix_ms(),
+            last_reply: Vec::new(),
+        }
+    }
+}
+
+/// What a step with a step number gets from its session.
+pub enum StepSlot<I> {
+    /// Take the step: the session is checked out for it.
+    Run(Checkout<I>),
+    /// The step is the last answered one (a retry): its recorded reply, to send again.
+    Replay(Arc<[u8]>),
 }
 
 /// A session's summary, for EndEpisode and logs.
@@ -445,10 +486,7 @@ impl<I> SessionStore<I> {
             instruction,
             initial_state,
             memory_bytes,
-            Resumed {
-                steps: 0,
-                created_unix_ms: crate::record::now_unix_ms(),
-            },
+            Resumed::new_episode(),
         )
     }
 
@@ -490,9 +528,11 @@ impl<I> SessionStore<I> {
                 }
             },
         };
+        let last_reply: Arc<[u8]> = Arc::from(resumed.last_reply);
         let memory_bytes = memory_bytes
             + initial_state.capacity() * std::mem::size_of::<f32>()
-            + Self::bookkeeping_bytes(&id);
+            + Self::bookkeeping_bytes(&id)
+            + last_reply.len();
         // The reservation becomes the session: give its room back and take the real size.
         inner.reserved_bytes -= reservation.bytes;
         inner.reserved_sessions -= 1;
@@ -518,6 +558,7 @@ impl<I> SessionStore<I> {
                 last_used: now,
                 in_flight: false,
                 memory_bytes,
+                last_reply,
                 generation,
             },
         );
@@ -529,10 +570,51 @@ impl<I> SessionStore<I> {
 
     /// Marks the session busy for one step and hands out what the step needs.
     pub fn checkout(self: &Arc<Self>, episode_id: &str) -> Result<Checkout<I>> {
+        match self.checkout_step(episode_id, 0)? {
+            StepSlot::Run(c) => Ok(c),
+            StepSlot::Replay(_) => unreachable!("step 0 is never a retry"),
+        }
+    }
+
+    /// Like [`SessionStore::checkout`] for a step that says which number it is (`step`, from
+    /// 1; 0 = unchecked): the next step is checked out; the last answered step (a retry
+    /// after a lost reply) gets its recorded reply, and the session is left as it is; any
+    /// other number is FAILED_PRECONDITION naming both numbers.
+    pub fn checkout_step(self: &Arc<Self>, episode_id: &str, step: u32) -> Result<StepSlot<I>> {
         let mut inner = self.lock();
         let Some(entry) = inner.entries.get_mut(episode_id) else {
             return Err(inner.not_found(episode_id));
         };
+        let answered = entry.steps;
+        if step != 0 && step != answered + 1 {
+            if step == answered && !entry.last_reply.is_empty() {
+                entry.last_used = Instant::now();
+                return Ok(StepSlot::Replay(entry.last_reply.clone()));
+            }
+            let message = if step == answered {
+                format!(
+                    "step {step} was already answered, but its reply is not kept here (the \
+                     session came from a record written before replies were kept); send step \
+                     {} to go on",
+                    answered + 1
+                )
+            } else {
+                format!(
+                    "step {step} does not follow: {answered} steps have been answered, so \
+                     expected step {} (the next one){}",
+                    answered + 1,
+                    if answered > 0 {
+                        format!(" or {answered} (a retry of the last one)")
+                    } else {
+                        String::new()
+                    }
+                )
+            };
+            return Err(ServiceError::FailedPrecondition {
+                episode_id: episode_id.to_string(),
+                message,
+            });
+        }
         if entry.in_flight {
             return Err(ServiceError::FailedPrecondition {
                 episode_id: episode_id.to_string(),
@@ -552,7 +634,7 @@ impl<I> SessionStore<I> {
         }
         entry.in_flight = true;
         entry.last_used = Instant::now();
-        Ok(Checkout {
+        Ok(StepSlot::Run(Checkout {
             store: self.clone(),
             episode_id: episode_id.to_string(),
             instruction: entry.instruction.clone(),
@@ -561,7 +643,7 @@ impl<I> SessionStore<I> {
             created_unix_ms: entry.created_unix_ms,
             generation: entry.generation,
             done: false,
-        })
+        }))
     }
 
     /// Why this replica ended the episode recently, if it did.
@@ -877,6 +959,88 @@ mod tests {
     }
 
     #[test]
+    fn a_retried_step_gets_the_recorded_reply_and_leaves_the_session_as_it_is() {
+        let s = store();
+        s.insert(Some("a".into()), Arc::new("x"), vec![0.0], 0)
+            .unwrap();
+        let run = |step| match s.checkout_step("a", step) {
+            Ok(StepSlot::Run(c)) => c,
+            Ok(StepSlot::Replay(_)) => panic!("step {step}: a replay, expected a run"),
+            Err(e) => panic!("step {step}: {e}"),
+        };
+        // Before any step there is nothing to retry: step 0 and 1 run, others are refused.
+        let err = s.checkout_step("a", 2).err().unwrap();
+        assert!(
+            matches!(err, ServiceError::FailedPrecondition { .. }),
+            "{err:?}"
+        );
+        assert!(
+            err.to_string()
+                .contains("step 2 does not follow: 0 steps have been answered, so expected step 1"),
+            "{err}"
+        );
+        let before = s.memory_bytes();
+        run(1).commit_with_reply(vec![1.0], Arc::from(b"reply-1".to_vec()));
+        assert_eq!(
+            s.memory_bytes(),
+            before + 7,
+            "the kept reply counts as memory"
+        );
+        // A retry of step 1: the same bytes, and nothing advances (the next is still 2).
+        for _ in 0..2 {
+            let Ok(StepSlot::Replay(r)) = s.checkout_step("a", 1) else {
+                panic!("expected a replay");
+            };
+            assert_eq!(&r[..], b"reply-1");
+        }
+        let c = run(2);
+        assert_eq!((c.step(), c.state()), (2, &[1.0][..]));
+        // While step 2 is in flight a retry of step 1 still answers; another step 2 is busy.
+        assert!(matches!(s.checkout_step("a", 1), Ok(StepSlot::Replay(_))));
+        assert!(s
+            .checkout_step("a", 2)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("still running"));
+        c.commit_with_reply(vec![2.0], Arc::from(b"r2".to_vec()));
+        assert_eq!(s.memory_bytes(), before + 2);
+        // Both numbers are named: the one sent and the one expected.
+        let err = s.checkout_step("a", 7).err().unwrap().to_string();
+        assert!(err.contains("step 7 does not follow: 2 steps have been answered, so expected step 3 (the next one) or 2 (a retry of the last one)"), "{err}");
+        let err = s.checkout_step("a", 1).err().unwrap().to_string();
+        assert!(err.contains("step 1 does not follow"), "{err}");
+        // Step 3 is the limit (max_steps 3); a retry of it still answers after the limit.
+        run(3).commit_with_reply(vec![3.0], Arc::from(b"r3".to_vec()));
+        assert!(matches!(s.checkout_step("a", 3), Ok(StepSlot::Replay(_))));
+        assert!(s
+            .checkout_step("a", 0)
+            .err()
+            .unwrap()
+            .to_string()
+            .contains("limit of 3 steps"));
+        // A session resumed from a record without a reply says why it cannot replay.
+        s.open(
+            s.reserve(Some("old"), 0).unwrap(),
+            Some("old".into()),
+            Arc::new("x"),
+            vec![0.0],
+            0,
+            Resumed {
+                steps: 2,
+                created_unix_ms: crate::record::now_unix_ms(),
+                last_reply: Vec::new(),
+            },
+        )
+        .unwrap();
+        let err = s.checkout_step("old", 2).err().unwrap().to_string();
+        assert!(
+            err.contains("step 2 was already answered, but its reply is not kept here"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn reaper_evicts_idle_and_old_but_not_busy() {
         let s = store();
         s.insert(Some("idle".into()), Arc::new("x"), vec![], 0)
@@ -910,6 +1074,7 @@ mod tests {
             Resumed {
                 steps: 2,
                 created_unix_ms: created,
+                last_reply: Vec::new(),
             },
         )
         .unwrap();
@@ -1021,10 +1186,7 @@ mod tests {
             Arc::new("x"),
             vec![],
             900,
-            Resumed {
-                steps: 0,
-                created_unix_ms: crate::record::now_unix_ms(),
-            },
+            Resumed::new_episode(),
         )
         .unwrap();
         // Larger than reserved: the difference must fit too.
@@ -1035,10 +1197,7 @@ mod tests {
                 Arc::new("x"),
                 vec![],
                 2000,
-                Resumed {
-                    steps: 0,
-                    created_unix_ms: crate::record::now_unix_ms(),
-                },
+                Resumed::new_episode(),
             )
             .unwrap_err();
         assert!(matches!(err, ServiceError::ResourceExhausted(_)), "{err:?}");
@@ -1059,10 +1218,7 @@ mod tests {
         // Two starts with the same id reserve; the second to open finds the id taken.
         let first = s.reserve(Some("a"), 1000).unwrap();
         let second = s.reserve(Some("a"), 1000).unwrap();
-        let resumed = || Resumed {
-            steps: 0,
-            created_unix_ms: crate::record::now_unix_ms(),
-        };
+        let resumed = Resumed::new_episode;
         s.open(
             first,
             Some("a".into()),

@@ -44,15 +44,21 @@ fn redis_url() -> Option<String> {
 struct Replica {
     child: Child,
     url: String,
+    addr: SocketAddr,
 }
 
 impl Replica {
     fn spawn(redis: &str, prefix: &str) -> Self {
+        Self::spawn_with(redis, prefix, &[])
+    }
+
+    fn spawn_with(redis: &str, prefix: &str, extra: &[&str]) -> Self {
         let mut child = Command::new(env!("CARGO_BIN_EXE_vln-server"))
             .args(["--listen", "127.0.0.1:0", "--metrics-listen", "off"])
             .args(["--log-format", "json", "--session-store", redis])
             .args(["--session-store-prefix", prefix])
             .args(["--session-store-timeout-ms", "2000"])
+            .args(extra)
             .env_remove("VLN_RESUME_SECRET")
             .env("RUST_LOG", "info")
             .stdout(Stdio::piped())
@@ -89,6 +95,7 @@ impl Replica {
         Self {
             child,
             url: format!("http://{addr}"),
+            addr,
         }
     }
 
@@ -181,9 +188,18 @@ async fn step(
         episode_id: id.into(),
         observation: Some(obs.clone()),
         return_attention: false,
+        step: 0,
     };
+    numbered_step(client, req).await
+}
+
+async fn numbered_step(
+    client: &mut Client,
+    req: StepRequest,
+) -> Result<vln_api::StepResponse, tonic::Status> {
+    let id = req.episode_id.clone();
     Ok(client
-        .step(with_episode_header(req, id))
+        .step(with_episode_header(req, &id))
         .await?
         .into_inner())
 }
@@ -394,4 +410,203 @@ async fn episodes_survive_a_killed_replica_through_redis() {
             .expect("HKEYS");
         assert_eq!(fields, ["ended"], "{key} still holds a session");
     }
+}
+
+/// A loopback TCP forwarder standing in for a balancer: each new connection goes to the first
+/// backend that accepts it, so once a replica is dead its clients' next connection reaches the
+/// next one (the connections through the dead one break, as behind a real balancer).
+struct Forwarder {
+    addr: SocketAddr,
+    backends: Arc<std::sync::Mutex<Vec<SocketAddr>>>,
+    task: tokio::task::JoinHandle<()>,
+}
+
+impl Forwarder {
+    async fn start(backends: Vec<SocketAddr>) -> Self {
+        let listener = tokio::net::TcpListener::bind("127.0.0.1:0")
+            .await
+            .expect("bind the forwarder");
+        let addr = listener.local_addr().expect("forwarder address");
+        let backends = Arc::new(std::sync::Mutex::new(backends));
+        let shared = backends.clone();
+        // Runs until the test drops the forwarder (the task is aborted then).
+        let task = tokio::spawn(async move {
+            while let Ok((mut inbound, _)) = listener.accept().await {
+                let list = shared.lock().expect("backends").clone();
+                tokio::spawn(async move {
+                    for backend in list {
+                        if let Ok(mut out) = tokio::net::TcpStream::connect(backend).await {
+                            let _ = out.set_nodelay(true);
+                            let _ = inbound.set_nodelay(true);
+                            let _ = tokio::io::copy_bidirectional(&mut inbound, &mut out).await;
+                            return;
+                        }
+                    }
+                });
+            }
+        });
+        Self {
+            addr,
+            backends,
+            task,
+        }
+    }
+
+    fn route_to(&self, backends: Vec<SocketAddr>) {
+        *self.backends.lock().expect("backends") = backends;
+    }
+}
+
+impl Drop for Forwarder {
+    fn drop(&mut self) {
+        self.task.abort();
+    }
+}
+
+/// Real val_seen episodes over their graphs, with hashed features.
+fn replay_world(dim: usize) -> (World, Vec<Episode>) {
+    let data = vln_env::repo_data_dir().join("r2r");
+    let text = vln_env::read_maybe_gz(&data.join("R2R_val_seen.json")).expect("val_seen");
+    let all = vln_env::Connectivity::load_bundled().expect("graphs");
+    let episodes = vln_env::parse_r2r("R2R_val_seen.json", &text, &all).expect("parse");
+    let world = World {
+        connectivity: Arc::new(all),
+        features: Arc::new(HashFeatures(dim)),
+    };
+    (world, episodes.into_iter().step_by(53).take(16).collect())
+}
+
+/// Replays `episodes` and SIGKILLs `victim` once three episodes are done.
+async fn replay_killing(
+    client: &Client,
+    world: &World,
+    episodes: &[Episode],
+    options: &rpc::RunOptions,
+    victim: &mut Replica,
+) -> vln_client::replay::ReplayOutcome {
+    let progress = indicatif::ProgressBar::hidden();
+    progress.set_length(episodes.len() as u64);
+    let run = vln_client::replay::replay_with(client, world, episodes, 4, options, &progress);
+    tokio::pin!(run);
+    let deadline = std::time::Instant::now() + Duration::from_secs(120);
+    let mut killed = false;
+    let outcome = loop {
+        tokio::select! {
+            out = &mut run => break out.expect("the replay rides through the lost replica"),
+            () = tokio::time::sleep(Duration::from_millis(5)) => {
+                if !killed && progress.position() >= 3 {
+                    victim.kill();
+                    killed = true;
+                }
+                assert!(std::time::Instant::now() < deadline, "the replay takes too long");
+            }
+        }
+    };
+    assert!(killed, "the replay finished before the replica was killed");
+    outcome
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrupted_run() {
+    let Some(redis) = redis_url() else {
+        return;
+    };
+    let run = format!(
+        "vln-test-ride-{}-{}:",
+        std::process::id(),
+        vln_server::record::now_unix_ms()
+    );
+    let secret = ["--resume-secret", "failover-test-secret-0123456789"];
+    let mut a = Replica::spawn_with(&redis, &run, &secret);
+    let mut b = Replica::spawn_with(&redis, &run, &secret);
+    let mut ca = rpc::connect(&a.url).await.expect("connect A");
+    let mut cb = rpc::connect(&b.url).await.expect("connect B");
+    let dim = rpc::model_info(&mut ca).await.expect("info").feature_size as usize;
+
+    // A reply lost after the store write: B answers the retry from the record, as A did.
+    let work = observations(dim);
+    let (ep, obs) = &work[1];
+    start(&mut ca, "lost-reply", &ep.instruction)
+        .await
+        .expect("start");
+    let numbered = |number: u32, o: &Observation| StepRequest {
+        episode_id: "lost-reply".into(),
+        observation: Some(o.clone()),
+        return_attention: false,
+        step: number,
+    };
+    numbered_step(&mut ca, numbered(1, &obs[0]))
+        .await
+        .expect("step 1");
+    let lost = numbered_step(&mut ca, numbered(2, &obs[1]))
+        .await
+        .expect("step 2");
+    let mut again = numbered_step(&mut cb, numbered(2, &obs[1]))
+        .await
+        .expect("the retry on B");
+    again.resume_token.clone_from(&lost.resume_token);
+    assert_eq!(again, lost, "B sends the recorded reply of step 2");
+    let third = numbered_step(&mut cb, numbered(3, &obs[2]))
+        .await
+        .expect("step 3");
+    assert_eq!(third.step, 3, "the retry did not advance the episode");
+    let s = numbered_step(&mut cb, numbered(5, &obs[3]))
+        .await
+        .expect_err("a step out of order");
+    assert_eq!(s.code(), Code::FailedPrecondition);
+    end(&mut cb, "lost-reply").await.expect("end");
+
+    // The client rides through a SIGKILLed replica behind a balancer, unary then stream.
+    let proxy = Forwarder::start(vec![a.addr, b.addr]).await;
+    let client = rpc::connect(&format!("http://{}", proxy.addr))
+        .await
+        .expect("connect through the forwarder");
+    let (world, episodes) = replay_world(dim);
+    let options = |transport| rpc::RunOptions {
+        max_steps: 15,
+        transport,
+        return_attention: false,
+        ignore_stop: false,
+        retry: rpc::RetryPolicy {
+            retries: 20,
+            initial_backoff: Duration::from_millis(20),
+            max_backoff: Duration::from_millis(500),
+        },
+    };
+    let hidden = indicatif::ProgressBar::hidden();
+    for transport in [rpc::Transport::Unary, rpc::Transport::Stream] {
+        let opts = options(transport);
+        let reference =
+            vln_client::replay::replay_with(&client, &world, &episodes, 4, &opts, &hidden)
+                .await
+                .expect("uninterrupted replay");
+        assert_eq!(reference.retries, 0, "{transport:?}: nothing to retry");
+        let victim = if transport == rpc::Transport::Unary {
+            &mut a
+        } else {
+            &mut b
+        };
+        let outcome = replay_killing(&client, &world, &episodes, &opts, victim).await;
+        assert!(outcome.retries > 0, "{transport:?}: the kill broke calls");
+        assert_eq!(outcome.summary, reference.summary, "{transport:?}: metrics");
+        assert_eq!(
+            outcome.entries, reference.entries,
+            "{transport:?}: trajectories"
+        );
+        assert_eq!(
+            outcome.steps, reference.steps,
+            "{transport:?}: every step taken once"
+        );
+        if transport == rpc::Transport::Unary {
+            // A is gone: B serves alone, and C joins for the stream round.
+            let c = Replica::spawn_with(&redis, &run, &secret);
+            proxy.route_to(vec![b.addr, c.addr]);
+            a = c;
+        }
+    }
+    let mut alive = rpc::connect(&a.url)
+        .await
+        .expect("connect the last replica");
+    let info = rpc::model_info(&mut alive).await.expect("info");
+    assert_eq!(info.active_sessions, 0, "every episode ended");
 }

@@ -101,6 +101,10 @@ impl Server {
     }
 
     async fn step(&mut self, id: &str) -> Result<u32, tonic::Status> {
+        self.step_reply(id).await.map(|r| r.step)
+    }
+
+    async fn step_reply(&mut self, id: &str) -> Result<vln_api::StepResponse, tonic::Status> {
         let d = backend().description().feature_size;
         let observation = Observation {
             features: (0..36 * d).map(|i| (i % 17) as f32 * 0.05).collect(),
@@ -126,9 +130,10 @@ impl Server {
                 episode_id: id.to_string(),
                 observation: Some(observation),
                 return_attention: false,
+                step: 0,
             })
             .await
-            .map(|r| r.into_inner().step)
+            .map(|r| r.into_inner())
     }
 
     async fn end(&mut self, id: &str) {
@@ -286,14 +291,17 @@ async fn sessions_past_their_idle_ttl_are_evicted_to_make_room() {
     assert_eq!(server.info().await.active_sessions, 3);
     tokio::time::sleep(Duration::from_secs_f64(ttl * 1.5)).await;
     // ep-00 is used again; ep-01 and ep-02 are idle past the TTL.
-    assert_eq!(server.step("ep-00").await.expect("step"), 1);
+    let reply = server.step_reply("ep-00").await.expect("step");
+    assert_eq!(reply.step, 1);
     server
         .start_episode("ep-03", 3)
         .await
         .expect("room from idle sessions");
     let info = server.info().await;
     assert_eq!(info.active_sessions, 2, "ep-00 and ep-03");
-    assert_eq!(info.session_memory_bytes, 2 * per_session as u64);
+    // ep-00 also keeps its last reply (for a retry of that step).
+    let kept = prost::Message::encoded_len(&reply) as u64;
+    assert_eq!(info.session_memory_bytes, 2 * per_session as u64 + kept);
     let gone = server.step("ep-01").await.unwrap_err();
     assert_eq!(gone.code(), Code::NotFound);
     assert!(gone.message().contains("idle TTL"), "{}", gone.message());
@@ -325,6 +333,7 @@ async fn a_resume_that_would_pass_the_budget_is_refused() {
                 candidates: vec![],
             }),
             return_attention: false,
+            step: 0,
         })
         .await
         .expect("step")

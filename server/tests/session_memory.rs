@@ -89,10 +89,7 @@ fn the_bytes_counted_per_session_are_the_bytes_it_holds() {
                 encoded.instruction,
                 encoded.initial_state,
                 encoded.memory_bytes,
-                Resumed {
-                    steps: 0,
-                    created_unix_ms: vln_server::record::now_unix_ms(),
-                },
+                Resumed::new_episode(),
             )
             .expect("open")
     };

@@ -38,6 +38,7 @@ async fn step(
         episode_id: id.into(),
         observation: obs,
         return_attention: true,
+        step: 0,
     };
     client.step(req).await.map(|r| r.into_inner())
 }
@@ -213,6 +214,7 @@ async fn every_bad_input_gets_its_code_and_leaves_the_session_usable() {
         episode_id: "dirty".into(),
         observation: Some(good.clone()),
         return_attention: false,
+        step: 0,
     };
     let s = client
         .step(with_episode_header(req, "clean"))
@@ -283,6 +285,7 @@ async fn every_bad_input_gets_its_code_and_leaves_the_session_usable() {
         episode_id: String::new(),
         observation: Some(good.clone()),
         return_attention: false,
+        step: 0,
     };
     let r = client
         .step(with_episode_header(req, "clean"))

@@ -58,6 +58,7 @@ async fn step(
         episode_id: id.into(),
         observation: Some(obs.clone()),
         return_attention: false,
+        step: 0,
     };
     client
         .step(with_episode_header(req, id))

@@ -76,7 +76,13 @@ fn offline(nav: &Navigator, world: &World, episode: &Episode) -> TrajectoryEntry
             .probabilities
             .iter()
             .enumerate()
-            .fold((0, f32::NEG_INFINITY), |best, (i, &p)| if p > best.1 { (i, p) } else { best })
+            .fold((0, f32::NEG_INFINITY), |best, (i, &p)| {
+                if p > best.1 {
+                    (i, p)
+                } else {
+                    best
+                }
+            })
             .0;
         state = out.state;
         if walker.apply(action).unwrap() {
@@ -105,7 +111,11 @@ async fn a_two_stream_model_serves_and_replays_like_offline_evaluation() {
         .unwrap()
         .into_inner();
     assert_eq!(info.architecture, "two-stream");
-    assert!(info.config_json.contains("two-stream"), "{}", info.config_json);
+    assert!(
+        info.config_json.contains("two-stream"),
+        "{}",
+        info.config_json
+    );
 
     let (world, episodes) = world_and_episodes();
     let episodes = &episodes[..6];
@@ -124,11 +134,20 @@ async fn a_two_stream_model_serves_and_replays_like_offline_evaluation() {
     let mut walked = 0;
     for (ep, served) in episodes.iter().zip(&outcome.entries) {
         let want = offline(&nav, &world, ep);
-        let ids = |e: &TrajectoryEntry| e.trajectory.iter().map(|t| t.0.clone()).collect::<Vec<_>>();
-        assert_eq!(ids(served), ids(&want), "{}: replay and offline walks differ", ep.instr_id);
+        let ids =
+            |e: &TrajectoryEntry| e.trajectory.iter().map(|t| t.0.clone()).collect::<Vec<_>>();
+        assert_eq!(
+            ids(served),
+            ids(&want),
+            "{}: replay and offline walks differ",
+            ep.instr_id
+        );
         walked += usize::from(want.trajectory.len() > 1);
     }
-    assert!(walked > 0, "no episode moved: the comparison would be vacuous");
+    assert!(
+        walked > 0,
+        "no episode moved: the comparison would be vacuous"
+    );
     let (offline_summary, _) = vln_env::score_submission(
         episodes,
         &world.connectivity,
