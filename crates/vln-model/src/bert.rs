@@ -260,55 +260,11 @@ impl BertLayer {
     /// [`crate::attention`] (every token's query over the tokens' keys, no own part), reading
     /// the queries straight from the fused q/k/v product.
     fn forward_fused(&self, x: &Tensor, mask: &Tensor) -> Result<Tensor> {
-        use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
-        let (b, t, h_all) = x.dims3()?;
-        let (heads, hd) = (self.heads, self.head_size);
-        let queries = self.qkv_rows(x)?;
-        let (k, v) = (
-            queries.narrow(2, h_all, h_all)?,
-            queries.narrow(2, 2 * h_all, h_all)?,
-        );
-        // Keys transposed per head `[B, heads, hd, T]`, values `[B, heads, T, hd]`.
-        let kt = k
-            .contiguous()?
-            .reshape((b, t, heads, hd))?
-            .permute((0, 2, 3, 1))?
-            .contiguous()?;
-        let vl = v
-            .contiguous()?
-            .reshape((b, t, heads, hd))?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let lm = mask.reshape((b, t))?.contiguous()?;
-        let shapes = CrossShapes {
-            batch: b,
-            queries: t,
-            language: t,
-            heads,
-            head_size: hd,
-            own_keys: false,
-        };
-        let ctx = {
-            let (gq, lq) = queries.storage_and_layout();
-            let (gk, lk) = kt.storage_and_layout();
-            let (gv, lv) = vl.storage_and_layout();
-            let (gm, lmm) = lm.storage_and_layout();
-            let (ks, vs) = (f32_slice(&gk, lk)?, f32_slice(&gv, lv)?);
-            let per = h_all * t;
-            let inputs = CrossInputs {
-                q: f32_slice(&gq, lq)?,
-                k: &[],
-                v: &[],
-                own_stride: 3 * h_all,
-                keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
-                values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
-                language_len: vec![t; b],
-                language_mask: f32_slice(&gm, lmm)?,
-                own_mask: &[],
-            };
-            cross_attention(&inputs, shapes, self.scale() as f32)?.0
-        };
-        let context = Tensor::from_vec(ctx, (b, t, h_all), x.device())?;
+        let (b, t, _) = x.dims3()?;
+        let qkv = self.qkv_rows(x)?;
+        let mask = mask.reshape((b, t))?;
+        let (context, _) =
+            fused_self_attention(&qkv, &mask, self.heads, self.head_size, self.scale() as f32)?;
         self.finish(&context, x, Mode::INFERENCE)
     }
 
@@ -543,6 +499,69 @@ where
         }
     }
     Ok((keys_t, values, lens))
+}
+
+/// Self-attention of every row over the rows of its own episode on the fused attention kernel
+/// (the rows' keys laid out as the kernel's transposed per-head cache, so they go through its
+/// blocked path). `qkv`: `[B, T, 3H]` query, key and value column blocks; `mask`: additive
+/// `[B, T]`. Returns the context `[B, T, H]` (heads merged) and the first row's scores
+/// `[B, heads, 1, T]` (scaled, mask added, before softmax).
+pub(crate) fn fused_self_attention(
+    qkv: &Tensor,
+    mask: &Tensor,
+    heads: usize,
+    head_size: usize,
+    scale: f32,
+) -> Result<(Tensor, Tensor)> {
+    use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
+    let (b, t, h3) = qkv.dims3()?;
+    let h_all = h3 / 3;
+    let qkv = qkv.contiguous()?;
+    // Keys transposed per head `[B, heads, hd, T]`, values `[B, heads, T, hd]`.
+    let keys_t = qkv
+        .narrow(2, h_all, h_all)?
+        .reshape((b, t, heads, head_size))?
+        .permute((0, 2, 3, 1))?
+        .contiguous()?;
+    let values = qkv
+        .narrow(2, 2 * h_all, h_all)?
+        .reshape((b, t, heads, head_size))?
+        .transpose(1, 2)?
+        .contiguous()?;
+    let mask = mask.contiguous()?;
+    let shapes = CrossShapes {
+        batch: b,
+        queries: t,
+        language: t,
+        heads,
+        head_size,
+        own_keys: false,
+    };
+    let (ctx, scores) = {
+        let (gq, lq) = qkv.storage_and_layout();
+        let (gk, lk) = keys_t.storage_and_layout();
+        let (gv, lv) = values.storage_and_layout();
+        let (gm, lm) = mask.storage_and_layout();
+        let (ks, vs) = (f32_slice(&gk, lk)?, f32_slice(&gv, lv)?);
+        let per = h_all * t;
+        let inputs = CrossInputs {
+            q: f32_slice(&gq, lq)?,
+            k: &[],
+            v: &[],
+            own_stride: 3 * h_all,
+            keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
+            values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
+            language_len: vec![t; b],
+            language_mask: f32_slice(&gm, lm)?,
+            own_mask: &[],
+        };
+        cross_attention(&inputs, shapes, scale)?
+    };
+    let dev = qkv.device();
+    Ok((
+        Tensor::from_vec(ctx, (b, t, h_all), dev)?,
+        Tensor::from_vec(scores, (b, heads, 1, t), dev)?,
+    ))
 }
 
 /// Additive attention mask `[B, 1, 1, T]` from a `[B, T]` 0/1 validity mask.

@@ -213,11 +213,9 @@ impl AttentionBlock {
         hidden: &Tensor,
         own_mask: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
-        use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
-        let (b, nq, h_all) = hidden.dims3()?;
-        let (heads, hd) = (self.heads, self.head_size);
+        let (b, nq, _) = hidden.dims3()?;
         let qkv = match &self.fused_qkv {
-            Some(f) => f.forward(hidden)?.contiguous()?,
+            Some(f) => f.forward(hidden)?,
             None => Tensor::cat(
                 &[
                     self.query.forward(hidden)?,
@@ -225,52 +223,16 @@ impl AttentionBlock {
                     self.value.forward(hidden)?,
                 ],
                 2,
-            )?
-            .contiguous()?,
+            )?,
         };
-        // Keys `[B, heads, hd, Q]`, values `[B, heads, Q, hd]`.
-        let keys_t = qkv
-            .narrow(2, h_all, h_all)?
-            .reshape((b, nq, heads, hd))?
-            .permute((0, 2, 3, 1))?
-            .contiguous()?;
-        let values = qkv
-            .narrow(2, 2 * h_all, h_all)?
-            .reshape((b, nq, heads, hd))?
-            .transpose(1, 2)?
-            .contiguous()?;
-        let om = own_mask.contiguous()?;
-        let shapes = CrossShapes {
-            batch: b,
-            queries: nq,
-            language: nq,
-            heads,
-            head_size: hd,
-            own_keys: false,
-        };
-        let (ctx, scores) = {
-            let (gq, lq) = qkv.storage_and_layout();
-            let (gk, lk) = keys_t.storage_and_layout();
-            let (gv, lv) = values.storage_and_layout();
-            let (gom, lom) = om.storage_and_layout();
-            let (ks, vs) = (f32_slice(&gk, lk)?, f32_slice(&gv, lv)?);
-            let per = h_all * nq;
-            let inputs = CrossInputs {
-                q: f32_slice(&gq, lq)?,
-                k: &[],
-                v: &[],
-                own_stride: 3 * h_all,
-                keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
-                values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
-                language_len: vec![nq; b],
-                language_mask: f32_slice(&gom, lom)?,
-                own_mask: &[],
-            };
-            cross_attention(&inputs, shapes, self.scale() as f32)?
-        };
-        let dev = hidden.device();
-        let context = Tensor::from_vec(ctx, (b, nq, h_all), dev)?;
-        let scores = Tensor::from_vec(scores, (b, self.heads, 1, nq), dev)?;
+        let mask = own_mask.reshape((b, nq))?;
+        let (context, scores) = crate::bert::fused_self_attention(
+            &qkv,
+            &mask,
+            self.heads,
+            self.head_size,
+            self.scale() as f32,
+        )?;
         Ok((self.finish(&context, hidden, Mode::INFERENCE)?, scores))
     }
 }
