@@ -169,8 +169,19 @@ pub struct TrainConfig {
     pub model_dropout: bool,
     /// Seed of episode order, feature dropout, sampling and initialisation.
     pub seed: u64,
-    /// Share of the training episodes used (the data-scarcity ablation), taken by path.
+    /// Share of the training episodes used (the data-scarcity ablation), taken by path; of
+    /// the first of `train_files` only.
     pub train_fraction: f64,
+    /// The R2R files trained on, by split name (`R2R_<name>.json` of the data folder): the
+    /// first is the main training file, the others (e.g. `train_aug`) are pooled as
+    /// augmented data and mixed in at `aug_ratio`.
+    #[serde(default = "default_train_files")]
+    pub train_files: Vec<String>,
+    /// Share of every batch drawn from the augmented files (the files after the first):
+    /// `round(batch_size * aug_ratio)` episodes of each batch, the rest from the first file.
+    /// Ignored with a single training file.
+    #[serde(default = "default_aug_ratio")]
+    pub aug_ratio: f64,
     /// Discount factor of the RL returns.
     pub gamma: f64,
     /// GAE lambda.
@@ -190,6 +201,14 @@ pub struct TrainConfig {
     pub eval_every: usize,
     /// Evaluate on at most this many episodes per split during training (0: all).
     pub eval_episodes: usize,
+}
+
+fn default_train_files() -> Vec<String> {
+    vec!["train".to_string()]
+}
+
+fn default_aug_ratio() -> f64 {
+    0.5
 }
 
 impl Default for TrainConfig {
@@ -213,6 +232,8 @@ impl Default for TrainConfig {
             model_dropout: false,
             seed: 0,
             train_fraction: 1.0,
+            train_files: default_train_files(),
+            aug_ratio: default_aug_ratio(),
             gamma: 0.9,
             gae_lambda: 0.95,
             ppo_clip: 0.2,
@@ -266,6 +287,23 @@ impl TrainConfig {
                 self.train_fraction
             ));
         }
+        if self.train_files.is_empty() || self.train_files.iter().any(|f| f.trim().is_empty()) {
+            return bad(format!(
+                "train-files: expected split names such as train,train_aug, got {:?}",
+                self.train_files
+            ));
+        }
+        for (i, f) in self.train_files.iter().enumerate() {
+            if self.train_files[..i].contains(f) {
+                return bad(format!("train-files: {f:?} is named twice"));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.aug_ratio) {
+            return bad(format!(
+                "aug-ratio: expected a share in [0, 1], got {}",
+                self.aug_ratio
+            ));
+        }
         for (name, v) in [("gamma", self.gamma), ("gae-lambda", self.gae_lambda)] {
             if !(0.0..=1.0).contains(&v) {
                 return bad(format!("{name}: expected a number in [0, 1], got {v}"));
@@ -294,6 +332,18 @@ impl TrainConfig {
         Ok(())
     }
 
+    /// How many episodes of each batch come from the main training file and how many from the
+    /// augmented files: `(batch_size - a, a)` with `a = round(batch_size * aug_ratio)` when
+    /// there are augmented files, else `(batch_size, 0)`.
+    pub fn batch_split(&self) -> (usize, usize) {
+        if self.train_files.len() < 2 {
+            return (self.batch_size, 0);
+        }
+        let aug = ((self.batch_size as f64) * self.aug_ratio).round() as usize;
+        let aug = aug.min(self.batch_size);
+        (self.batch_size - aug, aug)
+    }
+
     /// The learning rate at an iteration (0-based): linear warm-up, then the schedule down to
     /// 10% of the peak at the last iteration.
     pub fn learning_rate_at(&self, iteration: usize) -> f64 {
@@ -317,6 +367,34 @@ impl TrainConfig {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn batches_split_by_the_aug_ratio() {
+        let files = |f: &[&str]| f.iter().map(|s| s.to_string()).collect::<Vec<_>>();
+        let cfg = |batch_size, f: &[&str], aug_ratio| TrainConfig {
+            batch_size,
+            train_files: files(f),
+            aug_ratio,
+            ..TrainConfig::default()
+        };
+        assert_eq!(cfg(8, &["train"], 0.5).batch_split(), (8, 0));
+        assert_eq!(cfg(8, &["train", "train_aug"], 0.5).batch_split(), (4, 4));
+        assert_eq!(cfg(8, &["train", "train_aug"], 0.0).batch_split(), (8, 0));
+        assert_eq!(cfg(8, &["train", "train_aug"], 1.0).batch_split(), (0, 8));
+        assert_eq!(
+            cfg(32, &["train", "train_aug"], 0.75).batch_split(),
+            (8, 24)
+        );
+        // 7 * 0.5 = 3.5 rounds away from zero
+        assert_eq!(cfg(7, &["train", "train_aug"], 0.5).batch_split(), (3, 4));
+        // serde default for a training.json written before the fields existed
+        let mut v = serde_json::to_value(TrainConfig::default()).unwrap();
+        let m = v.as_object_mut().unwrap();
+        m.remove("train_files");
+        m.remove("aug_ratio");
+        let back: TrainConfig = serde_json::from_value(v).unwrap();
+        assert_eq!(back, TrainConfig::default());
+    }
 
     #[test]
     fn schedule_warms_up_then_decays_to_a_tenth() {
@@ -361,6 +439,19 @@ mod tests {
         };
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("env-shift"), "{e}");
+        for (files, ratio, field) in [
+            (vec![], 0.5, "train-files"),
+            (vec!["train", "train"], 0.5, "train-files"),
+            (vec!["train", "train_aug"], 1.5, "aug-ratio"),
+        ] {
+            let cfg = TrainConfig {
+                train_files: files.into_iter().map(String::from).collect(),
+                aug_ratio: ratio,
+                ..TrainConfig::default()
+            };
+            let e = cfg.validate().unwrap_err().to_string();
+            assert!(e.contains(field), "{e}");
+        }
         assert!("il+rl".parse::<TrainMode>().unwrap() == TrainMode::IlRl);
         assert!("xx".parse::<TrainMode>().is_err());
     }

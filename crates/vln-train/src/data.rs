@@ -8,6 +8,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use vln_env::benchmark::{self, BenchmarkConfig, BenchmarkSummary, Split};
 use vln_env::{load_r2r, Connectivity, Episode, FeatureSource, FeatureStore, ScanGraph};
+
 use vln_model::InstructionTokenizer;
 
 use crate::error::{Result, TrainError};
@@ -111,6 +112,42 @@ impl Dataset {
     /// Loads a data source, tokenizing with `tokenizer`. `train` must exist; the validation
     /// splits are optional.
     pub fn load(source: &DataSource, tokenizer: &InstructionTokenizer) -> Result<Self> {
+        Self::load_with_files(source, tokenizer, &[])
+    }
+
+    /// [`Self::load`], and also the R2R files `R2R_<name>.json[.gz]` of the data folder for
+    /// every name in `files` that is not a standard split (e.g. `train_aug`, the benchmark's
+    /// augmented training paths); a named file that is missing is an error.
+    pub fn load_with_files(
+        source: &DataSource,
+        tokenizer: &InstructionTokenizer,
+        files: &[String],
+    ) -> Result<Self> {
+        let extra = |dir: &Path,
+                     connectivity: &Connectivity,
+                     splits: &mut BTreeMap<String, Vec<Episode>>|
+         -> Result<()> {
+            for name in files {
+                if splits.contains_key(name) {
+                    continue;
+                }
+                let path = dir.join(format!("R2R_{name}.json"));
+                let gz = dir.join(format!("R2R_{name}.json.gz"));
+                if !(path.is_file() || gz.is_file()) {
+                    return Err(TrainError::Data(format!(
+                        "{}: no R2R_{name}.json (or .json.gz) for the training file {name:?}{}",
+                        dir.display(),
+                        if name == "train_aug" {
+                            "; `vln-client benchmark generate` writes it (--aug-paths N)"
+                        } else {
+                            ""
+                        }
+                    )));
+                }
+                splits.insert(name.clone(), load_r2r(&path, connectivity)?);
+            }
+            Ok(())
+        };
         match source {
             DataSource::Benchmark { small, dir } => {
                 let config = if *small {
@@ -134,6 +171,7 @@ impl Dataset {
                     let episodes = load_r2r(&benchmark::split_file(&dir, split), &connectivity)?;
                     splits.insert(split.name().to_string(), episodes);
                 }
+                extra(&dir, &connectivity, &mut splits)?;
                 let summary = BenchmarkSummary::read(&dir.join(benchmark::SUMMARY_FILE))?;
                 let memory_ids = summary
                     .memory_instr_ids
@@ -160,6 +198,7 @@ impl Dataset {
                         splits.insert(name.to_string(), load_r2r(&path, &connectivity)?);
                     }
                 }
+                extra(dir, &connectivity, &mut splits)?;
                 if !splits.contains_key("train") {
                     return Err(TrainError::Data(format!(
                         "{}: no R2R_train.json (or .json.gz); expected R2R_<split>.json files \

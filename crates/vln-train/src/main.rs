@@ -245,9 +245,20 @@ struct TrainArgs {
     /// Seed of everything random in the run.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Share of the training paths to use (data-scarcity ablation).
+    /// Share of the training paths to use (data-scarcity ablation); of the first of
+    /// --train-files only.
     #[arg(long, default_value_t = 1.0)]
     train_fraction: f64,
+    /// The R2R files to train on, by name (R2R_<name>.json of the data folder), comma-
+    /// separated: the first is the main training file, the others are pooled as augmented data
+    /// (`train,train_aug`: the benchmark's training split and its augmented paths).
+    #[arg(long, value_delimiter = ',', default_value = "train")]
+    train_files: Vec<String>,
+    /// Share of every batch drawn from the augmented files (those after the first of
+    /// --train-files): round(batch size x ratio) episodes, the rest from the first file; 0.5
+    /// mixes them one to one, as the reference work alternates R2R and augmented batches.
+    #[arg(long, default_value_t = 0.5)]
+    aug_ratio: f64,
     /// RL discount.
     #[arg(long, default_value_t = 0.9)]
     gamma: f64,
@@ -303,7 +314,7 @@ struct EvalArgs {
     /// The model directory.
     #[arg(long, default_value = "models/trained")]
     model: PathBuf,
-    /// The split: val_seen, val_unseen, train, ...
+    /// The split: val_seen, val_unseen, train, train_aug, ...
     #[arg(long, default_value = "val_unseen")]
     split: String,
     /// Write the trajectories in R2R submission format.
@@ -347,6 +358,8 @@ fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
         model_dropout: a.model_dropout,
         seed: a.seed,
         train_fraction: a.train_fraction,
+        train_files: a.train_files.clone(),
+        aug_ratio: a.aug_ratio,
         gamma: a.gamma,
         gae_lambda: a.gae_lambda,
         ppo_clip: a.ppo_clip,
@@ -395,7 +408,7 @@ fn run_train(a: &TrainArgs) -> Result<()> {
     let source = a.data.source()?;
     let tokenizer = tokenizer_for(a)?;
     eprintln!("loading {} ...", source.describe());
-    let data = Dataset::load(&source, &tokenizer)?;
+    let data = Dataset::load_with_files(&source, &tokenizer, &cfg.train_files)?;
     eprintln!(
         "{}: {}",
         data.description,
@@ -405,6 +418,16 @@ fn run_train(a: &TrainArgs) -> Result<()> {
             .collect::<Vec<_>>()
             .join(", ")
     );
+    if cfg.train_files.len() > 1 {
+        let (main, aug) = cfg.batch_split();
+        eprintln!(
+            "training files: {} (batch: {main} of {}, {aug} of {}; --aug-ratio {})",
+            cfg.train_files.join(" + "),
+            cfg.train_files[0],
+            cfg.train_files[1..].join(" + "),
+            cfg.aug_ratio
+        );
+    }
     let base = a.model.apply(ModelConfig::default(), data.features.dim())?;
     let init = match (&a.resume, &a.init_language, &a.init_prevalent) {
         (Some(dir), _, _) => Init::Resume(dir.clone(), a.model.any().then(|| base.clone())),
@@ -479,7 +502,11 @@ fn run_eval(a: &EvalArgs) -> Result<()> {
     let ck = load_checkpoint(&a.model, None)?;
     let navigator = Navigator::load(&a.model)
         .with_context(|| format!("loading the model {}", a.model.display()))?;
-    let data = Dataset::load(&a.data.source()?, &ck.tokenizer)?;
+    let data = Dataset::load_with_files(
+        &a.data.source()?,
+        &ck.tokenizer,
+        std::slice::from_ref(&a.split),
+    )?;
     data.check_feature_dim(ck.config.visual_feature_size)?;
     let ev = evaluate(
         navigator.model(),

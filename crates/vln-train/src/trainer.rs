@@ -249,6 +249,78 @@ pub fn batch_indices(pool: &[usize], batch_size: usize, seed: u64, it: usize) ->
     out
 }
 
+/// The episodes a run trains on: the main training file (the first of `train_files`, cut to
+/// `train_fraction` by path) and the augmented files after it, pooled; each batch takes
+/// [`TrainConfig::batch_split`] episodes of each, in its own seeded per-epoch order.
+pub struct TrainingPools<'a> {
+    main: &'a [EpisodeData],
+    main_pool: Vec<usize>,
+    aug: Vec<&'a EpisodeData>,
+    aug_pool: Vec<usize>,
+    split: (usize, usize),
+}
+
+impl<'a> TrainingPools<'a> {
+    /// The pools of `cfg.train_files` in `data`.
+    pub fn new(data: &'a Dataset, cfg: &TrainConfig) -> Result<Self> {
+        let first = cfg
+            .train_files
+            .first()
+            .ok_or_else(|| TrainError::Config("train-files: no training file".into()))?;
+        let main = data.split(first)?;
+        let main_pool = subset_by_path(main, cfg.train_fraction, cfg.seed);
+        let mut aug = Vec::new();
+        for name in &cfg.train_files[1..] {
+            aug.extend(data.split(name)?.iter());
+        }
+        let (n_main, n_aug) = cfg.batch_split();
+        if n_aug > 0 && aug.is_empty() {
+            return Err(TrainError::Data(format!(
+                "train-files: the augmented files {:?} hold no episodes",
+                &cfg.train_files[1..]
+            )));
+        }
+        if n_main > 0 && main_pool.is_empty() {
+            return Err(TrainError::Data(format!(
+                "train-files: {first:?} holds no episodes"
+            )));
+        }
+        let aug_pool = (0..aug.len()).collect();
+        Ok(TrainingPools {
+            split: (n_main.min(main_pool.len()), n_aug.min(aug.len())),
+            main,
+            main_pool,
+            aug,
+            aug_pool,
+        })
+    }
+
+    /// Episodes of the main file and of the augmented files in every batch.
+    pub fn split(&self) -> (usize, usize) {
+        self.split
+    }
+
+    /// The batch of iteration `it`: the main file's episodes first, then the augmented ones.
+    /// With a single training file it is exactly [`batch_indices`] over the main pool, as
+    /// before augmented files existed.
+    pub fn batch(&self, seed: u64, it: usize) -> Vec<&'a EpisodeData> {
+        let (n_main, n_aug) = self.split;
+        let mut out: Vec<&'a EpisodeData> = batch_indices(&self.main_pool, n_main, seed, it)
+            .into_iter()
+            .map(|i| &self.main[i])
+            .collect();
+        if n_aug > 0 {
+            let aug_seed = mix(seed, 0, 0xa06_f11e);
+            out.extend(
+                batch_indices(&self.aug_pool, n_aug, aug_seed, it)
+                    .into_iter()
+                    .map(|i| self.aug[i]),
+            );
+        }
+        out
+    }
+}
+
 /// A seed for (run seed, counter, purpose).
 pub fn mix(seed: u64, counter: u64, tag: u64) -> u64 {
     let mut z = seed
@@ -401,8 +473,7 @@ pub fn train(
     } = prepared;
     data.check_feature_dim(t.config.visual_feature_size)?;
     std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;
-    let train_eps = data.split("train")?;
-    let pool = subset_by_path(train_eps, cfg.train_fraction, cfg.seed);
+    let pools = TrainingPools::new(data, cfg)?;
     let selection = data.selection_split();
     let vars = t.vars()?;
     let mut opt = AdamW::new(
@@ -468,8 +539,7 @@ pub fn train(
     for it in start_iteration..end {
         let iter_clock = Instant::now();
         let mut rng = ChaCha8Rng::seed_from_u64(mix(cfg.seed, it as u64, 0x7a11));
-        let idx = batch_indices(&pool, cfg.batch_size.min(pool.len()), cfg.seed, it);
-        let batch: Vec<&EpisodeData> = idx.iter().map(|&i| &train_eps[i]).collect();
+        let batch: Vec<&EpisodeData> = pools.batch(cfg.seed, it);
         let lr = cfg.learning_rate_at(it);
         opt.set_learning_rate(lr);
         let driver_il = match cfg.il_feedback {

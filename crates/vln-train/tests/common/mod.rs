@@ -48,6 +48,23 @@ pub fn small_world() -> &'static Dataset {
     })
 }
 
+/// The small benchmark world with its augmented training file `train_aug`, loaded once.
+pub fn small_world_with_aug() -> &'static Dataset {
+    static DATA: OnceLock<Dataset> = OnceLock::new();
+    DATA.get_or_init(|| {
+        let tok = default_tokenizer(80).expect("bundled vocabulary");
+        Dataset::load_with_files(
+            &DataSource::Benchmark {
+                small: true,
+                dir: None,
+            },
+            &tok,
+            &["train".to_string(), "train_aug".to_string()],
+        )
+        .expect("small benchmark world with train_aug")
+    })
+}
+
 /// A short imitation run.
 pub fn quick_config(iterations: usize) -> TrainConfig {
     TrainConfig {
