@@ -397,36 +397,66 @@ impl Naive<'_> {
         };
         let lang_scores = mean(1..1 + nl);
         let logits = mean(1 + nl..1 + nl + nc);
-        let lang_att = softmax(&lang_scores);
-        let vis_att = softmax(&logits);
-        let h = cfg.hidden_size;
-        let att_lang: Vec<f64> = (0..h)
-            .map(|j| (0..nl).map(|i| lang_att[i] * lang[i][j]).sum())
-            .collect();
-        let att_vis: Vec<f64> = (0..h)
-            .map(|j| (0..nc).map(|i| vis_att[i] * cand_emb[i][j]).sum())
-            .collect();
-        let prod: Vec<f64> = att_lang.iter().zip(&att_vis).map(|(a, b)| a * b).collect();
-        let vis_lang = self.w.layer_norm("vis_lang_LayerNorm", &prod, eps);
         let pooled: Vec<f64> = self
             .w
             .linear("pooler.dense", &seq[0])
             .into_iter()
             .map(f64::tanh)
             .collect();
-        let mut cat = pooled;
-        cat.extend(vis_lang);
-        let s_prime = self
-            .w
-            .layer_norm("state_LayerNorm", &self.w.linear("state_proj", &cat), eps);
+        let tail = StepTail {
+            language: lang,
+            language_scores: lang_scores,
+            candidates: &cand_emb,
+            logits,
+            pooled,
+        };
+        tail.finish(self.w, cfg, state, s0)
+    }
+}
+
+/// What both naive models' steps end with: the state row's head-mean scores over the language
+/// rows and the candidates, the rows they weight, and the pooled state output.
+pub struct StepTail<'a> {
+    pub language: &'a [Vec<f64>],
+    pub language_scores: Vec<f64>,
+    pub candidates: &'a [Vec<f64>],
+    pub logits: Vec<f64>,
+    pub pooled: Vec<f64>,
+}
+
+impl StepTail<'_> {
+    /// The direct state `LayerNorm(W_s [pooled ; LayerNorm(att_lang * att_vis)])`, the state
+    /// update and the probabilities.
+    pub fn finish(
+        self,
+        w: &NaiveWeights,
+        cfg: &ModelConfig,
+        state: &[f64],
+        s0: &[f64],
+    ) -> NaiveStep {
+        let eps = cfg.layer_norm_eps;
+        let lang_att = softmax(&self.language_scores);
+        let vis_att = softmax(&self.logits);
+        let h = cfg.hidden_size;
+        let weighted = |rows: &[Vec<f64>], p: &[f64]| -> Vec<f64> {
+            (0..h)
+                .map(|j| rows.iter().zip(p).map(|(r, p)| p * r[j]).sum())
+                .collect()
+        };
+        let att_lang = weighted(self.language, &lang_att);
+        let att_vis = weighted(self.candidates, &vis_att);
+        let prod: Vec<f64> = att_lang.iter().zip(&att_vis).map(|(a, b)| a * b).collect();
+        let mut cat = self.pooled;
+        cat.extend(w.layer_norm("vis_lang_LayerNorm", &prod, eps));
+        let s_prime = w.layer_norm("state_LayerNorm", &w.linear("state_proj", &cat), eps);
         let new_state = match cfg.state_update {
             StateUpdate::Direct => s_prime,
             StateUpdate::None => s0.to_vec(),
-            StateUpdate::Gru => gru_reference(self.w, "state_gru", &s_prime, state),
+            StateUpdate::Gru => gru_reference(w, "state_gru", &s_prime, state),
         };
         NaiveStep {
-            probabilities: softmax(&logits),
-            logits,
+            probabilities: softmax(&self.logits),
+            logits: self.logits,
             state: new_state,
             language_attention: lang_att,
         }

@@ -2,8 +2,8 @@
 //! loops from upstream's description, independent of the model crate: every attention is
 //! recomputed from the raw weights (no cache, no batching, no fused kernels).
 
-use super::{angle, gelu, gru_reference, softmax, NaiveCandidate, NaiveStep, NaiveWeights};
-use vln_model::{ModelConfig, StateUpdate};
+use super::{angle, gelu, softmax, NaiveCandidate, NaiveStep, NaiveWeights, StepTail};
+use vln_model::ModelConfig;
 
 /// Scores `[query][head][key]` of one attention.
 pub type Scores = Vec<Vec<Vec<f64>>>;
@@ -200,33 +200,13 @@ impl NaiveTwoStream<'_> {
                 .map(|k| rows.iter().map(|h| h[k]).sum::<f64>() / heads)
                 .collect()
         };
-        let language = head_mean(&lang_scores[0], 0..lang.len());
-        let logits = head_mean(&own_scores[0], 1..1 + vis.len());
-        let lang_att = softmax(&language);
-        let vis_att = softmax(&logits);
-        let h = cfg.hidden_size;
-        let att_lang: Vec<f64> = (0..h)
-            .map(|j| (0..lang.len()).map(|i| lang_att[i] * lang[i][j]).sum())
-            .collect();
-        let att_vis: Vec<f64> = (0..h)
-            .map(|j| (0..vis.len()).map(|i| vis_att[i] * vis[i][j]).sum())
-            .collect();
-        let prod: Vec<f64> = att_lang.iter().zip(&att_vis).map(|(a, b)| a * b).collect();
-        let mut cat = self.pooler(&own[0]);
-        cat.extend(self.w.layer_norm("vis_lang_LayerNorm", &prod, eps));
-        let s_prime = self
-            .w
-            .layer_norm("state_LayerNorm", &self.w.linear("state_proj", &cat), eps);
-        let new_state = match cfg.state_update {
-            StateUpdate::Direct => s_prime,
-            StateUpdate::None => s0.to_vec(),
-            StateUpdate::Gru => gru_reference(self.w, "state_gru", &s_prime, state),
+        let tail = StepTail {
+            language: lang,
+            language_scores: head_mean(&lang_scores[0], 0..lang.len()),
+            candidates: &vis,
+            logits: head_mean(&own_scores[0], 1..1 + vis.len()),
+            pooled: self.pooler(&own[0]),
         };
-        NaiveStep {
-            probabilities: softmax(&logits),
-            logits,
-            state: new_state,
-            language_attention: lang_att,
-        }
+        tail.finish(self.w, cfg, state, s0)
     }
 }
