@@ -343,54 +343,19 @@ impl BertLayer {
         parts: &[&LayerKv],
         language_mask: &Tensor,
     ) -> Result<CrossLayerOutput> {
-        use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
-        let (b, nq, h_all) = hidden.dims3()?;
+        let (_, nq, _) = hidden.dims3()?;
         let nt = language_mask.dim(D::Minus1)?;
         // Queries, keys and values as column blocks of one [B, Q, 3H] tensor.
         let qkv = self.qkv_rows(hidden)?;
-        let kts = parts
-            .iter()
-            .map(|p| p.keys_t.contiguous())
-            .collect::<Result<Vec<_>>>()?;
-        let vls = parts
-            .iter()
-            .map(|p| p.values.contiguous())
-            .collect::<Result<Vec<_>>>()?;
-        let lm = language_mask.contiguous()?;
-        let om = own_mask.contiguous()?;
-        let shapes = CrossShapes {
-            batch: b,
-            queries: nq,
-            language: nt,
-            heads: self.heads,
-            head_size: self.head_size,
-            own_keys: true,
-        };
-        let scale = self.scale() as f32;
-        let (ctx, scores) = {
-            let (gq, lq) = qkv.storage_and_layout();
-            let (glm, llm) = lm.storage_and_layout();
-            let (gom, lom) = om.storage_and_layout();
-            let kt_guards: Vec<_> = kts.iter().map(|t| t.storage_and_layout()).collect();
-            let vl_guards: Vec<_> = vls.iter().map(|t| t.storage_and_layout()).collect();
-            let (keys_t, values, lens) = episode_slices(&kts, &kt_guards, &vl_guards, h_all)?;
-            let rows = f32_slice(&gq, lq)?;
-            let inputs = CrossInputs {
-                q: rows,
-                k: &rows[h_all.min(rows.len())..],
-                v: &rows[(2 * h_all).min(rows.len())..],
-                own_stride: 3 * h_all,
-                keys_t,
-                values,
-                language_len: lens,
-                language_mask: f32_slice(&glm, llm)?,
-                own_mask: f32_slice(&gom, lom)?,
-            };
-            cross_attention(&inputs, shapes, scale)?
-        };
-        let dev = hidden.device();
-        let context = Tensor::from_vec(ctx, (b, nq, h_all), dev)?;
-        let scores = Tensor::from_vec(scores, (b, self.heads, 1, nt + nq), dev)?;
+        let (context, scores) = fused_cached_attention(
+            &qkv,
+            Some(own_mask),
+            parts,
+            language_mask,
+            self.heads,
+            self.head_size,
+            self.scale() as f32,
+        )?;
         let hidden = self.finish(&context, hidden, Mode::INFERENCE)?;
         Ok(CrossLayerOutput {
             hidden,
@@ -398,6 +363,81 @@ impl BertLayer {
             scores_own: scores.narrow(3, nt, nq)?,
         })
     }
+}
+
+/// Attention of the rows over each episode's cached language keys/values, read in place
+/// (`parts` in batch order, each `[b_i, heads, head_size, T_i]` / `[b_i, heads, T_i,
+/// head_size]`; additive `language_mask` `[B, 1, 1, T']`), on the fused kernel. `rows` is
+/// `[B, Q, H]` queries, or with `own_mask` (additive `[B, 1, 1, Q]`) `[B, Q, 3H]` queries, keys
+/// and values whose own keys are attended to as well (one softmax). Returns the context
+/// `[B, Q, H]` and the state row's scores `[B, heads, 1, T' (+ Q)]`.
+pub(crate) fn fused_cached_attention(
+    rows: &Tensor,
+    own_mask: Option<&Tensor>,
+    parts: &[&LayerKv],
+    language_mask: &Tensor,
+    heads: usize,
+    head_size: usize,
+    scale: f32,
+) -> Result<(Tensor, Tensor)> {
+    use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
+    let (b, nq, width) = rows.dims3()?;
+    let h_all = heads * head_size;
+    let nt = language_mask.dim(D::Minus1)?;
+    let rows = rows.contiguous()?;
+    let kts = parts
+        .iter()
+        .map(|p| p.keys_t.contiguous())
+        .collect::<Result<Vec<_>>>()?;
+    let vls = parts
+        .iter()
+        .map(|p| p.values.contiguous())
+        .collect::<Result<Vec<_>>>()?;
+    let lm = language_mask.contiguous()?;
+    let om = match own_mask {
+        Some(m) => m.contiguous()?,
+        None => Tensor::zeros(0, DType::F32, rows.device())?,
+    };
+    let shapes = CrossShapes {
+        batch: b,
+        queries: nq,
+        language: nt,
+        heads,
+        head_size,
+        own_keys: own_mask.is_some(),
+    };
+    let (ctx, scores) = {
+        let (gq, lq) = rows.storage_and_layout();
+        let (glm, llm) = lm.storage_and_layout();
+        let (gom, lom) = om.storage_and_layout();
+        let kt_guards: Vec<_> = kts.iter().map(|t| t.storage_and_layout()).collect();
+        let vl_guards: Vec<_> = vls.iter().map(|t| t.storage_and_layout()).collect();
+        let (keys_t, values, lens) = episode_slices(&kts, &kt_guards, &vl_guards, h_all)?;
+        let q = f32_slice(&gq, lq)?;
+        let (k, v): (&[f32], &[f32]) = if own_mask.is_some() {
+            (&q[h_all.min(q.len())..], &q[(2 * h_all).min(q.len())..])
+        } else {
+            (&[], &[])
+        };
+        let inputs = CrossInputs {
+            q,
+            k,
+            v,
+            own_stride: width,
+            keys_t,
+            values,
+            language_len: lens,
+            language_mask: f32_slice(&glm, llm)?,
+            own_mask: f32_slice(&gom, lom)?,
+        };
+        cross_attention(&inputs, shapes, scale)?
+    };
+    let dev = rows.device();
+    let own = if own_mask.is_some() { nq } else { 0 };
+    Ok((
+        Tensor::from_vec(ctx, (b, nq, h_all), dev)?,
+        Tensor::from_vec(scores, (b, heads, 1, nt + own), dev)?,
+    ))
 }
 
 /// BERT pooler: `tanh(W x + b)` (`pooler.dense`).

@@ -12,12 +12,10 @@
 //! The language rows never change. The unused language branch of upstream's layers
 //! (`lang_self_att`, `lang_inter`, `lang_output`) has no weights here.
 
-use candle_core::{Result, Tensor, D};
+use candle_core::{Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::bert::{
-    episode_slices, merge_heads, project_kv, split_heads, CrossLayerOutput, LayerKv,
-};
+use crate::bert::{merge_heads, project_kv, split_heads, CrossLayerOutput, LayerKv};
 use crate::config::ModelConfig;
 use crate::kernels::PackedPrecision;
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode};
@@ -157,49 +155,16 @@ impl AttentionBlock {
         parts: &[&LayerKv],
         language_mask: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
-        use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
-        let (b, nq, h_all) = hidden.dims3()?;
-        let nt = language_mask.dim(D::Minus1)?;
-        let q = self.query.forward(hidden)?.contiguous()?;
-        let kts = parts
-            .iter()
-            .map(|p| p.keys_t.contiguous())
-            .collect::<Result<Vec<_>>>()?;
-        let vls = parts
-            .iter()
-            .map(|p| p.values.contiguous())
-            .collect::<Result<Vec<_>>>()?;
-        let lm = language_mask.contiguous()?;
-        let shapes = CrossShapes {
-            batch: b,
-            queries: nq,
-            language: nt,
-            heads: self.heads,
-            head_size: self.head_size,
-            own_keys: false,
-        };
-        let (ctx, scores) = {
-            let (gq, lq) = q.storage_and_layout();
-            let (glm, llm) = lm.storage_and_layout();
-            let kt_guards: Vec<_> = kts.iter().map(|t| t.storage_and_layout()).collect();
-            let vl_guards: Vec<_> = vls.iter().map(|t| t.storage_and_layout()).collect();
-            let (keys_t, values, lens) = episode_slices(&kts, &kt_guards, &vl_guards, h_all)?;
-            let inputs = CrossInputs {
-                q: f32_slice(&gq, lq)?,
-                k: &[],
-                v: &[],
-                own_stride: h_all,
-                keys_t,
-                values,
-                language_len: lens,
-                language_mask: f32_slice(&glm, llm)?,
-                own_mask: &[],
-            };
-            cross_attention(&inputs, shapes, self.scale() as f32)?
-        };
-        let dev = hidden.device();
-        let context = Tensor::from_vec(ctx, (b, nq, h_all), dev)?;
-        let scores = Tensor::from_vec(scores, (b, self.heads, 1, nt), dev)?;
+        let q = self.query.forward(hidden)?;
+        let (context, scores) = crate::bert::fused_cached_attention(
+            &q,
+            None,
+            parts,
+            language_mask,
+            self.heads,
+            self.head_size,
+            self.scale() as f32,
+        )?;
         Ok((self.finish(&context, hidden, Mode::INFERENCE)?, scores))
     }
 
