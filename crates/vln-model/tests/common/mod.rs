@@ -182,6 +182,76 @@ impl NaiveWeights {
     }
 }
 
+impl NaiveWeights {
+    /// A BERT attention block: queries from `queries` (`{proj}.query`), keys and values from
+    /// `context` (`{proj}.key`, `{proj}.value`), then `{out}.dense`, the residual (the query
+    /// row) and `{out}.LayerNorm`; `mask` is added to each key's score. Also returns the scores
+    /// `[query][head][key]` (scaled, mask added, before softmax).
+    pub fn attention_block(
+        &self,
+        cfg: &ModelConfig,
+        proj: &str,
+        out: &str,
+        queries: &[Vec<f64>],
+        context: &[Vec<f64>],
+        mask: &[f64],
+    ) -> (Vec<Vec<f64>>, Vec<Vec<Vec<f64>>>) {
+        let heads = cfg.num_attention_heads;
+        let hs = cfg.head_size();
+        let k: Vec<Vec<f64>> = context
+            .iter()
+            .map(|x| self.linear(&format!("{proj}.key"), x))
+            .collect();
+        let v: Vec<Vec<f64>> = context
+            .iter()
+            .map(|x| self.linear(&format!("{proj}.value"), x))
+            .collect();
+        let mut outs = Vec::new();
+        let mut all = Vec::new();
+        for x in queries {
+            let q = self.linear(&format!("{proj}.query"), x);
+            let mut ctx = vec![0.0; heads * hs];
+            let mut per_head = Vec::new();
+            for h in 0..heads {
+                let scores: Vec<f64> = k
+                    .iter()
+                    .zip(mask)
+                    .map(|(kr, m)| {
+                        (0..hs).map(|j| q[h * hs + j] * kr[h * hs + j]).sum::<f64>()
+                            / (hs as f64).sqrt()
+                            + m
+                    })
+                    .collect();
+                let p = softmax(&scores);
+                for (kj, pv) in p.iter().enumerate() {
+                    for j in 0..hs {
+                        ctx[h * hs + j] += pv * v[kj][h * hs + j];
+                    }
+                }
+                per_head.push(scores);
+            }
+            all.push(per_head);
+            let a = self.linear(&format!("{out}.dense"), &ctx);
+            let a: Vec<f64> = a.iter().zip(x).map(|(p, r)| p + r).collect();
+            outs.push(self.layer_norm(&format!("{out}.LayerNorm"), &a, cfg.layer_norm_eps));
+        }
+        (outs, all)
+    }
+
+    /// BERT's feed-forward block (`{inter}.dense`, exact GELU, `{out}.dense`), residual and
+    /// `{out}.LayerNorm`.
+    pub fn feed_forward(&self, cfg: &ModelConfig, inter: &str, out: &str, x: &[f64]) -> Vec<f64> {
+        let i: Vec<f64> = self
+            .linear(&format!("{inter}.dense"), x)
+            .into_iter()
+            .map(gelu)
+            .collect();
+        let o = self.linear(&format!("{out}.dense"), &i);
+        let o: Vec<f64> = o.iter().zip(x).map(|(a, b)| a + b).collect();
+        self.layer_norm(&format!("{out}.LayerNorm"), &o, cfg.layer_norm_eps)
+    }
+}
+
 /// erf in f64: Taylor series below 3, asymptotic erfc expansion above.
 pub fn erf(x: f64) -> f64 {
     let a = x.abs();
@@ -251,61 +321,27 @@ impl Naive<'_> {
         query_rows: &[usize],
     ) -> (Vec<Vec<f64>>, Vec<Vec<Vec<f64>>>) {
         let p = format!("encoder.layer.{l}");
-        let heads = self.cfg.num_attention_heads;
-        let hs = self.cfg.head_size();
-        let q: Vec<Vec<f64>> = query_rows
+        let queries: Vec<Vec<f64>> = query_rows.iter().map(|&r| seq[r].clone()).collect();
+        let (a, scores) = self.w.attention_block(
+            self.cfg,
+            &format!("{p}.attention.self"),
+            &format!("{p}.attention.output"),
+            &queries,
+            seq,
+            &vec![0.0; seq.len()],
+        );
+        let out = a
             .iter()
-            .map(|&r| self.w.linear(&format!("{p}.attention.self.query"), &seq[r]))
+            .map(|x| {
+                self.w.feed_forward(
+                    self.cfg,
+                    &format!("{p}.intermediate"),
+                    &format!("{p}.output"),
+                    x,
+                )
+            })
             .collect();
-        let k: Vec<Vec<f64>> = seq
-            .iter()
-            .map(|x| self.w.linear(&format!("{p}.attention.self.key"), x))
-            .collect();
-        let v: Vec<Vec<f64>> = seq
-            .iter()
-            .map(|x| self.w.linear(&format!("{p}.attention.self.value"), x))
-            .collect();
-        let mut out = Vec::new();
-        let mut all_scores = Vec::new(); // [query][head][key]
-        for (qi, &r) in query_rows.iter().enumerate() {
-            let mut ctx = vec![0.0; heads * hs];
-            let mut head_scores = Vec::new();
-            for h in 0..heads {
-                let scores: Vec<f64> = k
-                    .iter()
-                    .map(|kr| {
-                        (0..hs)
-                            .map(|j| q[qi][h * hs + j] * kr[h * hs + j])
-                            .sum::<f64>()
-                            / (hs as f64).sqrt()
-                    })
-                    .collect();
-                let pr = softmax(&scores);
-                for (kj, pv) in pr.iter().enumerate() {
-                    for j in 0..hs {
-                        ctx[h * hs + j] += pv * v[kj][h * hs + j];
-                    }
-                }
-                head_scores.push(scores);
-            }
-            all_scores.push(head_scores);
-            let eps = self.cfg.layer_norm_eps;
-            let a = self.w.linear(&format!("{p}.attention.output.dense"), &ctx);
-            let a: Vec<f64> = a.iter().zip(&seq[r]).map(|(x, y)| x + y).collect();
-            let a = self
-                .w
-                .layer_norm(&format!("{p}.attention.output.LayerNorm"), &a, eps);
-            let i: Vec<f64> = self
-                .w
-                .linear(&format!("{p}.intermediate.dense"), &a)
-                .into_iter()
-                .map(gelu)
-                .collect();
-            let o = self.w.linear(&format!("{p}.output.dense"), &i);
-            let o: Vec<f64> = o.iter().zip(&a).map(|(x, y)| x + y).collect();
-            out.push(self.w.layer_norm(&format!("{p}.output.LayerNorm"), &o, eps));
-        }
-        (out, all_scores)
+        (out, scores)
     }
 
     /// Language pass: X (all rows, [CLS] first).

@@ -2,7 +2,7 @@
 //! loops from upstream's description, independent of the model crate: every attention is
 //! recomputed from the raw weights (no cache, no batching, no fused kernels).
 
-use super::{angle, gelu, softmax, NaiveCandidate, NaiveStep, NaiveWeights, StepTail};
+use super::{angle, NaiveCandidate, NaiveStep, NaiveWeights, StepTail};
 use vln_model::ModelConfig;
 
 /// Scores `[query][head][key]` of one attention.
@@ -14,9 +14,6 @@ pub struct NaiveTwoStream<'a> {
 }
 
 impl NaiveTwoStream<'_> {
-    /// A BERT attention block: queries from `queries` (projections `{proj}.query`), keys and
-    /// values from `context` (`{proj}.key`, `{proj}.value`), then `{out}.dense`, the residual
-    /// (the queries) and `{out}.LayerNorm`. `mask` is added to each key's score.
     fn attention(
         &self,
         proj: &str,
@@ -25,63 +22,12 @@ impl NaiveTwoStream<'_> {
         context: &[Vec<f64>],
         mask: &[f64],
     ) -> (Vec<Vec<f64>>, Scores) {
-        let heads = self.cfg.num_attention_heads;
-        let hs = self.cfg.head_size();
-        let k: Vec<Vec<f64>> = context
-            .iter()
-            .map(|x| self.w.linear(&format!("{proj}.key"), x))
-            .collect();
-        let v: Vec<Vec<f64>> = context
-            .iter()
-            .map(|x| self.w.linear(&format!("{proj}.value"), x))
-            .collect();
-        let mut outs = Vec::new();
-        let mut all = Vec::new();
-        for x in queries {
-            let q = self.w.linear(&format!("{proj}.query"), x);
-            let mut ctx = vec![0.0; heads * hs];
-            let mut per_head = Vec::new();
-            for h in 0..heads {
-                let scores: Vec<f64> = k
-                    .iter()
-                    .zip(mask)
-                    .map(|(kr, m)| {
-                        (0..hs).map(|j| q[h * hs + j] * kr[h * hs + j]).sum::<f64>()
-                            / (hs as f64).sqrt()
-                            + m
-                    })
-                    .collect();
-                let p = softmax(&scores);
-                for (kj, pv) in p.iter().enumerate() {
-                    for j in 0..hs {
-                        ctx[h * hs + j] += pv * v[kj][h * hs + j];
-                    }
-                }
-                per_head.push(scores);
-            }
-            all.push(per_head);
-            let a = self.w.linear(&format!("{out}.dense"), &ctx);
-            let a: Vec<f64> = a.iter().zip(x).map(|(p, r)| p + r).collect();
-            outs.push(
-                self.w
-                    .layer_norm(&format!("{out}.LayerNorm"), &a, self.cfg.layer_norm_eps),
-            );
-        }
-        (outs, all)
+        self.w
+            .attention_block(self.cfg, proj, out, queries, context, mask)
     }
 
-    /// BERT's feed-forward block with residual and LayerNorm.
     fn feed_forward(&self, inter: &str, out: &str, x: &[f64]) -> Vec<f64> {
-        let i: Vec<f64> = self
-            .w
-            .linear(&format!("{inter}.dense"), x)
-            .into_iter()
-            .map(gelu)
-            .collect();
-        let o = self.w.linear(&format!("{out}.dense"), &i);
-        let o: Vec<f64> = o.iter().zip(x).map(|(a, b)| a + b).collect();
-        self.w
-            .layer_norm(&format!("{out}.LayerNorm"), &o, self.cfg.layer_norm_eps)
+        self.w.feed_forward(self.cfg, inter, out, x)
     }
 
     /// Language pass: X (all rows, `[CLS]` first) and s_0 = pooler(X[0]).
