@@ -20,6 +20,15 @@ use crate::config::ModelConfig;
 use crate::kernels::PackedPrecision;
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode};
 
+/// Which stacked product an [`AttentionBlock`] packs for inference.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Fuse {
+    /// Query, key and value in one product (the self-attention over the own rows).
+    QueryKeyValue,
+    /// Key and value in one product (the language cache of the cross-attention).
+    KeyValue,
+}
+
 /// A BERT attention block: query/key/value projections, then `output.dense`, residual and
 /// `output.LayerNorm`. Used as upstream's `BertXAttention` (projections under `att.`) for the
 /// language cross-attention and as `BertAttention` (projections under `self.`) for the
@@ -63,11 +72,13 @@ impl AttentionBlock {
     }
 
     /// Packs the products for the inference kernel: query and key (the attention scores) at
-    /// `scores`, value and output at `precision`.
+    /// `scores`, value and output at `precision`; where the two agree, also the stacked
+    /// product that `fuse` names (only that one: each block uses one of them).
     pub fn pack_for_inference(
         &mut self,
         precision: PackedPrecision,
         scores: PackedPrecision,
+        fuse: Fuse,
     ) -> Result<()> {
         self.query.pack_for_inference_with(scores)?;
         self.key.pack_for_inference_with(scores)?;
@@ -76,12 +87,17 @@ impl AttentionBlock {
         self.fused_qkv = None;
         self.fused_kv = None;
         if precision == scores && self.value.is_packed() {
-            let mut qkv = Linear::stacked(&[&self.query, &self.key, &self.value])?;
-            qkv.pack_for_inference_with(precision)?;
-            self.fused_qkv = qkv.is_packed().then_some(qkv);
-            let mut kv = Linear::stacked(&[&self.key, &self.value])?;
-            kv.pack_for_inference_with(precision)?;
-            self.fused_kv = kv.is_packed().then_some(kv);
+            let parts = match fuse {
+                Fuse::QueryKeyValue => vec![&self.query, &self.key, &self.value],
+                Fuse::KeyValue => vec![&self.key, &self.value],
+            };
+            let mut stacked = Linear::stacked(&parts)?;
+            stacked.pack_for_inference_with(precision)?;
+            let stacked = stacked.is_packed().then_some(stacked);
+            match fuse {
+                Fuse::QueryKeyValue => self.fused_qkv = stacked,
+                Fuse::KeyValue => self.fused_kv = stacked,
+            }
         }
         Ok(())
     }
@@ -277,8 +293,9 @@ impl CrossModalLayer {
         scores: PackedPrecision,
     ) -> Result<()> {
         self.visual_attention
-            .pack_for_inference(precision, scores)?;
-        self.self_attention.pack_for_inference(precision, scores)?;
+            .pack_for_inference(precision, scores, Fuse::KeyValue)?;
+        self.self_attention
+            .pack_for_inference(precision, scores, Fuse::QueryKeyValue)?;
         self.feed_forward.pack_for_inference(precision)
     }
 
