@@ -11,9 +11,15 @@
 //! Steps whose caller has gone (cancelled, timed out) are dropped before the call; two steps
 //! of one episode never share a batch (the later one waits for the next batch). If a batched
 //! call fails, its steps are retried one by one so only the faulty step gets the error.
+//!
+//! The compute threads are watched ([`Batcher::health`]): a model call that panics fails its
+//! steps (INTERNAL) and the thread goes on; a thread that dies anyway is counted and can be
+//! started again ([`Batcher::revive`]); a thread stuck in one batched call is seen by the time
+//! its call has taken. The server's health watcher turns these into the gRPC health status.
 
 use std::collections::{HashSet, VecDeque};
-use std::sync::atomic::{AtomicUsize, Ordering};
+use std::panic::{catch_unwind, AssertUnwindSafe};
+use std::sync::atomic::{AtomicBool, AtomicU64, AtomicUsize, Ordering};
 use std::sync::mpsc::{self, RecvTimeoutError, TryRecvError};
 use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
@@ -105,7 +111,53 @@ struct Queue<I> {
 struct Counters {
     queued: AtomicUsize,
     computing: AtomicUsize,
+    /// Compute threads running their loop.
+    alive: AtomicUsize,
+    /// Per thread slot: when its current batched call started (ms since `epoch`, plus one),
+    /// 0 when it is not in a call.
+    busy_since: Vec<AtomicU64>,
+    /// Per thread slot: true while a thread runs in it.
+    occupied: Vec<AtomicBool>,
+    epoch: Instant,
 }
+
+impl Counters {
+    fn now_ms(&self) -> u64 {
+        self.epoch.elapsed().as_millis() as u64 + 1
+    }
+}
+
+/// Faults a test can inject into the compute threads (a test hook; nothing sets them in
+/// normal operation).
+#[derive(Debug, Default)]
+pub struct ComputeFaults {
+    /// While true, a batched call waits before it runs (a stuck model call), at most 60 s.
+    pub stall: AtomicBool,
+    /// This many compute threads die (panic outside the model call) at their next batch.
+    pub crash: AtomicUsize,
+}
+
+/// The compute threads' state, for the health watcher.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct ComputeHealth {
+    /// Threads configured.
+    pub threads: usize,
+    /// Threads running.
+    pub alive: usize,
+    /// Running threads in a batched call for longer than the `stall` given to
+    /// [`Batcher::health`].
+    pub stalled: usize,
+}
+
+impl ComputeHealth {
+    /// True when at least one thread can take a batch.
+    pub fn serving(&self) -> bool {
+        self.alive > self.stalled
+    }
+}
+
+/// Starts a compute thread in a slot (kept so that a dead one can be started again).
+type Spawner = dyn Fn(usize) -> std::io::Result<()> + Send + Sync;
 
 /// The handle the service submits steps to. Cloning is cheap; the compute threads stop when
 /// every handle is dropped.
@@ -113,6 +165,8 @@ pub struct Batcher<I> {
     tx: mpsc::Sender<Pending<I>>,
     counters: Arc<Counters>,
     max_queue: usize,
+    faults: Arc<ComputeFaults>,
+    spawn: Arc<Spawner>,
 }
 
 impl<I> Clone for Batcher<I> {
@@ -121,6 +175,25 @@ impl<I> Clone for Batcher<I> {
             tx: self.tx.clone(),
             counters: self.counters.clone(),
             max_queue: self.max_queue,
+            faults: self.faults.clone(),
+            spawn: self.spawn.clone(),
+        }
+    }
+}
+
+/// Marks a thread slot free (and the thread gone) when the thread ends, by return or panic.
+struct Alive<'a> {
+    counters: &'a Counters,
+    slot: usize,
+}
+
+impl Drop for Alive<'_> {
+    fn drop(&mut self) {
+        self.counters.busy_since[self.slot].store(0, Ordering::SeqCst);
+        self.counters.alive.fetch_sub(1, Ordering::SeqCst);
+        self.counters.occupied[self.slot].store(false, Ordering::SeqCst);
+        if std::thread::panicking() {
+            tracing::error!(slot = self.slot, "a compute thread died");
         }
     }
 }
@@ -141,25 +214,90 @@ impl<I: Send + Sync + 'static> Batcher<I> {
             rx,
             deferred: VecDeque::new(),
         }));
+        let threads = config.threads.max(1);
+        let max_queue = config.max_queue;
         let counters = Arc::new(Counters {
             queued: AtomicUsize::new(0),
             computing: AtomicUsize::new(0),
+            alive: AtomicUsize::new(0),
+            busy_since: (0..threads).map(|_| AtomicU64::new(0)).collect(),
+            occupied: (0..threads).map(|_| AtomicBool::new(false)).collect(),
+            epoch: Instant::now(),
         });
-        for k in 0..config.threads.max(1) {
-            let queue = queue.clone();
-            let backend = backend.clone();
-            let config = config.clone();
+        let faults = Arc::new(ComputeFaults::default());
+        let spawn: Arc<Spawner> = {
             let counters = counters.clone();
-            let active = active_episodes.clone();
-            std::thread::Builder::new()
-                .name(format!("vln-compute-{k}"))
-                .spawn(move || compute_loop(&*backend, &queue, &config, &counters, &active))?;
+            let faults = faults.clone();
+            Arc::new(move |slot: usize| {
+                let (queue, backend, config) = (queue.clone(), backend.clone(), config.clone());
+                let (mine, faults, active) =
+                    (counters.clone(), faults.clone(), active_episodes.clone());
+                counters.occupied[slot].store(true, Ordering::SeqCst);
+                counters.alive.fetch_add(1, Ordering::SeqCst);
+                let spawned = std::thread::Builder::new()
+                    .name(format!("vln-compute-{slot}"))
+                    .spawn(move || {
+                        let _alive = Alive {
+                            counters: &mine,
+                            slot,
+                        };
+                        compute_loop(&*backend, &queue, &config, &mine, &active, &faults, slot)
+                    });
+                if let Err(e) = spawned {
+                    // The closure never ran: undo what it would have undone.
+                    counters.alive.fetch_sub(1, Ordering::SeqCst);
+                    counters.occupied[slot].store(false, Ordering::SeqCst);
+                    return Err(e);
+                }
+                Ok(())
+            })
+        };
+        for slot in 0..threads {
+            spawn(slot)?;
         }
         Ok(Self {
             tx,
             counters,
-            max_queue: config.max_queue,
+            max_queue,
+            faults,
+            spawn,
         })
+    }
+
+    /// The compute threads' state; a thread in one batched call for longer than `stall`
+    /// counts as stalled.
+    pub fn health(&self, stall: Duration) -> ComputeHealth {
+        let c = &*self.counters;
+        let now = c.now_ms();
+        let stall_ms = stall.as_millis() as u64;
+        let stalled = c
+            .busy_since
+            .iter()
+            .map(|b| b.load(Ordering::SeqCst))
+            .filter(|&since| since != 0 && now.saturating_sub(since) > stall_ms)
+            .count();
+        ComputeHealth {
+            threads: c.busy_since.len(),
+            alive: c.alive.load(Ordering::SeqCst),
+            stalled,
+        }
+    }
+
+    /// Starts a new thread in every slot whose thread died; returns how many were started.
+    pub fn revive(&self) -> std::io::Result<usize> {
+        let mut started = 0;
+        for slot in 0..self.counters.occupied.len() {
+            if !self.counters.occupied[slot].load(Ordering::SeqCst) {
+                (self.spawn)(slot)?;
+                started += 1;
+            }
+        }
+        Ok(started)
+    }
+
+    /// The fault-injection switches (a test hook).
+    pub fn faults(&self) -> Arc<ComputeFaults> {
+        self.faults.clone()
     }
 
     /// Queues one step and waits for its answer.
@@ -205,6 +343,8 @@ fn compute_loop<B: StepBackend>(
     config: &BatchConfig,
     counters: &Counters,
     active: &AtomicUsize,
+    faults: &ComputeFaults,
+    slot: usize,
 ) {
     loop {
         let batch = {
@@ -215,6 +355,14 @@ fn compute_loop<B: StepBackend>(
             }
         };
         counters.queued.fetch_sub(batch.len(), Ordering::Relaxed);
+        if faults
+            .crash
+            .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1))
+            .is_ok()
+        {
+            // Test hook: the thread dies with its batch (the callers see UNAVAILABLE).
+            panic!("compute thread {slot}: injected crash (test hook)");
+        }
         // Skip the steps whose caller has gone.
         let batch: Vec<Pending<B::Instruction>> =
             batch.into_iter().filter(|p| !p.reply.is_closed()).collect();
@@ -222,8 +370,34 @@ fn compute_loop<B: StepBackend>(
             continue;
         }
         counters.computing.fetch_add(batch.len(), Ordering::SeqCst);
+        counters.busy_since[slot].store(counters.now_ms(), Ordering::SeqCst);
+        let stall_until = Instant::now() + Duration::from_secs(60);
+        while faults.stall.load(Ordering::SeqCst) && Instant::now() < stall_until {
+            // Test hook: a stuck model call.
+            std::thread::sleep(Duration::from_millis(1));
+        }
         run_batch(backend, batch, counters);
+        counters.busy_since[slot].store(0, Ordering::SeqCst);
     }
+}
+
+/// One batched model call; a panic in the model fails the call (INTERNAL) instead of the
+/// thread.
+fn guarded_step<B: StepBackend>(
+    backend: &B,
+    jobs: &[&StepJob<B::Instruction>],
+) -> Result<Vec<StepResult>> {
+    catch_unwind(AssertUnwindSafe(|| backend.step_batch(jobs))).unwrap_or_else(|panic| {
+        let what = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic".into());
+        tracing::error!(steps = jobs.len(), panic = %what, "the model panicked in a batched call");
+        Err(ServiceError::Internal(format!(
+            "the model panicked: {what}"
+        )))
+    })
 }
 
 /// Takes the next batch off the queue; `None` once every sender is gone and the queue drained.
@@ -297,7 +471,7 @@ fn run_batch<B: StepBackend>(
     }
     metrics::batch_size(batch.len());
     let jobs: Vec<&StepJob<B::Instruction>> = batch.iter().map(|p| &p.job).collect();
-    let outcome = backend.step_batch(&jobs);
+    let outcome = guarded_step(backend, &jobs);
     metrics::compute_time(started.elapsed());
     let results: Vec<Result<StepResult>> = match outcome {
         Ok(results) if results.len() == batch.len() => results.into_iter().map(Ok).collect(),
@@ -316,7 +490,7 @@ fn run_batch<B: StepBackend>(
         Err(_) => jobs
             .iter()
             .map(|job| {
-                backend.step_batch(&[*job]).and_then(|mut r| {
+                guarded_step(backend, &[*job]).and_then(|mut r| {
                     r.pop().ok_or_else(|| {
                         ServiceError::Internal("the model returned no result".into())
                     })
@@ -354,6 +528,9 @@ mod tests {
                 .lock()
                 .unwrap()
                 .push(jobs.iter().map(|j| j.episode_id.clone()).collect());
+            if jobs.iter().any(|j| j.episode_id == "panic") {
+                panic!("the fake model panics on episode \"panic\"");
+            }
             if jobs.iter().any(|j| j.episode_id == "bad") {
                 return Err(ServiceError::invalid("candidates[0].feature", "bad"));
             }
@@ -483,6 +660,69 @@ mod tests {
             bad.await.unwrap(),
             Err(ServiceError::InvalidArgument { .. })
         ));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_panicking_model_fails_its_step_and_the_thread_goes_on() {
+        let (_fake, b) = setup(1, 0);
+        let err = b.run(job("panic", 0.0)).await.unwrap_err();
+        assert!(
+            matches!(&err, ServiceError::Internal(m) if m.contains("the model panicked")),
+            "{err:?}"
+        );
+        assert_eq!(b.run(job("after", 1.0)).await.unwrap().state, vec![2.0]);
+        let h = b.health(Duration::from_secs(60));
+        assert_eq!((h.threads, h.alive, h.stalled), (1, 1, 0));
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_dead_thread_is_counted_and_revived() {
+        let (_fake, b) = setup(1, 0);
+        b.faults().crash.store(1, Ordering::SeqCst);
+        let err = b.run(job("a", 0.0)).await.unwrap_err();
+        assert!(matches!(err, ServiceError::Unavailable(_)), "{err:?}");
+        // The thread is gone (its guard ran while it unwound).
+        let mut health = b.health(Duration::from_secs(60));
+        for _ in 0..1000 {
+            if health.alive == 0 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+            health = b.health(Duration::from_secs(60));
+        }
+        assert_eq!(health.alive, 0);
+        assert!(!health.serving());
+        assert_eq!(b.revive().unwrap(), 1);
+        assert!(b.health(Duration::from_secs(60)).serving());
+        assert_eq!(b.revive().unwrap(), 0, "nothing left to revive");
+        assert_eq!(b.run(job("b", 1.0)).await.unwrap().state, vec![2.0]);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn a_thread_stuck_in_a_call_counts_as_stalled_until_it_returns() {
+        let (_fake, b) = setup(1, 0);
+        b.faults().stall.store(true, Ordering::SeqCst);
+        let stuck = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("a", 0.0)).await })
+        };
+        let mut health = b.health(Duration::ZERO);
+        for _ in 0..1000 {
+            if health.stalled == 1 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+            health = b.health(Duration::ZERO);
+        }
+        assert_eq!((health.alive, health.stalled), (1, 1));
+        assert!(!health.serving());
+        assert!(
+            b.health(Duration::from_secs(60)).serving(),
+            "not past a long timeout"
+        );
+        b.faults().stall.store(false, Ordering::SeqCst);
+        assert_eq!(stuck.await.unwrap().unwrap().state, vec![1.0]);
+        assert_eq!(b.health(Duration::ZERO).stalled, 0);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

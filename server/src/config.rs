@@ -101,9 +101,32 @@ pub struct ServerConfig {
     #[arg(long, env = "VLN_MAX_MESSAGE_BYTES", default_value_t = 4 * 1024 * 1024)]
     pub max_message_bytes: usize,
 
-    /// Seconds to let in-flight steps finish after SIGTERM/Ctrl-C before exiting anyway.
-    #[arg(long, env = "VLN_SHUTDOWN_GRACE", default_value_t = 30.0)]
+    /// The bound on a shutdown: seconds from SIGTERM/Ctrl-C (the drain delay included) after
+    /// which the process exits even with steps still in flight.
+    #[arg(
+        long,
+        visible_alias = "drain-timeout",
+        env = "VLN_SHUTDOWN_GRACE",
+        default_value_t = 30.0
+    )]
     pub shutdown_grace: f64,
+
+    /// Seconds between SIGTERM and closing the listener: health is NOT_SERVING and new episodes
+    /// get UNAVAILABLE at once, while the open episodes' steps are still answered, so probes
+    /// and balancers move traffic before connections close. Then in-flight steps finish and
+    /// open Episode streams end with UNAVAILABLE.
+    #[arg(long, env = "VLN_DRAIN_DELAY", default_value_t = 0.0)]
+    pub drain_delay: f64,
+
+    /// Seconds between two checks of the compute threads (health NOT_SERVING while none can
+    /// take a batch; a dead thread is started again).
+    #[arg(long, env = "VLN_HEALTH_CHECK_INTERVAL", default_value_t = 1.0)]
+    pub health_check_interval: f64,
+
+    /// A compute thread in one batched call for longer than this many seconds counts as stuck
+    /// (health NOT_SERVING while every thread is dead or stuck).
+    #[arg(long, env = "VLN_COMPUTE_STALL_TIMEOUT", default_value_t = 60.0)]
+    pub compute_stall_timeout: f64,
 
     /// Log format.
     #[arg(long, env = "VLN_LOG_FORMAT", value_enum, default_value_t = LogFormat::Human)]
@@ -152,6 +175,9 @@ impl Default for ServerConfig {
             compute_threads: 1,
             max_message_bytes: 4 * 1024 * 1024,
             shutdown_grace: 30.0,
+            drain_delay: 0.0,
+            health_check_interval: 1.0,
+            compute_stall_timeout: 60.0,
             log_format: LogFormat::Human,
             session_store: None,
             session_store_prefix: DEFAULT_STORE_PREFIX.into(),
@@ -284,6 +310,26 @@ impl ServerConfig {
     /// The shutdown grace period.
     pub fn shutdown_grace(&self) -> Result<Duration, ConfigError> {
         seconds("shutdown-grace", self.shutdown_grace)
+    }
+
+    /// The drain delay (at most the shutdown grace).
+    pub fn drain_delay(&self) -> Result<Duration, ConfigError> {
+        Ok(seconds("drain-delay", self.drain_delay)?.min(self.shutdown_grace()?))
+    }
+
+    /// The compute-thread health check interval and stall timeout.
+    pub fn compute_health(&self) -> Result<(Duration, Duration), ConfigError> {
+        let interval = seconds("health-check-interval", self.health_check_interval)?;
+        if interval.is_zero() {
+            return Err(ConfigError {
+                flag: "health-check-interval",
+                message: "must be positive".into(),
+            });
+        }
+        Ok((
+            interval,
+            seconds("compute-stall-timeout", self.compute_stall_timeout)?,
+        ))
     }
 }
 

@@ -17,6 +17,7 @@ pub mod batcher;
 pub mod config;
 pub mod error;
 pub mod failover;
+pub mod health;
 pub mod memory;
 pub mod metrics;
 pub mod record;
@@ -35,7 +36,6 @@ use std::sync::Arc;
 
 use tokio::sync::watch;
 use tonic::transport::server::TcpIncoming;
-use tonic_health::ServingStatus;
 
 pub use backend::Backend;
 pub use config::{LogFormat, ServerConfig};
@@ -93,6 +93,8 @@ pub struct RunningServer {
     pub metrics_addr: Option<SocketAddr>,
     /// The loaded model.
     pub backend: Arc<Backend>,
+    /// Fault injection into the compute threads (a test hook).
+    pub compute_faults: Arc<batcher::ComputeFaults>,
     task: tokio::task::JoinHandle<Result<(), ServerError>>,
 }
 
@@ -194,6 +196,8 @@ pub async fn start_with_backend(
     let batch = config.batch()?;
     let reap_interval = config.reap_interval()?;
     let grace = config.shutdown_grace()?;
+    let drain_delay = config.drain_delay()?;
+    let (health_interval, stall_timeout) = config.compute_health()?;
     let metrics_addr = config.metrics_addr()?;
     let signer = config.resume_secret()?.map(resume::ResumeSigner::new);
     let store_timeout = config.session_store_timeout()?;
@@ -289,9 +293,12 @@ pub async fn start_with_backend(
     );
 
     let (stop_tx, stop_rx) = watch::channel(false);
+    let (draining_tx, draining_rx) = watch::channel(false);
     let sessions = Arc::new(SessionStore::new(limits));
     let batcher = batcher::Batcher::start(backend.clone(), batch, sessions.active_counter())
         .map_err(ServerError::Threads)?;
+    let compute_faults = batcher.faults();
+    let watched = batcher.clone();
     let shared = Arc::new(Shared {
         backend: backend.clone(),
         sessions: sessions.clone(),
@@ -326,11 +333,15 @@ pub async fn start_with_backend(
     }
 
     // Health and reflection.
-    let (health, health_service) = tonic_health::server::health_reporter();
-    health
-        .set_serving::<NavigatorServer<NavigatorService>>()
-        .await;
-    health.set_service_status("", ServingStatus::Serving).await;
+    let health = health::Health::new(stop_rx.clone());
+    let health_service = health.service();
+    tokio::spawn(health::watch_compute(
+        health.clone(),
+        watched,
+        health_interval,
+        stall_timeout,
+        stop_rx.clone(),
+    ));
     let reflection_v1 = tonic_reflection::server::Builder::configure()
         .register_encoded_file_descriptor_set(vln_api::FILE_DESCRIPTOR_SET)
         .register_encoded_file_descriptor_set(tonic_health::pb::FILE_DESCRIPTOR_SET)
@@ -368,22 +379,29 @@ pub async fn start_with_backend(
         stop_rx.clone(),
     ));
 
-    // Shutdown: health NOT_SERVING, refuse new episodes, tell streams and tonic.
+    // Shutdown: health NOT_SERVING first, refuse new episodes, answer the open episodes for
+    // the drain delay, then tell streams and tonic (in-flight steps finish).
     {
         let health = health.clone();
         let sessions = sessions.clone();
         tokio::spawn(async move {
             shutdown.await;
-            health
-                .set_not_serving::<NavigatorServer<NavigatorService>>()
-                .await;
-            health
-                .set_service_status("", ServingStatus::NotServing)
-                .await;
+            health.drain().await;
             sessions.close();
+            let _ = draining_tx.send(true);
             tracing::info!(
                 open_sessions = sessions.len(),
-                "draining: no new episodes; finishing in-flight steps"
+                drain_delay_s = drain_delay.as_secs_f64(),
+                grace_s = grace.as_secs_f64(),
+                "draining: health NOT_SERVING, new episodes refused (UNAVAILABLE); open \
+                 episodes are answered for the drain delay"
+            );
+            if !drain_delay.is_zero() {
+                tokio::time::sleep(drain_delay).await;
+            }
+            tracing::info!(
+                open_sessions = sessions.len(),
+                "closing the listener: finishing in-flight steps, ending open streams"
             );
             let _ = stop_tx.send(true);
         });
@@ -398,7 +416,7 @@ pub async fn start_with_backend(
         .add_service(navigator);
     let task = tokio::spawn(async move {
         let mut stop_for_tonic = stop_rx.clone();
-        let mut stop_for_grace = stop_rx.clone();
+        let mut stop_for_grace = draining_rx;
         let serving = router.serve_with_incoming_shutdown(incoming, async move {
             service::stopped(&mut stop_for_tonic).await;
         });
@@ -420,6 +438,7 @@ pub async fn start_with_backend(
         addr,
         metrics_addr: bound_metrics,
         backend,
+        compute_faults,
         task,
     })
 }

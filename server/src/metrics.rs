@@ -17,6 +17,8 @@
 //! | `vln_sessions_restored_total` | counter | `source` (store, token) |
 //! | `vln_session_store_conflicts_total` | counter | |
 //! | `vln_steps_replayed_total` | counter | |
+//! | `vln_compute_threads_alive` | gauge | |
+//! | `vln_compute_serving` | gauge (0/1) | |
 //! | `vln_model_info` | gauge (1) | `compute_path`, `precision`, `trained` |
 
 use std::net::SocketAddr;
@@ -99,6 +101,11 @@ fn describe() {
     metrics::describe_counter!(
         "vln_sessions_restored_total",
         "Sessions rebuilt on this replica from the session store or a resume token"
+    );
+    metrics::describe_gauge!("vln_compute_threads_alive", "Compute threads running");
+    metrics::describe_gauge!(
+        "vln_compute_serving",
+        "1 while a compute thread can take a batch (none dead or stalled past --compute-stall-timeout), else 0"
     );
     metrics::describe_counter!(
         "vln_steps_replayed_total",
@@ -205,6 +212,12 @@ pub fn session_restored(source: &'static str) {
 /// A retried step was answered with its recorded reply.
 pub fn step_replayed() {
     counter!("vln_steps_replayed_total").increment(1);
+}
+
+/// The compute threads running, and whether one can take a batch (the health watcher).
+pub fn compute_health(alive: usize, serving: bool) {
+    gauge!("vln_compute_threads_alive").set(alive as f64);
+    gauge!("vln_compute_serving").set(if serving { 1.0 } else { 0.0 });
 }
 
 /// A local session was found stale at a step write.

@@ -1,7 +1,9 @@
-//! Graceful shutdown: on SIGTERM or Ctrl-C the health status turns NOT_SERVING, new episodes
-//! are refused (UNAVAILABLE), the in-flight steps finish, open Episode streams end with
-//! UNAVAILABLE after their current step, and the server exits (at the latest after
-//! `--shutdown-grace`).
+//! Graceful shutdown (the drain): on SIGTERM or Ctrl-C the health status turns NOT_SERVING,
+//! new episodes are refused (UNAVAILABLE), the open episodes are still answered for
+//! `--drain-delay`, then the listener closes: the in-flight steps finish, open Episode streams
+//! end with UNAVAILABLE after their current step, and the server exits (at the latest
+//! `--shutdown-grace`, alias `--drain-timeout`, after the signal). The order is kept in
+//! `lib.rs`; this module only waits for the signal.
 
 /// Resolves on SIGTERM or Ctrl-C (SIGINT).
 pub async fn signal() {
