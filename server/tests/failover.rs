@@ -4,7 +4,8 @@
 //! uninterrupted run (<= 1e-5) and no episode may be lost.
 //!
 //! Needs a Redis server: set `VLN_TEST_REDIS_URL` (e.g. `redis://127.0.0.1:6379`); `.ci/run`
-//! starts one. Without it the test says so and passes without running.
+//! starts one. Without it the tests are `#[ignore]`d with the reason (`build.rs`), and FAIL
+//! under CI (`CI` set).
 
 use std::borrow::Cow;
 use std::io::{BufRead, BufReader};
@@ -26,14 +27,17 @@ const STEPS: usize = 7;
 /// Episodes run at the same time.
 const EPISODES: usize = 4;
 
-fn redis_url() -> Option<String> {
+include!("../../tests/support/outside_part.rs");
+
+fn redis_url(test: &str) -> Option<String> {
     match std::env::var("VLN_TEST_REDIS_URL") {
         Ok(u) if !u.trim().is_empty() => Some(u),
         _ => {
-            eprintln!(
-                "SKIPPED: VLN_TEST_REDIS_URL is not set, so the Redis failover test did not run \
-                 (CI sets it; locally: redis-server --port 6379 and \
-                 VLN_TEST_REDIS_URL=redis://127.0.0.1:6379)"
+            outside_part_missing(
+                test,
+                "a Redis server (VLN_TEST_REDIS_URL)",
+                "start redis-server and set VLN_TEST_REDIS_URL=redis://127.0.0.1:6379 \
+                 (.ci/run does both)",
             );
             None
         }
@@ -224,8 +228,12 @@ fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+#[cfg_attr(
+    not(vln_test_redis),
+    ignore = "needs Redis: start redis-server and set VLN_TEST_REDIS_URL=redis://127.0.0.1:6379 (.ci/run does both)"
+)]
 async fn episodes_survive_a_killed_replica_through_redis() {
-    let Some(redis) = redis_url() else {
+    let Some(redis) = redis_url("episodes_survive_a_killed_replica_through_redis") else {
         return;
     };
     let run = format!(
@@ -507,8 +515,14 @@ async fn replay_killing(
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+#[cfg_attr(
+    not(vln_test_redis),
+    ignore = "needs Redis: start redis-server and set VLN_TEST_REDIS_URL=redis://127.0.0.1:6379 (.ci/run does both)"
+)]
 async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrupted_run() {
-    let Some(redis) = redis_url() else {
+    let Some(redis) =
+        redis_url("replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrupted_run")
+    else {
         return;
     };
     let run = format!(

@@ -3,8 +3,8 @@
 //! `tests/fixtures/minilm_layer0.json`).
 //!
 //! Needs the MiniLM files: `scripts/fetch-minilm.sh` puts them in `.cache/all-MiniLM-L6-v2`
-//! (`VLN_MINILM_DIR` overrides). Without them the test says so and passes vacuously; CI always
-//! has them.
+//! (`VLN_MINILM_DIR` overrides). Without them the tests FAIL under CI (`CI` set) and are skipped
+//! elsewhere with a `SKIPPED` line in the test output (`tests/support/outside_part.rs`).
 
 use std::collections::HashMap;
 use std::path::PathBuf;
@@ -21,7 +21,9 @@ struct Fixture {
     layer0_output: Vec<Vec<f32>>,
 }
 
-fn minilm_dir() -> Option<PathBuf> {
+include!("../../../tests/support/outside_part.rs");
+
+fn minilm_dir(test: &str) -> Option<PathBuf> {
     let dir = std::env::var_os("VLN_MINILM_DIR")
         .map(PathBuf::from)
         .unwrap_or_else(|| {
@@ -30,9 +32,10 @@ fn minilm_dir() -> Option<PathBuf> {
     if dir.join("model.safetensors").exists() && dir.join("config.json").exists() {
         Some(dir)
     } else {
-        eprintln!(
-            "SKIPPED: all-MiniLM-L6-v2 not found in {} (run scripts/fetch-minilm.sh or set VLN_MINILM_DIR)",
-            dir.display()
+        outside_part_missing(
+            test,
+            &format!("all-MiniLM-L6-v2 in {}", dir.display()),
+            "run ./scripts/fetch-minilm.sh (or set VLN_MINILM_DIR)",
         );
         None
     }
@@ -45,7 +48,9 @@ fn fixture() -> Fixture {
 
 #[test]
 fn hf_init_reproduces_minilm_first_layer() {
-    let Some(dir) = minilm_dir() else { return };
+    let Some(dir) = minilm_dir("hf_init_reproduces_minilm_first_layer") else {
+        return;
+    };
     let fx = fixture();
     let cfg = vln_model::hf::language_config(&dir, &ModelConfig::default()).unwrap();
     assert_eq!(
@@ -96,7 +101,11 @@ fn hf_init_reproduces_minilm_first_layer() {
 
 #[test]
 fn minilm_tokenizer_json_matches_vocab_built_tokenizer_and_reference_ids() {
-    let Some(dir) = minilm_dir() else { return };
+    let Some(dir) =
+        minilm_dir("minilm_tokenizer_json_matches_vocab_built_tokenizer_and_reference_ids")
+    else {
+        return;
+    };
     let fx = fixture();
     let from_json = InstructionTokenizer::from_file(&dir.join("tokenizer.json"), 80).unwrap();
     let from_vocab = InstructionTokenizer::from_vocab(&dir.join("vocab.txt"), 80).unwrap();

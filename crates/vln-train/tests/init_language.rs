@@ -1,6 +1,7 @@
 //! `--init-language`: the language stream starts from all-MiniLM-L6-v2 (fetched by
-//! `scripts/fetch-minilm.sh` into `.cache/all-MiniLM-L6-v2`, or `$VLN_MINILM_DIR`); the test
-//! says so and skips when the files are not there.
+//! `scripts/fetch-minilm.sh` into `.cache/all-MiniLM-L6-v2`, or `$VLN_MINILM_DIR`). Without the
+//! files the test FAILS under CI (`CI` set) and is skipped elsewhere with a `SKIPPED` line in
+//! the test output (`tests/support/outside_part.rs`).
 
 mod common;
 
@@ -10,6 +11,8 @@ use common::*;
 use vln_model::StateUpdate;
 use vln_train::data::{DataSource, Dataset};
 use vln_train::trainer::{prepare, train, Init};
+
+include!("../../../tests/support/outside_part.rs");
 
 fn minilm_dir() -> Option<PathBuf> {
     let dir = std::env::var_os("VLN_MINILM_DIR")
@@ -21,7 +24,11 @@ fn minilm_dir() -> Option<PathBuf> {
 #[test]
 fn language_stream_starts_from_minilm_and_trains() {
     let Some(dir) = minilm_dir() else {
-        eprintln!("skipped: all-MiniLM-L6-v2 not found; run scripts/fetch-minilm.sh");
+        outside_part_missing(
+            "language_stream_starts_from_minilm_and_trains",
+            "all-MiniLM-L6-v2",
+            "run ./scripts/fetch-minilm.sh (or set VLN_MINILM_DIR)",
+        );
         return;
     };
     let prepared = prepare(
