@@ -18,6 +18,9 @@ pub struct EpisodeArgs {
     pub server: String,
 
     #[command(flatten)]
+    pub connect: rpc::ConnectArgs,
+
+    #[command(flatten)]
     pub source: SourceArgs,
 
     /// The instruction [default: the first episode's].
@@ -75,7 +78,7 @@ pub async fn run(args: &EpisodeArgs) -> Result<()> {
             .unwrap_or_else(|| first.instruction.clone()),
         distance: None,
     };
-    let mut client = rpc::connect(&args.server).await?;
+    let mut client = rpc::connect_with(&args.server, &args.connect).await?;
     let info = rpc::model_info(&mut client).await?;
     let options = rpc::RunOptions {
         max_steps: args.max_steps,

@@ -18,8 +18,9 @@ pub enum ClientError {
         /// The server's message.
         message: String,
     },
-    /// The server could not be reached.
-    #[error("connecting to {url}: {source}")]
+    /// The server could not be reached (the message gives the whole chain of causes, e.g. the
+    /// TLS handshake's).
+    #[error("connecting to {url}: {}", chain(source))]
     Connect {
         /// The server URL.
         url: String,
@@ -44,10 +45,16 @@ pub enum ClientError {
 impl ClientError {
     /// Wraps a status of `call`.
     pub fn rpc(call: impl Into<String>, status: tonic::Status) -> Self {
+        // A status made on this side from a broken connection carries its cause (e.g. the TLS
+        // alert): keep it in the message.
+        let message = match std::error::Error::source(&status) {
+            Some(cause) => format!("{}: {}", status.message(), chain(cause)),
+            None => status.message().to_string(),
+        };
         Self::Rpc {
             call: call.into(),
             code: status.code(),
-            message: status.message().to_string(),
+            message,
         }
     }
 
@@ -58,6 +65,18 @@ impl ClientError {
             _ => None,
         }
     }
+}
+
+/// An error and its causes, `: `-separated.
+fn chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        source = s.source();
+    }
+    out
 }
 
 /// Result alias of the client library.

@@ -5,7 +5,6 @@
 use std::time::Duration;
 
 use clap::Args;
-use tonic::transport::Endpoint;
 use tonic_health::pb::health_check_response::ServingStatus;
 use tonic_health::pb::health_client::HealthClient;
 use tonic_health::pb::HealthCheckRequest;
@@ -27,26 +26,36 @@ pub struct HealthArgs {
     /// Give up after this many seconds.
     #[arg(long, default_value_t = 3.0)]
     pub timeout: f64,
+
+    #[command(flatten)]
+    pub connect: rpc::ConnectArgs,
 }
 
 /// The serving status of `service` at `url`.
 pub async fn check(url: &str, service: &str, timeout: Duration) -> Result<ServingStatus> {
-    let connect = |e| ClientError::Connect {
-        url: url.to_string(),
-        source: e,
-    };
-    let channel = Endpoint::from_shared(url.to_string())
-        .map_err(connect)?
-        .connect_timeout(timeout)
-        .timeout(timeout)
-        .connect()
+    check_with(url, service, timeout, &rpc::ConnectArgs::default()).await
+}
+
+/// [`check`] over TLS (the health service needs no API key).
+pub async fn check_with(
+    url: &str,
+    service: &str,
+    timeout: Duration,
+    connect: &rpc::ConnectArgs,
+) -> Result<ServingStatus> {
+    let channel = rpc::channel(url, connect, timeout).await?;
+    let mut client = HealthClient::new(channel);
+    let call = client.check(HealthCheckRequest {
+        service: service.to_string(),
+    });
+    let reply = tokio::time::timeout(timeout, call)
         .await
-        .map_err(connect)?;
-    let reply = HealthClient::new(channel)
-        .check(HealthCheckRequest {
-            service: service.to_string(),
-        })
-        .await
+        .map_err(|_| {
+            ClientError::rpc(
+                "grpc.health.v1.Health/Check",
+                tonic::Status::deadline_exceeded(format!("no answer within {timeout:?}")),
+            )
+        })?
         .map_err(|s| ClientError::rpc("grpc.health.v1.Health/Check", s))?
         .into_inner();
     Ok(ServingStatus::try_from(reply.status).unwrap_or(ServingStatus::Unknown))
@@ -57,7 +66,7 @@ pub async fn run(args: &HealthArgs) -> Result<()> {
     let timeout = Duration::try_from_secs_f64(args.timeout).map_err(|_| {
         ClientError::Invalid(format!("--timeout: expected seconds, got {}", args.timeout))
     })?;
-    let status = check(&args.server, &args.service, timeout).await?;
+    let status = check_with(&args.server, &args.service, timeout, &args.connect).await?;
     println!("{}", status.as_str_name());
     if status == ServingStatus::Serving {
         Ok(())

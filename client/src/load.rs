@@ -26,6 +26,9 @@ pub struct LoadArgs {
     pub server: String,
 
     #[command(flatten)]
+    pub connect: rpc::ConnectArgs,
+
+    #[command(flatten)]
     pub source: SourceArgs,
 
     /// Episodes in flight at the same time.
@@ -127,7 +130,7 @@ pub async fn load(
     if episodes.is_empty() {
         return Err(ClientError::Invalid("no episodes to run".into()));
     }
-    let client = rpc::connect(&args.server).await?;
+    let client = rpc::connect_with(&args.server, &args.connect).await?;
     let duration = match (args.requests, args.duration) {
         (_, Some(d)) => Some(Duration::try_from_secs_f64(d).map_err(|_| {
             ClientError::Invalid(format!(

@@ -26,6 +26,9 @@ pub struct ReplayArgs {
     pub server: String,
 
     #[command(flatten)]
+    pub connect: rpc::ConnectArgs,
+
+    #[command(flatten)]
     pub source: SourceArgs,
 
     /// Episodes run at the same time.
@@ -179,7 +182,7 @@ pub async fn run(args: &ReplayArgs) -> Result<()> {
     if let Some(n) = args.limit {
         episodes.truncate(n);
     }
-    let mut client = rpc::connect(&args.server).await?;
+    let mut client = rpc::connect_with(&args.server, &args.connect).await?;
     let info = rpc::model_info(&mut client).await?;
     if info.feature_size as usize != loaded.world.dim() {
         return Err(ClientError::Invalid(format!(

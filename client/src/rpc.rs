@@ -5,10 +5,13 @@
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::{Duration, Instant, SystemTime, UNIX_EPOCH};
 
+use std::path::{Path, PathBuf};
 use tokio::sync::mpsc;
 use tokio_stream::wrappers::ReceiverStream;
+
+use tonic::codegen::http::{self, HeaderValue};
 use tonic::metadata::MetadataValue;
-use tonic::transport::{Channel, Endpoint};
+use tonic::transport::{Certificate, Channel, ClientTlsConfig, Endpoint, Identity};
 use tonic::{Code, Request};
 
 use vln_api::episode_request::Message as In;
@@ -29,25 +32,182 @@ pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
 /// The default server URL.
 pub const DEFAULT_SERVER: &str = "http://127.0.0.1:50051";
 
-/// A gRPC client of the navigation service.
-pub type Client = NavigatorClient<Channel>;
+/// A gRPC client of the navigation service (over a channel that adds the API key, if any).
+pub type Client = NavigatorClient<AuthChannel>;
 
-/// Connects to `url` (e.g. `http://127.0.0.1:50051`).
-pub async fn connect(url: &str) -> Result<Client> {
-    let endpoint = Endpoint::from_shared(url.to_string())
-        .map_err(|e| ClientError::Connect {
-            url: url.to_string(),
-            source: e,
-        })?
-        .tcp_nodelay(true)
-        .connect_timeout(Duration::from_secs(10));
-    let channel = endpoint.connect().await.map_err(|e| ClientError::Connect {
+/// An API key for servers started with `--api-key`: sent as `authorization: Bearer <key>`,
+/// shown as `<hidden>`.
+#[derive(Clone, PartialEq, Eq)]
+pub struct ApiKey(String);
+
+impl std::fmt::Debug for ApiKey {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str("ApiKey(<hidden>)")
+    }
+}
+
+impl std::str::FromStr for ApiKey {
+    type Err = String;
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        let key = s.trim();
+        if key.is_empty() || !key.chars().all(|c| c.is_ascii_graphic()) {
+            return Err("expected printable ASCII without spaces".into());
+        }
+        Ok(Self(key.to_string()))
+    }
+}
+
+/// How to reach the server beyond its URL: TLS and the API key.
+#[derive(Debug, Clone, Default, clap::Args)]
+pub struct ConnectArgs {
+    /// TLS: the CA certificate (PEM) that signed the server's certificate; the URL must be
+    /// `https://`.
+    #[arg(long, env = "VLN_TLS_CA")]
+    pub tls_ca: Option<PathBuf>,
+
+    /// Mutual TLS: this client's certificate (PEM), signed by the CA the server trusts
+    /// (`--tls-client-ca` there). Needs --tls-key.
+    #[arg(long, env = "VLN_CLIENT_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// The private key of --tls-cert (PEM).
+    #[arg(long, env = "VLN_CLIENT_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+
+    /// The name to verify in the server's certificate [default: the URL's host].
+    #[arg(long)]
+    pub tls_domain: Option<String>,
+
+    /// Sent as `authorization: Bearer <key>` to servers started with --api-key; never printed.
+    #[arg(long, env = "VLN_API_KEY", hide_env_values = true)]
+    pub api_key: Option<ApiKey>,
+}
+
+fn read_pem(flag: &str, path: &Path) -> Result<Vec<u8>> {
+    std::fs::read(path).map_err(|e| ClientError::Io {
+        path: format!("{flag} {}", path.display()),
+        source: e,
+    })
+}
+
+impl ConnectArgs {
+    /// The TLS settings, `None` for plaintext; checks that they fit the URL's scheme.
+    pub fn tls(&self, url: &str) -> Result<Option<ClientTlsConfig>> {
+        let https = url.starts_with("https://");
+        let Some(ca) = &self.tls_ca else {
+            if https {
+                return Err(ClientError::Invalid(format!(
+                    "{url}: an https:// server needs --tls-ca (the CA certificate that signed \
+                     its certificate, PEM)"
+                )));
+            }
+            if self.tls_cert.is_some() || self.tls_key.is_some() {
+                return Err(ClientError::Invalid(
+                    "--tls-cert/--tls-key: need --tls-ca and an https:// URL".into(),
+                ));
+            }
+            return Ok(None);
+        };
+        if !https {
+            return Err(ClientError::Invalid(format!(
+                "--tls-ca is set but the URL {url} is not https://; use https://HOST:PORT"
+            )));
+        }
+        let mut tls =
+            ClientTlsConfig::new().ca_certificate(Certificate::from_pem(read_pem("--tls-ca", ca)?));
+        if let Some(domain) = &self.tls_domain {
+            tls = tls.domain_name(domain.clone());
+        }
+        match (&self.tls_cert, &self.tls_key) {
+            (None, None) => {}
+            (Some(cert), Some(key)) => {
+                tls = tls.identity(Identity::from_pem(
+                    read_pem("--tls-cert", cert)?,
+                    read_pem("--tls-key", key)?,
+                ));
+            }
+            _ => {
+                return Err(ClientError::Invalid(
+                    "--tls-cert and --tls-key go together (mutual TLS)".into(),
+                ))
+            }
+        }
+        Ok(Some(tls))
+    }
+}
+
+/// The channel under [`Client`]: a tonic channel that adds `authorization: Bearer <key>` to
+/// every call when an API key is given.
+#[derive(Clone)]
+pub struct AuthChannel {
+    inner: Channel,
+    authorization: Option<HeaderValue>,
+}
+
+impl tonic::codegen::Service<http::Request<tonic::body::Body>> for AuthChannel {
+    type Response = http::Response<tonic::body::Body>;
+    type Error = tonic::transport::Error;
+    type Future = std::pin::Pin<
+        Box<
+            dyn std::future::Future<Output = std::result::Result<Self::Response, Self::Error>>
+                + Send,
+        >,
+    >;
+
+    fn poll_ready(
+        &mut self,
+        cx: &mut std::task::Context<'_>,
+    ) -> std::task::Poll<std::result::Result<(), Self::Error>> {
+        tonic::codegen::Service::poll_ready(&mut self.inner, cx)
+    }
+
+    fn call(&mut self, mut request: http::Request<tonic::body::Body>) -> Self::Future {
+        if let Some(v) = &self.authorization {
+            request
+                .headers_mut()
+                .insert(http::header::AUTHORIZATION, v.clone());
+        }
+        Box::pin(tonic::codegen::Service::call(&mut self.inner, request))
+    }
+}
+
+/// A connected channel to `url` with the TLS settings of `args`.
+pub async fn channel(url: &str, args: &ConnectArgs, timeout: Duration) -> Result<Channel> {
+    let connect = |e| ClientError::Connect {
         url: url.to_string(),
         source: e,
-    })?;
-    Ok(NavigatorClient::new(channel)
-        .max_decoding_message_size(MAX_MESSAGE_BYTES)
-        .max_encoding_message_size(MAX_MESSAGE_BYTES))
+    };
+    let mut endpoint = Endpoint::from_shared(url.to_string())
+        .map_err(connect)?
+        .tcp_nodelay(true)
+        .connect_timeout(timeout);
+    if let Some(tls) = args.tls(url)? {
+        endpoint = endpoint.tls_config(tls).map_err(connect)?;
+    }
+    endpoint.connect().await.map_err(connect)
+}
+
+/// Connects to `url` (e.g. `http://127.0.0.1:50051`), plaintext and without an API key.
+pub async fn connect(url: &str) -> Result<Client> {
+    connect_with(url, &ConnectArgs::default()).await
+}
+
+/// Connects to `url` with TLS (`https://` and `--tls-ca`) and the API key of `args`.
+pub async fn connect_with(url: &str, args: &ConnectArgs) -> Result<Client> {
+    let inner = channel(url, args, Duration::from_secs(10)).await?;
+    let authorization = match &args.api_key {
+        None => None,
+        Some(key) => Some(
+            HeaderValue::from_str(&format!("Bearer {}", key.0))
+                .map_err(|_| ClientError::Invalid("--api-key: not a valid header value".into()))?,
+        ),
+    };
+    Ok(NavigatorClient::new(AuthChannel {
+        inner,
+        authorization,
+    })
+    .max_decoding_message_size(MAX_MESSAGE_BYTES)
+    .max_encoding_message_size(MAX_MESSAGE_BYTES))
 }
 
 /// Wraps a message with the `x-episode-id` header.

@@ -148,6 +148,25 @@ pub struct ServerConfig {
     #[arg(long, env = "VLN_SESSION_STORE_TIMEOUT_MS", default_value_t = 250)]
     pub session_store_timeout_ms: u64,
 
+    /// TLS on the gRPC port: the server's certificate chain (PEM). Needs --tls-key.
+    #[arg(long, env = "VLN_TLS_CERT")]
+    pub tls_cert: Option<PathBuf>,
+
+    /// The private key of --tls-cert (PEM: PKCS#8, PKCS#1 or SEC1).
+    #[arg(long, env = "VLN_TLS_KEY")]
+    pub tls_key: Option<PathBuf>,
+
+    /// Mutual TLS: clients must present a certificate signed by this CA (PEM). Needs
+    /// --tls-cert and --tls-key.
+    #[arg(long, env = "VLN_TLS_CLIENT_CA")]
+    pub tls_client_ca: Option<PathBuf>,
+
+    /// Require `authorization: Bearer <key>` on every vln.v1.Navigator call (else
+    /// UNAUTHENTICATED); health and reflection stay open for probes. At least 16 printable
+    /// characters; never shown in --help or logs.
+    #[arg(long, env = "VLN_API_KEY", hide_env_values = true)]
+    pub api_key: Option<crate::auth::ApiKey>,
+
     /// Secret that signs resume tokens (HMAC-SHA256). Set: every Step reply carries a
     /// `resume_token` that StartEpisode on any replica with the same secret and model accepts
     /// to continue the episode. Unset: no tokens are issued or accepted. Use 32+ random bytes.
@@ -183,6 +202,10 @@ impl Default for ServerConfig {
             session_store_prefix: DEFAULT_STORE_PREFIX.into(),
             session_store_timeout_ms: 250,
             resume_secret: None,
+            tls_cert: None,
+            tls_key: None,
+            tls_client_ca: None,
+            api_key: None,
         }
     }
 }
@@ -307,6 +330,15 @@ impl ServerConfig {
         Ok(Duration::from_millis(self.session_store_timeout_ms))
     }
 
+    /// The TLS settings, `None` for plaintext.
+    pub fn tls(&self) -> Result<Option<tonic::transport::ServerTlsConfig>, ConfigError> {
+        crate::tls::server_config(
+            self.tls_cert.as_deref(),
+            self.tls_key.as_deref(),
+            self.tls_client_ca.as_deref(),
+        )
+    }
+
     /// The shutdown grace period.
     pub fn shutdown_grace(&self) -> Result<Duration, ConfigError> {
         seconds("shutdown-grace", self.shutdown_grace)
@@ -378,6 +410,52 @@ mod tests {
             .unwrap_err()
             .to_string()
             .starts_with("--idle-ttl"));
+    }
+
+    #[test]
+    fn the_api_key_is_hidden_from_help_and_debug_and_tls_flags_come_in_pairs() {
+        let key = "flag-key-0123456789abcdef";
+        let parsed = ServerConfig::try_parse_from(["vln-server", "--api-key", key]).unwrap();
+        assert_eq!(parsed.api_key.as_ref().map(|k| k.expose()), Some(key));
+        assert!(!format!("{parsed:?}").contains(key));
+        let help = <ServerConfig as clap::CommandFactory>::command()
+            .render_long_help()
+            .to_string();
+        assert!(help.contains("--api-key"), "{help}");
+        assert!(help.contains("--drain-timeout"), "{help}");
+        let err = ServerConfig::try_parse_from(["vln-server", "--api-key", "short"])
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("at least 16"), "{err}");
+        let only_cert = ServerConfig {
+            tls_cert: Some("cert.pem".into()),
+            ..Default::default()
+        };
+        assert!(only_cert
+            .tls()
+            .unwrap_err()
+            .to_string()
+            .starts_with("--tls-key: required"));
+        let only_ca = ServerConfig {
+            tls_client_ca: Some("ca.pem".into()),
+            ..Default::default()
+        };
+        assert!(only_ca
+            .tls()
+            .unwrap_err()
+            .to_string()
+            .starts_with("--tls-client-ca: needs"));
+        let missing = ServerConfig {
+            tls_cert: Some("/nonexistent/cert.pem".into()),
+            tls_key: Some("/nonexistent/key.pem".into()),
+            ..Default::default()
+        };
+        let err = missing.tls().unwrap_err().to_string();
+        assert!(
+            err.starts_with("--tls-cert: reading /nonexistent/cert.pem"),
+            "{err}"
+        );
+        assert!(ServerConfig::default().tls().unwrap().is_none());
     }
 
     #[test]

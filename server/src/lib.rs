@@ -12,6 +12,7 @@
 //! # }
 //! ```
 
+pub mod auth;
 pub mod backend;
 pub mod batcher;
 pub mod config;
@@ -28,6 +29,7 @@ pub mod sessions;
 pub mod shutdown;
 pub mod size_limit;
 pub mod status;
+pub mod tls;
 pub mod validate;
 
 use std::future::Future;
@@ -77,6 +79,9 @@ pub enum ServerError {
     /// Reflection could not be set up.
     #[error("reflection: {0}")]
     Reflection(String),
+    /// The TLS certificate and key do not make a usable server identity.
+    #[error("--tls-cert/--tls-key/--tls-client-ca: {0}")]
+    Tls(String),
     /// The transport failed while serving.
     #[error("serving gRPC: {0}")]
     Transport(#[from] tonic::transport::Error),
@@ -105,6 +110,18 @@ impl RunningServer {
             .await
             .map_err(|e| ServerError::Task(e.to_string()))?
     }
+}
+
+/// An error and its causes, `: `-separated.
+fn display_chain(e: &dyn std::error::Error) -> String {
+    let mut out = e.to_string();
+    let mut source = e.source();
+    while let Some(s) = source {
+        out.push_str(": ");
+        out.push_str(&s.to_string());
+        source = s.source();
+    }
+    out
 }
 
 /// Loads the model named by the configuration (the bundled one by default).
@@ -201,6 +218,7 @@ pub async fn start_with_backend(
     let metrics_addr = config.metrics_addr()?;
     let signer = config.resume_secret()?.map(resume::ResumeSigner::new);
     let store_timeout = config.session_store_timeout()?;
+    let tls = config.tls()?;
 
     let d = backend.description();
     tracing::info!(
@@ -370,7 +388,13 @@ pub async fn start_with_backend(
         source,
     })?;
     let incoming = TcpIncoming::from(listener).with_nodelay(Some(true));
-    tracing::info!(%addr, "serving vln.v1.Navigator (health, reflection v1 + v1alpha)");
+    tracing::info!(
+        %addr,
+        tls = tls.is_some(),
+        mutual_tls = config.tls_client_ca.is_some(),
+        api_key = config.api_key.is_some(),
+        "serving vln.v1.Navigator (health, reflection v1 + v1alpha)"
+    );
 
     // Reaper.
     tokio::spawn(sessions::run_reaper(
@@ -407,13 +431,25 @@ pub async fn start_with_backend(
         });
     }
 
-    let router = tonic::transport::Server::builder()
-        .tcp_nodelay(true)
+    let mut builder = tonic::transport::Server::builder().tcp_nodelay(true);
+    if let Some(tls) = tls {
+        builder = builder
+            .tls_config(tls)
+            .map_err(|e| ServerError::Tls(display_chain(&e)))?;
+    }
+    let router = builder
         .layer(size_limit::SizeLimitLayer)
         .add_service(health_service)
         .add_service(reflection_v1)
-        .add_service(reflection_v1alpha)
-        .add_service(navigator);
+        .add_service(reflection_v1alpha);
+    // Only the navigator needs the API key: health and reflection stay open for probes.
+    let router = match config.api_key.clone() {
+        Some(key) => router.add_service(tonic::service::interceptor::InterceptedService::new(
+            navigator,
+            auth::RequireApiKey::new(key),
+        )),
+        None => router.add_service(navigator),
+    };
     let task = tokio::spawn(async move {
         let mut stop_for_tonic = stop_rx.clone();
         let mut stop_for_grace = draining_rx;

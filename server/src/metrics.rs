@@ -17,6 +17,7 @@
 //! | `vln_sessions_restored_total` | counter | `source` (store, token) |
 //! | `vln_session_store_conflicts_total` | counter | |
 //! | `vln_steps_replayed_total` | counter | |
+//! | `vln_unauthenticated_total` | counter | `reason` (missing, malformed, wrong_key) |
 //! | `vln_compute_threads_alive` | gauge | |
 //! | `vln_compute_serving` | gauge (0/1) | |
 //! | `vln_model_info` | gauge (1) | `compute_path`, `precision`, `trained` |
@@ -101,6 +102,10 @@ fn describe() {
     metrics::describe_counter!(
         "vln_sessions_restored_total",
         "Sessions rebuilt on this replica from the session store or a resume token"
+    );
+    metrics::describe_counter!(
+        "vln_unauthenticated_total",
+        "Navigator calls refused for their API key (--api-key), by reason"
     );
     metrics::describe_gauge!("vln_compute_threads_alive", "Compute threads running");
     metrics::describe_gauge!(
@@ -218,6 +223,11 @@ pub fn step_replayed() {
 pub fn compute_health(alive: usize, serving: bool) {
     gauge!("vln_compute_threads_alive").set(alive as f64);
     gauge!("vln_compute_serving").set(if serving { 1.0 } else { 0.0 });
+}
+
+/// A navigator call refused for its API key (`missing`, `malformed`, `wrong_key`).
+pub fn unauthenticated(reason: &'static str) {
+    counter!("vln_unauthenticated_total", "reason" => reason).increment(1);
 }
 
 /// A local session was found stale at a step write.
