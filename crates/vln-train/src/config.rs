@@ -196,6 +196,11 @@ pub struct TrainConfig {
     pub entropy_coef: f64,
     /// Add nDTW shaping to the reward.
     pub ndtw_reward: bool,
+    /// Data-parallel workers (`--threads`): each batch is split into this many shards, walked
+    /// and differentiated side by side, their gradients summed in shard order. Runs are
+    /// reproducible bit for bit for a given number; 1 is the sequential loop.
+    #[serde(default = "default_threads")]
+    pub threads: usize,
     /// Evaluate (and maybe keep the best checkpoint) every this many iterations (0: only at
     /// the end).
     pub eval_every: usize,
@@ -205,6 +210,10 @@ pub struct TrainConfig {
 
 fn default_train_files() -> Vec<String> {
     vec!["train".to_string()]
+}
+
+fn default_threads() -> usize {
+    1
 }
 
 fn default_aug_ratio() -> f64 {
@@ -241,6 +250,7 @@ impl Default for TrainConfig {
             value_coef: 0.5,
             entropy_coef: 0.01,
             ndtw_reward: false,
+            threads: default_threads(),
             eval_every: 200,
             eval_episodes: 300,
         }
@@ -314,6 +324,9 @@ impl TrainConfig {
                 "ppo-clip: expected a number in (0, 1), got {}",
                 self.ppo_clip
             ));
+        }
+        if self.threads == 0 {
+            return bad("threads: expected a positive number, got 0".into());
         }
         if self.ppo_epochs == 0 {
             return bad("ppo-epochs: expected a positive number, got 0".into());

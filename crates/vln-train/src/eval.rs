@@ -8,6 +8,7 @@ use vln_model::{GrvlnBert, Mode};
 
 use crate::data::{Dataset, EpisodeData};
 use crate::error::Result;
+use crate::parallel::Workers;
 use crate::rollout::{rollout, Driver, RolloutOptions};
 
 /// The result of evaluating a split.
@@ -37,6 +38,20 @@ pub fn evaluate(
     max_steps: usize,
     limit: usize,
 ) -> Result<Evaluation> {
+    evaluate_on(model, data, split, batch_size, max_steps, limit, None)
+}
+
+/// [`evaluate`] with the rollout batches spread over `workers` (the same batches, each walked
+/// exactly as on one thread: the same numbers and trajectories for any number of workers).
+pub fn evaluate_on(
+    model: &GrvlnBert,
+    data: &Dataset,
+    split: &str,
+    batch_size: usize,
+    max_steps: usize,
+    limit: usize,
+    workers: Option<&Workers>,
+) -> Result<Evaluation> {
     let episodes = data.split(split)?;
     let episodes = if limit > 0 && limit < episodes.len() {
         &episodes[..limit]
@@ -50,20 +65,38 @@ pub fn evaluate(
         env_shift: 0.0,
         mode: Mode::INFERENCE,
     };
-    // Greedy rollouts draw no random numbers; the generator only satisfies the signature.
-    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
-    let mut scores = Vec::with_capacity(episodes.len());
-    let mut trajectories = Vec::with_capacity(episodes.len());
-    for chunk in episodes.chunks(batch_size.max(1)) {
-        let batch: Vec<&EpisodeData> = chunk.iter().collect();
+    let chunks: Vec<&[EpisodeData]> = episodes.chunks(batch_size.max(1)).collect();
+    let walk = |i: usize| -> Result<Vec<((String, EpisodeScore), TrajectoryEntry)>> {
+        // Greedy rollouts draw no random numbers; the generator only satisfies the signature.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        let batch: Vec<&EpisodeData> = chunks[i].iter().collect();
         let ro = rollout(model, data, &batch, Driver::Argmax, options, &mut rng)?;
+        let mut out = Vec::with_capacity(batch.len());
         for (agent, ep) in ro.agents.iter().zip(&batch) {
             let graph = data.graph(ep)?;
-            scores.push((
-                ep.episode.instr_id.clone(),
-                score_episode(graph, &ep.reference, &agent.path),
+            out.push((
+                (
+                    ep.episode.instr_id.clone(),
+                    score_episode(graph, &ep.reference, &agent.path),
+                ),
+                agent.entry(ep, data)?,
             ));
-            trajectories.push(agent.entry(ep, data)?);
+        }
+        Ok(out)
+    };
+    let walked: Vec<Result<_>> = match workers {
+        Some(w) if w.len() > 1 && chunks.len() > 1 => {
+            let sizes: Vec<usize> = chunks.iter().map(|c| c.len()).collect();
+            w.map_indices(&sizes, walk)
+        }
+        _ => (0..chunks.len()).map(walk).collect(),
+    };
+    let mut scores = Vec::with_capacity(episodes.len());
+    let mut trajectories = Vec::with_capacity(episodes.len());
+    for chunk in walked {
+        for (score, trajectory) in chunk? {
+            scores.push(score);
+            trajectories.push(trajectory);
         }
     }
     let all: Vec<EpisodeScore> = scores.iter().map(|(_, s)| *s).collect();

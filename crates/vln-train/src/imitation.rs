@@ -21,6 +21,20 @@ pub fn pick(logp: &Tensor, index: &[usize]) -> Result<Tensor> {
 /// Mean negative log-likelihood of the expert actions over every decision of the rollout, and
 /// the share of decisions where the policy's most probable action was the expert's.
 pub fn il_loss(rollout: &Rollout) -> Result<(Tensor, f64)> {
+    let (sum, n, agree) = il_loss_sum(rollout)?;
+    let n = n.max(1);
+    let loss = match sum {
+        Some(t) => (t / n as f64)?,
+        None => Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?,
+    };
+    Ok((loss, agree as f64 / n as f64))
+}
+
+/// The summed negative log-likelihood of the expert actions (`None` without decisions), the
+/// number of decisions and how many of them the policy's most probable action got right: the
+/// parts of [`il_loss`], for a batch split over workers whose shards are normalised by the
+/// whole batch's decision count.
+pub fn il_loss_sum(rollout: &Rollout) -> Result<(Option<Tensor>, usize, usize)> {
     let mut total: Option<Tensor> = None;
     let mut agree = 0usize;
     for step in &rollout.steps {
@@ -37,10 +51,5 @@ pub fn il_loss(rollout: &Rollout) -> Result<(Tensor, f64)> {
             .filter(|(b, e)| **b as usize == **e)
             .count();
     }
-    let n = rollout.decisions().max(1);
-    let loss = match total {
-        Some(t) => (t / n as f64)?,
-        None => Tensor::zeros((), candle_core::DType::F32, &candle_core::Device::Cpu)?,
-    };
-    Ok((loss, agree as f64 / n as f64))
+    Ok((total, rollout.decisions(), agree))
 }

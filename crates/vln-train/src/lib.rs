@@ -7,7 +7,8 @@
 //! * [`imitation`] is the cross-entropy toward the expert action; [`ppo`] is PPO (or A2C) with
 //!   GAE over the rewards of [`reward`].
 //! * [`trainer`] runs the loop (AdamW, schedule, clipping from [`optim`]), evaluates with [`eval`],
-//!   writes checkpoints through [`checkpoint`] and curves through [`curves`].
+//!   writes checkpoints through [`checkpoint`] and curves through [`curves`]; with `--threads N`
+//!   it splits every batch over the workers of [`parallel`].
 
 pub mod adamw;
 pub mod checkpoint;
@@ -19,6 +20,7 @@ pub mod eval;
 pub mod imitation;
 pub mod inputs;
 pub mod optim;
+pub mod parallel;
 pub mod ppo;
 pub mod reward;
 pub mod rollout;

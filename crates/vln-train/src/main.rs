@@ -10,7 +10,8 @@ use vln_model::{
 use vln_train::checkpoint::load_checkpoint;
 use vln_train::curves::{plot_png, read_jsonl, write_csv};
 use vln_train::data::{default_tokenizer, DataSource, Dataset};
-use vln_train::eval::{evaluate, format_summary};
+use vln_train::eval::{evaluate_on, format_summary};
+use vln_train::parallel::Workers;
 use vln_train::trainer::{prepare, train, write_evaluations, Init, RunOptions};
 use vln_train::{Algorithm, Feedback, Schedule, TrainConfig, TrainMode};
 
@@ -18,8 +19,10 @@ use vln_train::{Algorithm, Feedback, Schedule, TrainConfig, TrainMode};
 #[derive(Debug, Parser)]
 #[command(name = "vln-train", version, about)]
 struct Cli {
-    /// Compute threads (sets RAYON_NUM_THREADS when it is not set). One thread is usually the
-    /// fastest for this model's small matrices on a shared machine.
+    /// Data-parallel workers: each training batch (and each evaluation) is split over this many
+    /// threads, the gradients summed in a fixed order (reproducible bit for bit for a given
+    /// number; 1 is the sequential loop). The compute kernels then run single-threaded inside
+    /// each worker (RAYON_NUM_THREADS=1 unless it is set).
     #[arg(long, global = true, env = "VLN_TRAIN_THREADS", default_value_t = 1)]
     threads: usize,
     #[command(subcommand)]
@@ -338,7 +341,7 @@ fn parse<T: std::str::FromStr<Err = vln_train::TrainError>>(s: &str) -> Result<T
     Ok(s.parse::<T>()?)
 }
 
-fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
+fn train_config(a: &TrainArgs, threads: usize) -> Result<TrainConfig> {
     let cfg = TrainConfig {
         mode: parse::<TrainMode>(&a.mode)?,
         algorithm: parse::<Algorithm>(&a.rl_algorithm)?,
@@ -367,6 +370,7 @@ fn train_config(a: &TrainArgs) -> Result<TrainConfig> {
         value_coef: a.value_coef,
         entropy_coef: a.entropy_coef,
         ndtw_reward: a.ndtw_reward,
+        threads,
         eval_every: a.eval_every,
         eval_episodes: a.eval_episodes,
     };
@@ -403,8 +407,8 @@ fn default_run_dir(out: &Path) -> PathBuf {
     vln_env::benchmark::cache_dir().join("runs").join(name)
 }
 
-fn run_train(a: &TrainArgs) -> Result<()> {
-    let cfg = train_config(a)?;
+fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
+    let cfg = train_config(a, threads)?;
     let source = a.data.source()?;
     let tokenizer = tokenizer_for(a)?;
     eprintln!("loading {} ...", source.describe());
@@ -498,7 +502,7 @@ fn run_train(a: &TrainArgs) -> Result<()> {
     Ok(())
 }
 
-fn run_eval(a: &EvalArgs) -> Result<()> {
+fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
     let ck = load_checkpoint(&a.model, None)?;
     let navigator = Navigator::load(&a.model)
         .with_context(|| format!("loading the model {}", a.model.display()))?;
@@ -508,13 +512,19 @@ fn run_eval(a: &EvalArgs) -> Result<()> {
         std::slice::from_ref(&a.split),
     )?;
     data.check_feature_dim(ck.config.visual_feature_size)?;
-    let ev = evaluate(
+    let workers = if threads > 1 {
+        Some(Workers::new(threads)?)
+    } else {
+        None
+    };
+    let ev = evaluate_on(
         navigator.model(),
         &data,
         &a.split,
         a.batch_size,
         a.max_steps,
         a.limit,
+        workers.as_ref(),
     )?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&ev)?);
@@ -567,12 +577,15 @@ fn main() -> Result<()> {
     // Freed step buffers stay in the heap for the next step (see vln_model::allocator).
     vln_model::allocator::keep_freed_buffers();
     if std::env::var_os("RAYON_NUM_THREADS").is_none() {
-        // Before any compute thread pool exists.
-        std::env::set_var("RAYON_NUM_THREADS", cli.threads.max(1).to_string());
+        // Before any compute thread pool exists: the parallelism is the workers' (--threads),
+        // not the kernels' (their intra-op splitting of this model's small matrices costs
+        // more in barrier waits than it gains).
+        std::env::set_var("RAYON_NUM_THREADS", "1");
     }
+    let threads = cli.threads.max(1);
     match &cli.command {
-        Command::Train(a) => run_train(a),
-        Command::Eval(a) => run_eval(a),
+        Command::Train(a) => run_train(a, threads),
+        Command::Eval(a) => run_eval(a, threads),
         Command::Table { run_dirs } => print_table(run_dirs),
         Command::Plot { run_dir } => {
             let points = read_jsonl(&run_dir.join("curves.jsonl"))?;

@@ -41,6 +41,63 @@ pub fn collect(
     cfg: &TrainConfig,
     rng: &mut ChaCha8Rng,
 ) -> Result<Collected> {
+    let mut c = collect_unnormalised(model, data, batch, cfg, rng)?;
+    normalise(&mut c.advantages);
+    Ok(c)
+}
+
+impl Collected {
+    /// The shards' collections as one, in shard order, with the advantages normalised over
+    /// the whole batch (what [`collect`] gives for the batch, up to the shards' own samples).
+    pub fn merge(parts: Vec<(Collected, usize)>) -> Collected {
+        let total: usize = parts.iter().map(|(_, n)| n).sum();
+        let mut out = Collected {
+            actions: Vec::with_capacity(total),
+            old_log_probs: Vec::with_capacity(total),
+            advantages: Vec::with_capacity(total),
+            returns: Vec::with_capacity(total),
+            success_rate: 0.0,
+            mean_reward: 0.0,
+        };
+        for (c, n) in parts {
+            out.success_rate += c.success_rate * n as f64 / total.max(1) as f64;
+            out.mean_reward += c.mean_reward * n as f64 / total.max(1) as f64;
+            out.actions.extend(c.actions);
+            out.old_log_probs.extend(c.old_log_probs);
+            out.advantages.extend(c.advantages);
+            out.returns.extend(c.returns);
+        }
+        normalise(&mut out.advantages);
+        out
+    }
+
+    /// The agents at `indices` of the batch, in that order.
+    pub fn select(&self, indices: &[usize]) -> Collected {
+        let pick = |v: &Vec<Vec<f64>>| indices.iter().map(|&i| v[i].clone()).collect();
+        Collected {
+            actions: indices.iter().map(|&i| self.actions[i].clone()).collect(),
+            old_log_probs: pick(&self.old_log_probs),
+            advantages: pick(&self.advantages),
+            returns: pick(&self.returns),
+            success_rate: self.success_rate,
+            mean_reward: self.mean_reward,
+        }
+    }
+
+    /// Decisions (actions) over all agents.
+    pub fn decisions(&self) -> usize {
+        self.actions.iter().map(Vec::len).sum()
+    }
+}
+
+/// [`collect`] without normalising the advantages (a shard of a batch split over workers).
+pub fn collect_unnormalised(
+    model: &GrvlnBert,
+    data: &Dataset,
+    batch: &[&EpisodeData],
+    cfg: &TrainConfig,
+    rng: &mut ChaCha8Rng,
+) -> Result<Collected> {
     let options = RolloutOptions {
         max_steps: cfg.max_steps,
         feature_dropout: 0.0,
@@ -80,7 +137,6 @@ pub fn collect(
         advantages.push(a);
         returns.push(r);
     }
-    normalise(&mut advantages);
     Ok(Collected {
         success_rate: ro.success_rate(data, batch)?,
         mean_reward: reward_sum / b.max(1) as f64,
@@ -123,6 +179,35 @@ pub struct RlLoss {
     pub timing: RolloutTiming,
 }
 
+/// The summed parts of the RL loss over a replayed batch (or shard), before the division by
+/// the number of decisions.
+#[derive(Clone, Debug)]
+pub struct RlSums {
+    /// Summed negated surrogate.
+    pub policy: Tensor,
+    /// Summed critic squared error.
+    pub value: Tensor,
+    /// Summed entropy.
+    pub entropy: Tensor,
+    /// Decisions whose ratio was clipped.
+    pub clipped: usize,
+    /// Decisions replayed.
+    pub decisions: usize,
+    /// Time of the replayed rollout.
+    pub timing: RolloutTiming,
+}
+
+impl RlSums {
+    /// `(policy + value_coef * value - entropy_coef * entropy) / n` and its three parts / n.
+    pub fn loss(&self, n: f64, cfg: &TrainConfig) -> Result<(Tensor, Tensor, Tensor, Tensor)> {
+        let policy = (&self.policy / n)?;
+        let value = (&self.value / n)?;
+        let entropy = (&self.entropy / n)?;
+        let total = ((&policy + (&value * cfg.value_coef)?)? - (&entropy * cfg.entropy_coef)?)?;
+        Ok((total, policy, value, entropy))
+    }
+}
+
 /// Replays a collected batch through the differentiable network and returns the PPO (or A2C)
 /// loss.
 pub fn rl_loss(
@@ -134,6 +219,30 @@ pub fn rl_loss(
     mode: Mode,
     rng: &mut ChaCha8Rng,
 ) -> Result<RlLoss> {
+    let sums = rl_sums(model, data, batch, collected, cfg, mode, rng)?;
+    let n = sums.decisions.max(1) as f64;
+    let (total, policy, value, entropy) = sums.loss(n, cfg)?;
+    Ok(RlLoss {
+        total,
+        policy: policy.to_scalar::<f32>()? as f64,
+        value: value.to_scalar::<f32>()? as f64,
+        entropy: entropy.to_scalar::<f32>()? as f64,
+        clip_fraction: sums.clipped as f64 / n,
+        timing: sums.timing,
+    })
+}
+
+/// Replays a collected batch (or shard) through the differentiable network and returns the
+/// summed parts of the PPO (or A2C) loss.
+pub fn rl_sums(
+    model: &GrvlnBert,
+    data: &Dataset,
+    batch: &[&EpisodeData],
+    collected: &Collected,
+    cfg: &TrainConfig,
+    mode: Mode,
+    rng: &mut ChaCha8Rng,
+) -> Result<RlSums> {
     let options = RolloutOptions {
         max_steps: cfg.max_steps,
         feature_dropout: 0.0,
@@ -193,18 +302,13 @@ pub fn rl_loss(
         let ent = (logp_all.exp()? * safe)?.sum(D::Minus1)?.neg()?.sum_all()?;
         add(&mut entropy, ent)?;
     }
-    let n = ro.decisions().max(1) as f64;
     let zero = || Tensor::zeros((), candle_core::DType::F32, &dev);
-    let policy = (policy.map_or_else(zero, Ok)? / n)?;
-    let value = (value.map_or_else(zero, Ok)? / n)?;
-    let entropy = (entropy.map_or_else(zero, Ok)? / n)?;
-    let total = ((&policy + (&value * cfg.value_coef)?)? - (&entropy * cfg.entropy_coef)?)?;
-    Ok(RlLoss {
-        total,
-        policy: policy.to_scalar::<f32>()? as f64,
-        value: value.to_scalar::<f32>()? as f64,
-        entropy: entropy.to_scalar::<f32>()? as f64,
-        clip_fraction: clipped as f64 / n,
+    Ok(RlSums {
+        policy: policy.map_or_else(zero, Ok)?,
+        value: value.map_or_else(zero, Ok)?,
+        entropy: entropy.map_or_else(zero, Ok)?,
+        clipped,
+        decisions: ro.decisions(),
         timing: ro.timing,
     })
 }

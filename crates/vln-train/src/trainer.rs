@@ -21,10 +21,11 @@ use crate::config::{Algorithm, Feedback, TrainConfig, TrainMode};
 use crate::curves::{append_jsonl, plot_png, read_jsonl, write_csv, CurvePoint};
 use crate::data::{default_tokenizer, subset_by_path, Dataset, EpisodeData};
 use crate::error::{Result, TrainError};
-use crate::eval::{evaluate, format_summary, Evaluation};
-use crate::imitation::il_loss;
+use crate::eval::{evaluate_on, format_summary, Evaluation};
+use crate::imitation::{il_loss, il_loss_sum};
 use crate::optim::clip_grad_norm;
-use crate::ppo::{collect, rl_loss};
+use crate::parallel::{clipped_store, partition, sum_gradients, Workers};
+use crate::ppo::{collect, collect_unnormalised, rl_loss, rl_sums, Collected, RlSums};
 use crate::rollout::{rollout, Driver, RolloutOptions, RolloutTiming};
 
 /// How the weights start.
@@ -384,17 +385,19 @@ fn evaluate_all(
     cfg: &TrainConfig,
     opts: &RunOptions,
     limit: usize,
+    workers: Option<&Workers>,
 ) -> Result<Vec<Evaluation>> {
     let mut out = Vec::new();
     for split in ["val_seen", "val_unseen"] {
         if data.splits.get(split).is_some_and(|s| !s.is_empty()) {
-            out.push(evaluate(
+            out.push(evaluate_on(
                 &t.frozen,
                 data,
                 split,
                 opts.eval_batch_size,
                 cfg.max_steps,
                 limit,
+                workers,
             )?);
         }
     }
@@ -457,6 +460,281 @@ fn eval_point(point: &mut CurvePoint, evals: &[Evaluation]) {
     }
 }
 
+/// The batch in `n` shards of nearly equal work: episodes by decreasing reference-path length
+/// (the decisions of a teacher-forced walk), each to the shard with the fewest hops so far, kept
+/// in batch order inside a shard; shards without episodes are left out. Deterministic.
+pub fn balanced_shards<'a>(batch: &[&'a EpisodeData], n: usize) -> Vec<Vec<&'a EpisodeData>> {
+    let weights: Vec<usize> = batch.iter().map(|e| e.reference.len()).collect();
+    partition(&weights, n)
+        .into_iter()
+        .filter(|g| !g.is_empty())
+        .map(|g| g.into_iter().map(|i| batch[i]).collect())
+        .collect()
+}
+
+/// One shard of a batch split over the workers.
+struct Shard<'a> {
+    /// Its episodes.
+    batch: Vec<&'a EpisodeData>,
+    /// The shard's own random stream for this iteration.
+    rng: ChaCha8Rng,
+    /// Its part of the RL collection.
+    collected: Option<Collected>,
+    /// What its forward pass left for the backward pass.
+    forward: Option<ShardForward>,
+}
+
+/// A shard's losses before the division by the whole batch's decision counts.
+struct ShardForward {
+    /// Summed imitation NLL, decisions.
+    il: Option<(Option<Tensor>, usize)>,
+    /// Its sampled walks' success rate (IL with sampling, no RL).
+    sr: Option<f64>,
+    /// Summed RL parts.
+    rl: Option<RlSums>,
+    /// Its rollouts' time.
+    timing: RolloutTiming,
+}
+
+/// One iteration's updates on a batch split over workers: each shard walks and
+/// differentiates on its own worker with its own random stream; the imitation and RL sums are
+/// normalised by the whole batch's decision counts, so the summed gradients are the batch's.
+struct ShardedStep<'a> {
+    workers: &'a Workers,
+    t: &'a Trainable,
+    vars: &'a [candle_core::Var],
+    data: &'a Dataset,
+    cfg: &'a TrainConfig,
+    it: usize,
+    driver_il: Driver<'static>,
+    il_options: RolloutOptions,
+    train_mode: Mode,
+    updates: usize,
+}
+
+impl ShardedStep<'_> {
+    fn run(
+        &self,
+        batch: &[&EpisodeData],
+        opt: &mut AdamW,
+        timings: &mut Timings,
+        window: &mut Window,
+        last_sr: &mut Option<f64>,
+    ) -> Result<()> {
+        let (cfg, data, t, w) = (self.cfg, self.data, self.t, self.workers);
+        let iteration_seed = mix(cfg.seed, self.it as u64, 0x7a11);
+        let mut shards: Vec<Shard<'_>> = balanced_shards(batch, w.len())
+            .into_iter()
+            .enumerate()
+            .map(|(k, episodes)| Shard {
+                batch: episodes,
+                rng: ChaCha8Rng::seed_from_u64(mix(iteration_seed, k as u64, 0x5a4d)),
+                collected: None,
+                forward: None,
+            })
+            .collect();
+        let mut rl_decisions = 0usize;
+        if cfg.mode.uses_rl() {
+            let clock = Instant::now();
+            let parts = w.run(&mut shards, |_, s| {
+                collect_unnormalised(&t.frozen, data, &s.batch, cfg, &mut s.rng)
+            });
+            let mut sized = Vec::with_capacity(parts.len());
+            for (p, s) in parts.into_iter().zip(&shards) {
+                sized.push((p?, s.batch.len()));
+            }
+            let all = Collected::merge(sized);
+            rl_decisions = all.decisions();
+            // The updates' work is known now (the sampled walks' lengths): re-cut the shards
+            // so each replays (and, in il+rl, imitates) about as many decisions.
+            let order: Vec<&EpisodeData> = shards
+                .iter()
+                .flat_map(|s| s.batch.iter().copied())
+                .collect();
+            let weights: Vec<usize> = order
+                .iter()
+                .zip(&all.actions)
+                .map(|(e, a)| {
+                    a.len()
+                        + if cfg.mode.uses_il() {
+                            e.reference.len()
+                        } else {
+                            0
+                        }
+                })
+                .collect();
+            let groups = partition(&weights, shards.len());
+            for (s, group) in shards.iter_mut().zip(groups) {
+                s.batch = group.iter().map(|&i| order[i]).collect();
+                s.collected = Some(all.select(&group));
+            }
+            timings.collect += clock.elapsed().as_secs_f64();
+            window.sr += all.success_rate;
+            window.sr_n += 1;
+            *last_sr = Some(all.success_rate);
+        }
+        let il_weight = if cfg.mode == TrainMode::IlRl {
+            cfg.il_lambda
+        } else {
+            1.0
+        };
+        for _ in 0..self.updates {
+            // Forward: every shard's rollouts and summed losses.
+            let clock = Instant::now();
+            let outs = w.run(&mut shards, |_, s| -> Result<()> {
+                let mut f = ShardForward {
+                    il: None,
+                    sr: None,
+                    rl: None,
+                    timing: RolloutTiming::default(),
+                };
+                if cfg.mode.uses_il() {
+                    let ro = rollout(
+                        &t.model,
+                        data,
+                        &s.batch,
+                        self.driver_il,
+                        self.il_options,
+                        &mut s.rng,
+                    )?;
+                    f.timing.add(&ro.timing);
+                    if matches!(self.driver_il, Driver::Sample) && !cfg.mode.uses_rl() {
+                        f.sr = Some(ro.success_rate(data, &s.batch)?);
+                    }
+                    let (sum, n, _) = il_loss_sum(&ro)?;
+                    f.il = Some((sum, n));
+                }
+                if let Some(c) = &s.collected {
+                    let sums = rl_sums(
+                        &t.model,
+                        data,
+                        &s.batch,
+                        c,
+                        cfg,
+                        self.train_mode,
+                        &mut s.rng,
+                    )?;
+                    f.timing.add(&sums.timing);
+                    f.rl = Some(sums);
+                }
+                s.forward = Some(f);
+                Ok(())
+            });
+            for o in outs {
+                o?;
+            }
+            let forwards: Vec<&ShardForward> =
+                shards.iter().filter_map(|s| s.forward.as_ref()).collect();
+            let il_n: usize = forwards
+                .iter()
+                .filter_map(|f| f.il.as_ref().map(|(_, n)| *n))
+                .sum();
+            let il_n = il_n.max(1) as f64;
+            let rl_n = rl_decisions.max(1) as f64;
+            // The batch's loss value from the shards' parts, in shard order.
+            let (mut il_value, mut rl_value) = (None::<f64>, None::<f64>);
+            let mut sr = (0.0, 0usize);
+            let mut rollout_time = RolloutTiming::default();
+            for (f, s) in forwards.iter().zip(&shards) {
+                if let Some((sum, _)) = &f.il {
+                    let v = match sum {
+                        Some(x) => scalar(x)? / il_n,
+                        None => 0.0,
+                    };
+                    *il_value.get_or_insert(0.0) += v;
+                }
+                if let Some(r) = &f.rl {
+                    let (total, ..) = r.loss(rl_n, cfg)?;
+                    *rl_value.get_or_insert(0.0) += scalar(&total)?;
+                }
+                if let Some(x) = f.sr {
+                    sr.0 += x * s.batch.len() as f64;
+                    sr.1 += s.batch.len();
+                }
+                rollout_time.add(&f.timing);
+            }
+            if sr.1 > 0 {
+                let x = sr.0 / sr.1 as f64;
+                window.sr += x;
+                window.sr_n += 1;
+                *last_sr = Some(x);
+            }
+            if il_value.is_none() && rl_value.is_none() {
+                return Err(TrainError::Config("the objective is empty".into()));
+            }
+            if let Some(v) = il_value {
+                window.il += v;
+                window.il_n += 1;
+            }
+            if let Some(v) = rl_value {
+                window.rl += v;
+                window.rl_n += 1;
+            }
+            let value = il_value.map_or(0.0, |v| v * il_weight) + rl_value.unwrap_or(0.0);
+            // The shards ran side by side: their mean time is the wall time of each part.
+            let n = shards.len().max(1) as f64;
+            let forward = clock.elapsed().as_secs_f64();
+            timings.language += rollout_time.language / n;
+            timings.observe += rollout_time.observe / n;
+            timings.step += rollout_time.step / n;
+            timings.loss += (forward
+                - (rollout_time.language + rollout_time.observe + rollout_time.step) / n)
+                .max(0.0);
+            if !value.is_finite() {
+                return Err(TrainError::NonFinite {
+                    iteration: self.it,
+                    what: "loss".into(),
+                    value,
+                });
+            }
+            window.loss += value;
+            window.n += 1;
+            // Backward: every shard's loss, normalised by the batch's counts.
+            let clock = Instant::now();
+            let stores = w.run(
+                &mut shards,
+                |_, s| -> Result<candle_core::backprop::GradStore> {
+                    let f = s.forward.take().ok_or_else(|| {
+                        TrainError::Config("a shard without a forward pass".into())
+                    })?;
+                    let mut total: Option<Tensor> = None;
+                    if let Some((Some(sum), _)) = f.il {
+                        total = Some(((sum / il_n)? * il_weight)?);
+                    }
+                    if let Some(r) = &f.rl {
+                        let (rl, ..) = r.loss(rl_n, cfg)?;
+                        total = Some(match total {
+                            Some(x) => (x + rl)?,
+                            None => rl,
+                        });
+                    }
+                    match total {
+                        Some(loss) => Ok(loss.backward()?),
+                        None => Ok(candle_core::backprop::GradStore::default()),
+                    }
+                },
+            );
+            let stores = stores.into_iter().collect::<Result<Vec<_>>>()?;
+            timings.backward += clock.elapsed().as_secs_f64();
+            let clock = Instant::now();
+            let (sums, norm) = sum_gradients(w.len(), self.vars, &stores)?;
+            drop(stores);
+            if !norm.is_finite() {
+                return Err(TrainError::NonFinite {
+                    iteration: self.it,
+                    what: "gradient norm".into(),
+                    value: norm,
+                });
+            }
+            window.grad_norm += norm;
+            let grads = clipped_store(self.vars, sums, norm, cfg.grad_clip)?;
+            opt.step(&grads)?;
+            timings.optimizer += clock.elapsed().as_secs_f64();
+        }
+        Ok(())
+    }
+}
+
 /// Runs the training loop.
 pub fn train(
     prepared: Prepared,
@@ -474,6 +752,12 @@ pub fn train(
     data.check_feature_dim(t.config.visual_feature_size)?;
     std::fs::create_dir_all(&opts.run_dir).map_err(|e| TrainError::io(&opts.run_dir, e))?;
     let pools = TrainingPools::new(data, cfg)?;
+    // --threads N > 1: data-parallel workers; 1 thread runs the loop as it always has.
+    let workers = if cfg.threads > 1 {
+        Some(Workers::new(cfg.threads)?)
+    } else {
+        None
+    };
     let selection = data.selection_split();
     let vars = t.vars()?;
     let mut opt = AdamW::new(
@@ -484,6 +768,7 @@ pub fn train(
             ..ParamsAdamW::default()
         },
     )?;
+    opt.set_threads(cfg.threads);
     match (&optimizer_state, &state) {
         (Some(_), Some(_)) if opts.fresh_optimizer => {
             eprintln!("note: fresh optimizer: AdamW's moments start from zero")
@@ -563,83 +848,99 @@ pub fn train(
         } else {
             1
         };
-        let collected = if cfg.mode.uses_rl() {
-            let clock = Instant::now();
-            let c = collect(&t.frozen, data, &batch, cfg, &mut rng)?;
-            timings.collect += clock.elapsed().as_secs_f64();
-            window.sr += c.success_rate;
-            window.sr_n += 1;
-            last_sr = Some(c.success_rate);
-            Some(c)
-        } else {
-            None
-        };
-        for _ in 0..updates {
-            let clock = Instant::now();
-            let mut rollout_time = RolloutTiming::default();
-            let mut total: Option<Tensor> = None;
-            if cfg.mode.uses_il() {
-                let ro = rollout(&t.model, data, &batch, driver_il, il_options, &mut rng)?;
-                rollout_time.add(&ro.timing);
-                if matches!(driver_il, Driver::Sample) && !cfg.mode.uses_rl() {
-                    let sr = ro.success_rate(data, &batch)?;
-                    window.sr += sr;
-                    window.sr_n += 1;
-                    last_sr = Some(sr);
-                }
-                let (il, _) = il_loss(&ro)?;
-                window.il += scalar(&il)?;
-                window.il_n += 1;
-                let weight = if cfg.mode == TrainMode::IlRl {
-                    cfg.il_lambda
-                } else {
-                    1.0
-                };
-                total = Some((il * weight)?);
-            }
-            if let Some(c) = &collected {
-                let rl = rl_loss(&t.model, data, &batch, c, cfg, train_mode, &mut rng)?;
-                rollout_time.add(&rl.timing);
-                window.rl += scalar(&rl.total)?;
-                window.rl_n += 1;
-                total = Some(match total {
-                    Some(x) => (x + rl.total)?,
-                    None => rl.total,
-                });
-            }
-            let Some(loss) = total else {
-                return Err(TrainError::Config("the objective is empty".into()));
+        if let Some(w) = &workers {
+            let step = ShardedStep {
+                workers: w,
+                t: &t,
+                vars: &vars,
+                data,
+                cfg,
+                it,
+                driver_il,
+                il_options,
+                train_mode,
+                updates,
             };
-            let value = scalar(&loss)?;
-            let forward = clock.elapsed().as_secs_f64();
-            timings.add_rollout(&rollout_time);
-            timings.loss +=
-                (forward - rollout_time.language - rollout_time.observe - rollout_time.step)
-                    .max(0.0);
-            if !value.is_finite() {
-                return Err(TrainError::NonFinite {
-                    iteration: it,
-                    what: "loss".into(),
-                    value,
-                });
+            step.run(&batch, &mut opt, &mut timings, &mut window, &mut last_sr)?;
+        } else {
+            let collected = if cfg.mode.uses_rl() {
+                let clock = Instant::now();
+                let c = collect(&t.frozen, data, &batch, cfg, &mut rng)?;
+                timings.collect += clock.elapsed().as_secs_f64();
+                window.sr += c.success_rate;
+                window.sr_n += 1;
+                last_sr = Some(c.success_rate);
+                Some(c)
+            } else {
+                None
+            };
+            for _ in 0..updates {
+                let clock = Instant::now();
+                let mut rollout_time = RolloutTiming::default();
+                let mut total: Option<Tensor> = None;
+                if cfg.mode.uses_il() {
+                    let ro = rollout(&t.model, data, &batch, driver_il, il_options, &mut rng)?;
+                    rollout_time.add(&ro.timing);
+                    if matches!(driver_il, Driver::Sample) && !cfg.mode.uses_rl() {
+                        let sr = ro.success_rate(data, &batch)?;
+                        window.sr += sr;
+                        window.sr_n += 1;
+                        last_sr = Some(sr);
+                    }
+                    let (il, _) = il_loss(&ro)?;
+                    window.il += scalar(&il)?;
+                    window.il_n += 1;
+                    let weight = if cfg.mode == TrainMode::IlRl {
+                        cfg.il_lambda
+                    } else {
+                        1.0
+                    };
+                    total = Some((il * weight)?);
+                }
+                if let Some(c) = &collected {
+                    let rl = rl_loss(&t.model, data, &batch, c, cfg, train_mode, &mut rng)?;
+                    rollout_time.add(&rl.timing);
+                    window.rl += scalar(&rl.total)?;
+                    window.rl_n += 1;
+                    total = Some(match total {
+                        Some(x) => (x + rl.total)?,
+                        None => rl.total,
+                    });
+                }
+                let Some(loss) = total else {
+                    return Err(TrainError::Config("the objective is empty".into()));
+                };
+                let value = scalar(&loss)?;
+                let forward = clock.elapsed().as_secs_f64();
+                timings.add_rollout(&rollout_time);
+                timings.loss +=
+                    (forward - rollout_time.language - rollout_time.observe - rollout_time.step)
+                        .max(0.0);
+                if !value.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        iteration: it,
+                        what: "loss".into(),
+                        value,
+                    });
+                }
+                window.loss += value;
+                window.n += 1;
+                let clock = Instant::now();
+                let mut grads = loss.backward()?;
+                timings.backward += clock.elapsed().as_secs_f64();
+                let clock = Instant::now();
+                let norm = clip_grad_norm(&vars, &mut grads, cfg.grad_clip)?;
+                if !norm.is_finite() {
+                    return Err(TrainError::NonFinite {
+                        iteration: it,
+                        what: "gradient norm".into(),
+                        value: norm,
+                    });
+                }
+                window.grad_norm += norm;
+                opt.step(&grads)?;
+                timings.optimizer += clock.elapsed().as_secs_f64();
             }
-            window.loss += value;
-            window.n += 1;
-            let clock = Instant::now();
-            let mut grads = loss.backward()?;
-            timings.backward += clock.elapsed().as_secs_f64();
-            let clock = Instant::now();
-            let norm = clip_grad_norm(&vars, &mut grads, cfg.grad_clip)?;
-            if !norm.is_finite() {
-                return Err(TrainError::NonFinite {
-                    iteration: it,
-                    what: "gradient norm".into(),
-                    value: norm,
-                });
-            }
-            window.grad_norm += norm;
-            opt.step(&grads)?;
-            timings.optimizer += clock.elapsed().as_secs_f64();
         }
         state.iteration = it + 1;
         state.episodes += batch.len();
@@ -675,7 +976,7 @@ pub fn train(
             last_loss = point.loss;
             if is_eval {
                 let clock = Instant::now();
-                let evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes)?;
+                let evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes, workers.as_ref())?;
                 eval_point(&mut point, &evals);
                 let spl = selection_spl(&evals, selection);
                 let line: Vec<String> = evals
@@ -723,7 +1024,7 @@ pub fn train(
     bar.finish_and_clear();
     if last_eval_iteration.is_none() && best_evals.is_empty() {
         // Nothing to do (resumed a finished run): evaluate the checkpoint as it is.
-        best_evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes)?;
+        best_evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes, workers.as_ref())?;
     }
     let points = read_jsonl(&curves_path).unwrap_or_default();
     write_csv(&opts.run_dir.join("curves.csv"), &points)?;
