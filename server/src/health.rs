@@ -141,6 +141,9 @@ impl HealthApi for HealthService {
             }
             loop {
                 tokio::select! {
+                    // A status change that is ready goes out before the end of the stream, so a
+                    // watcher sees NOT_SERVING when the drain begins, whatever the timing.
+                    biased;
                     changed = status.changed(), if known => {
                         if changed.is_err() {
                             return;
@@ -151,6 +154,10 @@ impl HealthApi for HealthService {
                         }
                     }
                     () = crate::service::stopped(&mut stop) => {
+                        if known && status.has_changed().unwrap_or(false) {
+                            let now = *status.borrow_and_update();
+                            let _ = tx.send(Ok(reply(now))).await;
+                        }
                         let _ = tx
                             .send(Err(Status::unavailable("the server is shutting down")))
                             .await;
