@@ -382,10 +382,18 @@ impl RetryArgs {
     }
 }
 
-/// True for a failure worth retrying: UNAVAILABLE, or a status made on this side from a
-/// broken connection (a transport error carries its cause; a server's status does not).
+/// True for a failure worth retrying: UNAVAILABLE, a status made on this side from a broken
+/// connection (a transport error carries its cause; a server's status does not), or a
+/// balancer's gateway error (HTTP 502, 503, 504).
 pub fn is_retryable(status: &tonic::Status) -> bool {
-    status.code() == Code::Unavailable
+    // A balancer's own gateway error (HTTP 502/503/504, which gRPC maps to UNAVAILABLE) that
+    // reached the client as an undecodable body.
+    let gateway = status.code() == Code::Internal
+        && ["status: 502", "status: 503", "status: 504"]
+            .iter()
+            .any(|s| status.message().contains(s));
+    gateway
+        || status.code() == Code::Unavailable
         || (matches!(
             status.code(),
             Code::Unknown | Code::Internal | Code::Cancelled

@@ -7,18 +7,15 @@
 //! starts one. Without it the tests are `#[ignore]`d with the reason (`build.rs`), and FAIL
 //! under CI (`CI` set).
 
-use std::borrow::Cow;
-use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
-use std::process::{Child, Command, Stdio};
-use std::sync::{mpsc, Arc};
+use std::sync::Arc;
 use std::time::Duration;
 
 use tonic::Code;
 use vln_api::{EndEpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
 use vln_client::rpc::{self, with_episode_header, Client};
 use vln_client::sim::{Walker, World};
-use vln_env::{EnvError, Episode, FeatureSource};
+use vln_env::Episode;
 
 /// Steps taken on replica A before it is killed.
 const STEPS_BEFORE_KILL: usize = 3;
@@ -27,120 +24,9 @@ const STEPS: usize = 7;
 /// Episodes run at the same time.
 const EPISODES: usize = 4;
 
-include!("../../tests/support/outside_part.rs");
+mod common;
 
-fn redis_url(test: &str) -> Option<String> {
-    match std::env::var("VLN_TEST_REDIS_URL") {
-        Ok(u) if !u.trim().is_empty() => Some(u),
-        _ => {
-            outside_part_missing(
-                test,
-                "a Redis server (VLN_TEST_REDIS_URL)",
-                "start redis-server and set VLN_TEST_REDIS_URL=redis://127.0.0.1:6379 \
-                 (.ci/run does both)",
-            );
-            None
-        }
-    }
-}
-
-/// A `vln-server` child process, killed when dropped.
-struct Replica {
-    child: Child,
-    url: String,
-    addr: SocketAddr,
-}
-
-impl Replica {
-    fn spawn(redis: &str, prefix: &str) -> Self {
-        Self::spawn_with(redis, prefix, &[])
-    }
-
-    fn spawn_with(redis: &str, prefix: &str, extra: &[&str]) -> Self {
-        let mut child = Command::new(env!("CARGO_BIN_EXE_vln-server"))
-            .args(["--listen", "127.0.0.1:0", "--metrics-listen", "off"])
-            .args(["--log-format", "json", "--session-store", redis])
-            .args(["--session-store-prefix", prefix])
-            .args(["--session-store-timeout-ms", "2000"])
-            .args(extra)
-            .env_remove("VLN_RESUME_SECRET")
-            .env("RUST_LOG", "info")
-            .stdout(Stdio::piped())
-            .stderr(Stdio::inherit())
-            .spawn()
-            .expect("vln-server starts");
-        let stdout = child.stdout.take().expect("piped stdout");
-        let (tx, rx) = mpsc::channel::<SocketAddr>();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stdout).lines().map_while(Result::ok) {
-                let Ok(v) = serde_json::from_str::<serde_json::Value>(&line) else {
-                    continue;
-                };
-                let fields = &v["fields"];
-                if fields["message"]
-                    .as_str()
-                    .is_some_and(|m| m.starts_with("serving vln.v1.Navigator"))
-                {
-                    if let Some(addr) = fields["addr"].as_str().and_then(|a| a.parse().ok()) {
-                        let _ = tx.send(addr);
-                    }
-                }
-                if fields["message"]
-                    .as_str()
-                    .is_some_and(|m| m.starts_with("session store unreachable"))
-                {
-                    eprintln!("replica log: {line}");
-                }
-            }
-        });
-        let addr = rx
-            .recv_timeout(Duration::from_secs(120))
-            .expect("the replica logs its address");
-        Self {
-            child,
-            url: format!("http://{addr}"),
-            addr,
-        }
-    }
-
-    /// SIGKILL: the process dies at once, nothing is drained or flushed.
-    fn kill(&mut self) {
-        self.child.kill().expect("kill the replica");
-        self.child.wait().expect("reap the replica");
-    }
-}
-
-impl Drop for Replica {
-    fn drop(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
-
-/// Deterministic pseudo-random features per (scan, viewpoint).
-struct HashFeatures(usize);
-
-impl FeatureSource for HashFeatures {
-    fn dim(&self) -> usize {
-        self.0
-    }
-    fn view_features(&self, scan: &str, viewpoint: &str) -> Result<Cow<'_, [f32]>, EnvError> {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in scan.bytes().chain([b'/']).chain(viewpoint.bytes()) {
-            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-        Ok(Cow::Owned(
-            (0..36 * self.0)
-                .map(|_| {
-                    h ^= h << 13;
-                    h ^= h >> 7;
-                    h ^= h << 17;
-                    (h >> 40) as f32 / (1u64 << 24) as f32
-                })
-                .collect(),
-        ))
-    }
-}
+use common::{redis_url, replay_killing, replay_world, HashFeatures, Replica};
 
 /// `STEPS` observations per episode, walking to the first candidate each time (so the walk
 /// does not depend on the model).
@@ -471,49 +357,6 @@ impl Drop for Forwarder {
     }
 }
 
-/// Real val_seen episodes over their graphs, with hashed features.
-fn replay_world(dim: usize) -> (World, Vec<Episode>) {
-    let data = vln_env::repo_data_dir().join("r2r");
-    let text = vln_env::read_maybe_gz(&data.join("R2R_val_seen.json")).expect("val_seen");
-    let all = vln_env::Connectivity::load_bundled().expect("graphs");
-    let episodes = vln_env::parse_r2r("R2R_val_seen.json", &text, &all).expect("parse");
-    let world = World {
-        connectivity: Arc::new(all),
-        features: Arc::new(HashFeatures(dim)),
-    };
-    (world, episodes.into_iter().step_by(53).take(16).collect())
-}
-
-/// Replays `episodes` and SIGKILLs `victim` once three episodes are done.
-async fn replay_killing(
-    client: &Client,
-    world: &World,
-    episodes: &[Episode],
-    options: &rpc::RunOptions,
-    victim: &mut Replica,
-) -> vln_client::replay::ReplayOutcome {
-    let progress = indicatif::ProgressBar::hidden();
-    progress.set_length(episodes.len() as u64);
-    let run = vln_client::replay::replay_with(client, world, episodes, 4, options, &progress);
-    tokio::pin!(run);
-    let deadline = std::time::Instant::now() + Duration::from_secs(120);
-    let mut killed = false;
-    let outcome = loop {
-        tokio::select! {
-            out = &mut run => break out.expect("the replay rides through the lost replica"),
-            () = tokio::time::sleep(Duration::from_millis(5)) => {
-                if !killed && progress.position() >= 3 {
-                    victim.kill();
-                    killed = true;
-                }
-                assert!(std::time::Instant::now() < deadline, "the replay takes too long");
-            }
-        }
-    };
-    assert!(killed, "the replay finished before the replica was killed");
-    outcome
-}
-
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]
 #[cfg_attr(
     not(vln_test_redis),
@@ -575,7 +418,7 @@ async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrup
     let client = rpc::connect(&format!("http://{}", proxy.addr))
         .await
         .expect("connect through the forwarder");
-    let (world, episodes) = replay_world(dim);
+    let (world, episodes) = replay_world(dim, 16);
     let options = |transport| rpc::RunOptions {
         max_steps: 15,
         transport,
@@ -600,7 +443,8 @@ async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrup
         } else {
             &mut b
         };
-        let outcome = replay_killing(&client, &world, &episodes, &opts, victim).await;
+        let outcome =
+            replay_killing(&client, &world, &episodes, 4, &opts, &mut || victim.kill()).await;
         assert!(outcome.retries > 0, "{transport:?}: the kill broke calls");
         assert_eq!(outcome.summary, reference.summary, "{transport:?}: metrics");
         assert_eq!(
