@@ -722,7 +722,17 @@ mod tests {
         );
         b.faults().stall.store(false, Ordering::SeqCst);
         assert_eq!(stuck.await.unwrap().unwrap().state, vec![1.0]);
-        assert_eq!(b.health(Duration::ZERO).stalled, 0);
+        // The reply can arrive before the compute thread clears its in-call mark: wait for it
+        // (bounded).
+        let mut stalled = b.health(Duration::ZERO).stalled;
+        for _ in 0..1000 {
+            if stalled == 0 {
+                break;
+            }
+            tokio::time::sleep(Duration::from_millis(1)).await;
+            stalled = b.health(Duration::ZERO).stalled;
+        }
+        assert_eq!(stalled, 0);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
