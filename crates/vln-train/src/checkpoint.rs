@@ -25,6 +25,10 @@ pub struct TrainerState {
     pub best_spl: f64,
     /// The iteration of the best checkpoint.
     pub best_iteration: usize,
+    /// The split `best_spl` was measured on (absent in states written when the trainer picked
+    /// on val_unseen).
+    #[serde(default)]
+    pub selection_split: Option<String>,
 }
 
 /// File name of [`TrainerState`] inside a checkpoint directory.

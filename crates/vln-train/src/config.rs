@@ -201,6 +201,11 @@ pub struct TrainConfig {
     /// reproducible bit for bit for a given number; 1 is the sequential loop.
     #[serde(default = "default_threads")]
     pub threads: usize,
+    /// The split whose SPL picks the best checkpoint (`val_seen`, or a held-out split of
+    /// training-scan paths such as R2R's `val_train_seen`); never `val_unseen`, which is
+    /// evaluated once, for the picked checkpoint, at the end of the run.
+    #[serde(default = "default_selection_split")]
+    pub selection_split: String,
     /// Evaluate (and maybe keep the best checkpoint) every this many iterations (0: only at
     /// the end).
     pub eval_every: usize,
@@ -210,6 +215,10 @@ pub struct TrainConfig {
 
 fn default_train_files() -> Vec<String> {
     vec!["train".to_string()]
+}
+
+fn default_selection_split() -> String {
+    "val_seen".to_string()
 }
 
 fn default_threads() -> usize {
@@ -251,6 +260,7 @@ impl Default for TrainConfig {
             entropy_coef: 0.01,
             ndtw_reward: false,
             threads: default_threads(),
+            selection_split: default_selection_split(),
             eval_every: 200,
             eval_episodes: 300,
         }
@@ -323,6 +333,14 @@ impl TrainConfig {
             return bad(format!(
                 "ppo-clip: expected a number in (0, 1), got {}",
                 self.ppo_clip
+            ));
+        }
+        if self.selection_split == "val_unseen" || self.selection_split.trim().is_empty() {
+            return bad(format!(
+                "selection-split: {:?} cannot pick the checkpoint; use val_seen (or a held-out \
+                 split of training-scan paths): val_unseen is evaluated only for the picked \
+                 checkpoint, so its figure is not biased by the choice",
+                self.selection_split
             ));
         }
         if self.threads == 0 {
@@ -405,6 +423,8 @@ mod tests {
         let m = v.as_object_mut().unwrap();
         m.remove("train_files");
         m.remove("aug_ratio");
+        m.remove("threads");
+        m.remove("selection_split");
         let back: TrainConfig = serde_json::from_value(v).unwrap();
         assert_eq!(back, TrainConfig::default());
     }
@@ -452,6 +472,12 @@ mod tests {
         };
         let e = cfg.validate().unwrap_err().to_string();
         assert!(e.contains("env-shift"), "{e}");
+        let cfg = TrainConfig {
+            selection_split: "val_unseen".into(),
+            ..TrainConfig::default()
+        };
+        let e = cfg.validate().unwrap_err().to_string();
+        assert!(e.contains("selection-split"), "{e}");
         for (files, ratio, field) in [
             (vec![], 0.5, "train-files"),
             (vec!["train", "train"], 0.5, "train-files"),

@@ -304,11 +304,12 @@ impl Dataset {
         Ok(())
     }
 
-    /// The validation split that selects the best checkpoint: `val_unseen`, else `val_seen`.
-    pub fn selection_split(&self) -> Option<&'static str> {
-        ["val_unseen", "val_seen"]
-            .into_iter()
-            .find(|s| self.splits.get(*s).is_some_and(|v| !v.is_empty()))
+    /// The split that selects the best checkpoint: `preferred` (the configuration's
+    /// `selection_split`, `val_seen` by default) when the data has it, else none (the latest
+    /// evaluation is kept). Never `val_unseen`: the configuration refuses it.
+    pub fn selection_split(&self, preferred: &str) -> Option<String> {
+        (preferred != "val_unseen" && self.splits.get(preferred).is_some_and(|v| !v.is_empty()))
+            .then(|| preferred.to_string())
     }
 }
 

@@ -31,7 +31,8 @@ struct Cli {
 
 #[derive(Debug, Subcommand)]
 enum Command {
-    /// Train a model; the best checkpoint (by val_unseen SPL) is a model directory the server loads.
+    /// Train a model; the best checkpoint (by val_seen SPL; val_unseen is evaluated once, for
+    /// it, at the end) is a model directory the server loads.
     Train(Box<TrainArgs>),
     /// Evaluate a model directory on a split: TL NE OSR SR SPL nDTW SDTW, trajectories as JSON.
     Eval(EvalArgs),
@@ -283,6 +284,12 @@ struct TrainArgs {
     /// Add nDTW shaping to the reward.
     #[arg(long)]
     ndtw_reward: bool,
+    /// The split whose SPL picks the best checkpoint: val_seen, or a held-out split of
+    /// training-scan paths (R2R_<name>.json, e.g. val_train_seen); val_unseen is refused. The
+    /// periodic evaluations run on it alone; val_unseen is evaluated once, for the picked
+    /// checkpoint, at the end of the run.
+    #[arg(long, default_value = "val_seen")]
+    selection_split: String,
     /// Evaluate every this many iterations (0: only at the end).
     #[arg(long, default_value_t = 200)]
     eval_every: usize,
@@ -371,6 +378,7 @@ fn train_config(a: &TrainArgs, threads: usize) -> Result<TrainConfig> {
         entropy_coef: a.entropy_coef,
         ndtw_reward: a.ndtw_reward,
         threads,
+        selection_split: a.selection_split.clone(),
         eval_every: a.eval_every,
         eval_episodes: a.eval_episodes,
     };
@@ -412,7 +420,10 @@ fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
     let source = a.data.source()?;
     let tokenizer = tokenizer_for(a)?;
     eprintln!("loading {} ...", source.describe());
-    let data = Dataset::load_with_files(&source, &tokenizer, &cfg.train_files)?;
+    // The training files and the selection split (a held-out file is loaded like them).
+    let mut files = cfg.train_files.clone();
+    files.push(cfg.selection_split.clone());
+    let data = Dataset::load_with_files(&source, &tokenizer, &files)?;
     eprintln!(
         "{}: {}",
         data.description,
@@ -483,8 +494,13 @@ fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
     );
     println!("time: {}", report.timings.breakdown());
     println!(
-        "best checkpoint (iteration {}, selection SPL {:.3}) in {}:",
+        "best checkpoint (iteration {}, picked by {} SPL {:.3}; val_unseen evaluated once, \
+         for it) in {}:",
         report.best_iteration,
+        report
+            .selection_split
+            .as_deref()
+            .unwrap_or("nothing: the latest,"),
         report.best_spl,
         a.out.display()
     );

@@ -1,6 +1,7 @@
 //! The training loop: batches in a seeded order, IL / RL / IL+RL updates with AdamW, the
-//! learning-rate schedule and gradient clipping, periodic evaluation, the best checkpoint by
-//! the selection split's SPL, curves and a progress bar.
+//! learning-rate schedule and gradient clipping, periodic evaluation on the selection split
+//! (val_seen), the best checkpoint by its SPL, val_unseen evaluated once for the picked
+//! checkpoint at the end, curves and a progress bar.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -213,7 +214,9 @@ pub struct TrainReport {
     pub best_iteration: usize,
     /// Its selection-split SPL.
     pub best_spl: f64,
-    /// Its evaluations.
+    /// The split that picked it (`None`: no selection split in the data, the latest kept).
+    pub selection_split: Option<String>,
+    /// Its evaluations, of the stored checkpoint: the selection split and val_unseen.
     pub best_evaluations: Vec<Evaluation>,
     /// Training episodes per second (evaluation excluded).
     pub episodes_per_second: f64,
@@ -378,20 +381,21 @@ impl Window {
     }
 }
 
-/// Evaluates the validation splits there are.
-fn evaluate_all(
-    t: &Trainable,
+/// Evaluates `model` on the `splits` the data has.
+fn evaluate_splits(
+    model: &vln_model::GrvlnBert,
     data: &Dataset,
+    splits: &[&str],
     cfg: &TrainConfig,
     opts: &RunOptions,
     limit: usize,
     workers: Option<&Workers>,
 ) -> Result<Vec<Evaluation>> {
     let mut out = Vec::new();
-    for split in ["val_seen", "val_unseen"] {
+    for &split in splits {
         if data.splits.get(split).is_some_and(|s| !s.is_empty()) {
             out.push(evaluate_on(
-                &t.frozen,
+                model,
                 data,
                 split,
                 opts.eval_batch_size,
@@ -402,6 +406,59 @@ fn evaluate_all(
         }
     }
     Ok(out)
+}
+
+/// The picked checkpoint as stored in `opts.out` (loaded as the server loads it), evaluated
+/// on the selection split and, once, on `val_unseen`; its `metadata.json` gets these metrics.
+/// `None` when there is no stored checkpoint.
+fn evaluate_picked(
+    data: &Dataset,
+    selection: Option<&str>,
+    cfg: &TrainConfig,
+    opts: &RunOptions,
+    state: &TrainerState,
+    workers: Option<&Workers>,
+) -> Result<Option<Vec<Evaluation>>> {
+    let meta_path = opts.out.join(vln_model::weights::METADATA_FILE);
+    if !meta_path.is_file() {
+        return Ok(None);
+    }
+    let navigator = vln_model::Navigator::load(&opts.out)?;
+    let mut splits: Vec<&str> = selection.into_iter().collect();
+    splits.push("val_unseen");
+    let evals = evaluate_splits(
+        navigator.model(),
+        data,
+        &splits,
+        cfg,
+        opts,
+        cfg.eval_episodes,
+        workers,
+    )?;
+    let text = std::fs::read_to_string(&meta_path).map_err(|e| TrainError::io(&meta_path, e))?;
+    let mut meta: serde_json::Value = serde_json::from_str(&text)
+        .map_err(|e| TrainError::Config(format!("{}: {e}", meta_path.display())))?;
+    if let Some(m) = meta.as_object_mut() {
+        let metrics: serde_json::Map<String, serde_json::Value> = evals
+            .iter()
+            .map(|e| (e.split.clone(), json!(e.summary)))
+            .collect();
+        m.insert("metrics".into(), serde_json::Value::Object(metrics));
+        m.insert("selection".into(), selection_json(state));
+    }
+    let text = serde_json::to_string_pretty(&meta)
+        .map_err(|e| TrainError::Config(format!("{}: {e}", meta_path.display())))?;
+    std::fs::write(&meta_path, text + "\n").map_err(|e| TrainError::io(&meta_path, e))?;
+    Ok(Some(evals))
+}
+
+fn selection_json(state: &TrainerState) -> serde_json::Value {
+    json!({
+        "split": state.selection_split,
+        "iteration": state.best_iteration,
+        "spl": if state.best_spl.is_finite() { json!(state.best_spl) } else { serde_json::Value::Null },
+        "val_unseen": "evaluated once, for this checkpoint, after it was picked",
+    })
 }
 
 fn metadata(
@@ -425,6 +482,7 @@ fn metadata(
         .map(|e| (e.split.clone(), json!(e.summary)))
         .collect();
     extra.insert("metrics".into(), serde_json::Value::Object(metrics));
+    extra.insert("selection".into(), selection_json(state));
     extra.insert(
         "training".into(),
         serde_json::to_value(cfg).unwrap_or(serde_json::Value::Null),
@@ -758,7 +816,8 @@ pub fn train(
     } else {
         None
     };
-    let selection = data.selection_split();
+    let selection = data.selection_split(&cfg.selection_split);
+    let selection = selection.as_deref();
     let vars = t.vars()?;
     let mut opt = AdamW::new(
         t.named_vars()?,
@@ -785,7 +844,28 @@ pub fn train(
         episodes: 0,
         best_spl: f64::NEG_INFINITY,
         best_iteration: 0,
+        selection_split: selection.map(String::from),
     });
+    if state.selection_split.as_deref() != selection {
+        // A run that picked on another split (before this trainer, val_unseen): its best SPL
+        // is no measure of this selection, so the best checkpoint starts again.
+        eprintln!(
+            "note: the resumed run picked its checkpoint on {}; picking on {} from here, the \
+             best checkpoint starts again",
+            state.selection_split.as_deref().unwrap_or("val_unseen"),
+            selection.unwrap_or("nothing (the latest evaluation is kept)")
+        );
+        state.best_spl = f64::NEG_INFINITY;
+        state.best_iteration = 0;
+        state.selection_split = selection.map(String::from);
+    }
+    if selection.is_none() {
+        eprintln!(
+            "note: the data has no {} split: no checkpoint selection, the latest evaluation's \
+             checkpoint is kept",
+            cfg.selection_split
+        );
+    }
     let curves_path = opts.run_dir.join("curves.jsonl");
     if state.iteration == 0 && curves_path.exists() {
         std::fs::remove_file(&curves_path).map_err(|e| TrainError::io(&curves_path, e))?;
@@ -976,7 +1056,18 @@ pub fn train(
             last_loss = point.loss;
             if is_eval {
                 let clock = Instant::now();
-                let evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes, workers.as_ref())?;
+                // Only the selection split: val_unseen is not looked at until a checkpoint is
+                // picked.
+                let splits: Vec<&str> = selection.into_iter().collect();
+                let evals = evaluate_splits(
+                    &t.frozen,
+                    data,
+                    &splits,
+                    cfg,
+                    opts,
+                    cfg.eval_episodes,
+                    workers.as_ref(),
+                )?;
                 eval_point(&mut point, &evals);
                 let spl = selection_spl(&evals, selection);
                 let line: Vec<String> = evals
@@ -1022,9 +1113,39 @@ pub fn train(
         }
     }
     bar.finish_and_clear();
-    if last_eval_iteration.is_none() && best_evals.is_empty() {
-        // Nothing to do (resumed a finished run): evaluate the checkpoint as it is.
-        best_evals = evaluate_all(&t, data, cfg, opts, cfg.eval_episodes, workers.as_ref())?;
+    // The picked checkpoint, as stored, on the selection split and once on val_unseen.
+    let clock = Instant::now();
+    match evaluate_picked(data, selection, cfg, opts, &state, workers.as_ref())? {
+        Some(evals) => best_evals = evals,
+        None if last_eval_iteration.is_none() && best_evals.is_empty() => {
+            // Nothing stored (resumed a finished run elsewhere): the weights as they are.
+            let mut splits: Vec<&str> = selection.into_iter().collect();
+            splits.push("val_unseen");
+            best_evals = evaluate_splits(
+                &t.frozen,
+                data,
+                &splits,
+                cfg,
+                opts,
+                cfg.eval_episodes,
+                workers.as_ref(),
+            )?;
+        }
+        None => {}
+    }
+    timings.evaluation += clock.elapsed().as_secs_f64();
+    if !best_evals.is_empty() {
+        let line: Vec<String> = best_evals
+            .iter()
+            .map(|e| format!("{}: {}", e.split, format_summary(&e.summary)))
+            .collect();
+        let msg = format!(
+            "picked checkpoint (iteration {}, by {}) | {}",
+            state.best_iteration,
+            selection.unwrap_or("latest"),
+            line.join(" | ")
+        );
+        eprintln!("{msg}");
     }
     let points = read_jsonl(&curves_path).unwrap_or_default();
     write_csv(&opts.run_dir.join("curves.csv"), &points)?;
@@ -1037,6 +1158,7 @@ pub fn train(
         episodes: state.episodes,
         best_iteration: state.best_iteration,
         best_spl: state.best_spl,
+        selection_split: state.selection_split.clone(),
         best_evaluations: best_evals,
         episodes_per_second: trained as f64 / timings.training().max(1e-9),
         timings,
