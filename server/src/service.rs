@@ -380,6 +380,10 @@ impl Shared {
     ) {
         let mut stop = self.stop.clone();
         let mut episode: Option<String> = None;
+        // True when the stream broke (the client or a proxy went away) rather than closed or
+        // failed on a bad message: the episode's record then stays in the session store, so
+        // that the client can resume it on a new stream (the record expires after the idle TTL).
+        let mut broken = false;
         loop {
             let next = tokio::select! {
                 biased;
@@ -395,6 +399,10 @@ impl Shared {
                 Ok(None) => break,
                 Err(status) => {
                     let status = crate::size_limit::map_status(status);
+                    broken = !matches!(
+                        status.code(),
+                        Code::ResourceExhausted | Code::InvalidArgument | Code::OutOfRange
+                    );
                     metrics::request("Episode", code_label(status.code()), started.elapsed());
                     let _ = tx.send(Err(status)).await;
                     break;
@@ -442,6 +450,7 @@ impl Shared {
                         .await
                         .is_err()
                     {
+                        broken = true;
                         break;
                     }
                 }
@@ -452,9 +461,19 @@ impl Shared {
             }
         }
         if let Some(id) = episode {
-            // At shutdown the session stays in the store, so the episode can go on elsewhere.
-            if self.sessions.end(&id, EndReason::StreamClosed).is_ok() && !*self.stop.borrow() {
+            // At shutdown, and when the stream broke, the session stays in the store, so the
+            // episode can go on elsewhere (a client resuming it on a new stream must not find
+            // it ended by the old one).
+            if self.sessions.end(&id, EndReason::StreamClosed).is_ok()
+                && !*self.stop.borrow()
+                && !broken
+            {
                 self.forget(&id).await;
+            } else if broken {
+                tracing::info!(
+                    episode_id = %id,
+                    "the Episode stream broke: its record stays in the session store for a resume"
+                );
             }
         }
     }

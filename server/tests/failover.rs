@@ -312,6 +312,7 @@ async fn episodes_survive_a_killed_replica_through_redis() {
 struct Forwarder {
     addr: SocketAddr,
     backends: Arc<std::sync::Mutex<Vec<SocketAddr>>>,
+    connections: Arc<std::sync::Mutex<Vec<tokio::task::JoinHandle<()>>>>,
     task: tokio::task::JoinHandle<()>,
 }
 
@@ -323,11 +324,13 @@ impl Forwarder {
         let addr = listener.local_addr().expect("forwarder address");
         let backends = Arc::new(std::sync::Mutex::new(backends));
         let shared = backends.clone();
+        let connections = Arc::new(std::sync::Mutex::new(Vec::new()));
+        let handles = connections.clone();
         // Runs until the test drops the forwarder (the task is aborted then).
         let task = tokio::spawn(async move {
             while let Ok((mut inbound, _)) = listener.accept().await {
                 let list = shared.lock().expect("backends").clone();
-                tokio::spawn(async move {
+                let handle = tokio::spawn(async move {
                     for backend in list {
                         if let Ok(mut out) = tokio::net::TcpStream::connect(backend).await {
                             let _ = out.set_nodelay(true);
@@ -337,12 +340,21 @@ impl Forwarder {
                         }
                     }
                 });
+                handles.lock().expect("connections").push(handle);
             }
         });
         Self {
             addr,
             backends,
+            connections,
             task,
+        }
+    }
+
+    /// Cuts every connection through the forwarder (both sides see them reset).
+    fn cut(&self) {
+        for c in self.connections.lock().expect("connections").drain(..) {
+            c.abort();
         }
     }
 
@@ -467,4 +479,119 @@ async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrup
         .expect("connect the last replica");
     let info = rpc::model_info(&mut alive).await.expect("info");
     assert_eq!(info.active_sessions, 0, "every episode ended");
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 4)]
+#[cfg_attr(
+    not(vln_test_redis),
+    ignore = "needs Redis: start redis-server and set VLN_TEST_REDIS_URL=redis://127.0.0.1:6379 (.ci/run does both)"
+)]
+async fn a_broken_stream_leaves_its_episode_resumable_elsewhere() {
+    use vln_api::episode_request::Message as In;
+    use vln_api::episode_response::Message as Out;
+    let Some(redis) = redis_url("a_broken_stream_leaves_its_episode_resumable_elsewhere") else {
+        return;
+    };
+    let run = format!(
+        "vln-test-broken-{}-{}:",
+        std::process::id(),
+        vln_server::record::now_unix_ms()
+    );
+    let secret = ["--resume-secret", "broken-stream-secret-0123456789"];
+    let a = Replica::spawn_with(&redis, &run, &secret);
+    let b = Replica::spawn_with(&redis, &run, &secret);
+    let mut ca = rpc::connect(&a.url).await.expect("connect A");
+    let mut cb = rpc::connect(&b.url).await.expect("connect B");
+    let dim = rpc::model_info(&mut ca).await.expect("info").feature_size as usize;
+    let work = observations(dim);
+    let (ep, obs) = &work[2];
+
+    // Two steps over a stream on A (through a forwarder), then the connection breaks, as when a
+    // proxy or the network goes away.
+    let proxy = Forwarder::start(vec![a.addr]).await;
+    let mut cs = rpc::connect(&format!("http://{}", proxy.addr))
+        .await
+        .expect("connect through the forwarder");
+    let (tx, rx) = tokio::sync::mpsc::channel(4);
+    let msg = |m| vln_api::EpisodeRequest { message: Some(m) };
+    tx.send(msg(In::Start(StartEpisodeRequest {
+        instruction: ep.instruction.clone(),
+        ..Default::default()
+    })))
+    .await
+    .expect("queue start");
+    let mut replies = cs
+        .episode(tokio_stream::wrappers::ReceiverStream::new(rx))
+        .await
+        .expect("open the stream")
+        .into_inner();
+    let id = match replies.message().await.expect("started").expect("a reply") {
+        vln_api::EpisodeResponse {
+            message: Some(Out::Started(s)),
+        } => s.episode_id,
+        other => panic!("expected started, got {other:?}"),
+    };
+    let mut token = Vec::new();
+    for (t, o) in obs.iter().take(2).enumerate() {
+        tx.send(msg(In::Step(StepRequest {
+            observation: Some(o.clone()),
+            step: t as u32 + 1,
+            ..Default::default()
+        })))
+        .await
+        .expect("queue a step");
+        match replies
+            .message()
+            .await
+            .expect("a step reply")
+            .expect("a reply")
+        {
+            vln_api::EpisodeResponse {
+                message: Some(Out::Step(r)),
+            } => token = r.resume_token,
+            other => panic!("expected a step reply, got {other:?}"),
+        }
+    }
+    proxy.cut();
+    // A notices and ends its session.
+    let deadline = std::time::Instant::now() + Duration::from_secs(10);
+    while rpc::model_info(&mut ca)
+        .await
+        .expect("info")
+        .active_sessions
+        > 0
+    {
+        assert!(
+            std::time::Instant::now() < deadline,
+            "A still holds the broken stream's session"
+        );
+        tokio::time::sleep(Duration::from_millis(10)).await;
+    }
+    drop((tx, replies));
+    // The episode resumes on B from the last token and goes on: not "ended on another replica".
+    let resumed = cb
+        .start_episode(StartEpisodeRequest {
+            resume_token: token,
+            ..Default::default()
+        })
+        .await
+        .expect("resume on B")
+        .into_inner();
+    assert_eq!(
+        (resumed.episode_id.as_str(), resumed.resumed_steps),
+        (id.as_str(), 2)
+    );
+    let r = numbered_step(
+        &mut cb,
+        StepRequest {
+            episode_id: id.clone(),
+            observation: Some(obs[2].clone()),
+            return_attention: false,
+            step: 3,
+        },
+    )
+    .await
+    .expect("step 3 on B after the broken stream");
+    assert_eq!(r.step, 3);
+    end(&mut cb, &id).await.expect("end on B");
 }
