@@ -238,6 +238,52 @@ impl NaiveWeights {
         (outs, all)
     }
 
+    /// BERT embeddings (word + position + token type 0, LayerNorm) of `ids`.
+    pub fn embeddings(&self, cfg: &ModelConfig, ids: &[u32]) -> Vec<Vec<f64>> {
+        ids.iter()
+            .enumerate()
+            .map(|(i, &id)| {
+                let w = self.row("embeddings.word_embeddings.weight", id as usize);
+                let p = self.row("embeddings.position_embeddings.weight", i);
+                let t = self.row("embeddings.token_type_embeddings.weight", 0);
+                let e: Vec<f64> = (0..w.len()).map(|j| w[j] + p[j] + t[j]).collect();
+                self.layer_norm("embeddings.LayerNorm", &e, cfg.layer_norm_eps)
+            })
+            .collect()
+    }
+
+    /// One BERT layer under `prefix` (`attention.*`, `intermediate`, `output`): the rows in
+    /// `query_rows` attend to every row, then the feed-forward block. Also returns the scores.
+    pub fn bert_layer(
+        &self,
+        cfg: &ModelConfig,
+        prefix: &str,
+        seq: &[Vec<f64>],
+        query_rows: &[usize],
+    ) -> (Vec<Vec<f64>>, Vec<Vec<Vec<f64>>>) {
+        let queries: Vec<Vec<f64>> = query_rows.iter().map(|&r| seq[r].clone()).collect();
+        let (a, scores) = self.attention_block(
+            cfg,
+            &format!("{prefix}.attention.self"),
+            &format!("{prefix}.attention.output"),
+            &queries,
+            seq,
+            &vec![0.0; seq.len()],
+        );
+        let out = a
+            .iter()
+            .map(|x| {
+                self.feed_forward(
+                    cfg,
+                    &format!("{prefix}.intermediate"),
+                    &format!("{prefix}.output"),
+                    x,
+                )
+            })
+            .collect();
+        (out, scores)
+    }
+
     /// BERT's feed-forward block (`{inter}.dense`, exact GELU, `{out}.dense`), residual and
     /// `{out}.LayerNorm`.
     pub fn feed_forward(&self, cfg: &ModelConfig, inter: &str, out: &str, x: &[f64]) -> Vec<f64> {
@@ -320,44 +366,13 @@ impl Naive<'_> {
         seq: &[Vec<f64>],
         query_rows: &[usize],
     ) -> (Vec<Vec<f64>>, Vec<Vec<Vec<f64>>>) {
-        let p = format!("encoder.layer.{l}");
-        let queries: Vec<Vec<f64>> = query_rows.iter().map(|&r| seq[r].clone()).collect();
-        let (a, scores) = self.w.attention_block(
-            self.cfg,
-            &format!("{p}.attention.self"),
-            &format!("{p}.attention.output"),
-            &queries,
-            seq,
-            &vec![0.0; seq.len()],
-        );
-        let out = a
-            .iter()
-            .map(|x| {
-                self.w.feed_forward(
-                    self.cfg,
-                    &format!("{p}.intermediate"),
-                    &format!("{p}.output"),
-                    x,
-                )
-            })
-            .collect();
-        (out, scores)
+        self.w
+            .bert_layer(self.cfg, &format!("encoder.layer.{l}"), seq, query_rows)
     }
 
     /// Language pass: X (all rows, [CLS] first).
     pub fn language(&self, ids: &[u32]) -> Vec<Vec<f64>> {
-        let eps = self.cfg.layer_norm_eps;
-        let mut x: Vec<Vec<f64>> = ids
-            .iter()
-            .enumerate()
-            .map(|(i, &id)| {
-                let w = self.w.row("embeddings.word_embeddings.weight", id as usize);
-                let p = self.w.row("embeddings.position_embeddings.weight", i);
-                let t = self.w.row("embeddings.token_type_embeddings.weight", 0);
-                let e: Vec<f64> = (0..w.len()).map(|j| w[j] + p[j] + t[j]).collect();
-                self.w.layer_norm("embeddings.LayerNorm", &e, eps)
-            })
-            .collect();
+        let mut x = self.w.embeddings(self.cfg, ids);
         let all: Vec<usize> = (0..x.len()).collect();
         for l in 0..self.cfg.num_hidden_layers {
             x = self.layer(l, &x, &all).0;

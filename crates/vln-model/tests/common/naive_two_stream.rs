@@ -5,59 +5,21 @@
 use super::{angle, NaiveCandidate, NaiveStep, NaiveWeights, StepTail};
 use vln_model::ModelConfig;
 
-/// Scores `[query][head][key]` of one attention.
-pub type Scores = Vec<Vec<Vec<f64>>>;
-
 pub struct NaiveTwoStream<'a> {
     pub w: &'a NaiveWeights,
     pub cfg: &'a ModelConfig,
 }
 
 impl NaiveTwoStream<'_> {
-    fn attention(
-        &self,
-        proj: &str,
-        out: &str,
-        queries: &[Vec<f64>],
-        context: &[Vec<f64>],
-        mask: &[f64],
-    ) -> (Vec<Vec<f64>>, Scores) {
-        self.w
-            .attention_block(self.cfg, proj, out, queries, context, mask)
-    }
-
-    fn feed_forward(&self, inter: &str, out: &str, x: &[f64]) -> Vec<f64> {
-        self.w.feed_forward(self.cfg, inter, out, x)
-    }
-
     /// Language pass: X (all rows, `[CLS]` first) and s_0 = pooler(X[0]).
     pub fn language(&self, ids: &[u32]) -> (Vec<Vec<f64>>, Vec<f64>) {
-        let eps = self.cfg.layer_norm_eps;
-        let mut x: Vec<Vec<f64>> = ids
-            .iter()
-            .enumerate()
-            .map(|(i, &id)| {
-                let w = self.w.row("embeddings.word_embeddings.weight", id as usize);
-                let p = self.w.row("embeddings.position_embeddings.weight", i);
-                let t = self.w.row("embeddings.token_type_embeddings.weight", 0);
-                let e: Vec<f64> = (0..w.len()).map(|j| w[j] + p[j] + t[j]).collect();
-                self.w.layer_norm("embeddings.LayerNorm", &e, eps)
-            })
-            .collect();
-        let mask = vec![0.0; x.len()];
+        let mut x = self.w.embeddings(self.cfg, ids);
+        let all: Vec<usize> = (0..x.len()).collect();
         for l in 0..self.cfg.num_hidden_layers {
-            let p = format!("lalayer.{l}");
-            let (a, _) = self.attention(
-                &format!("{p}.attention.self"),
-                &format!("{p}.attention.output"),
-                &x,
-                &x,
-                &mask,
-            );
-            x = a
-                .iter()
-                .map(|r| self.feed_forward(&format!("{p}.intermediate"), &format!("{p}.output"), r))
-                .collect();
+            x = self
+                .w
+                .bert_layer(self.cfg, &format!("lalayer.{l}"), &x, &all)
+                .0;
         }
         let s0 = self.pooler(&x[0]);
         (x, s0)
@@ -117,14 +79,16 @@ impl NaiveTwoStream<'_> {
         let (mut lang_scores, mut own_scores) = (Vec::new(), Vec::new());
         for l in 0..cfg.num_cross_layers {
             let p = format!("addlayer.{l}");
-            let (c, ls) = self.attention(
+            let (c, ls) = self.w.attention_block(
+                self.cfg,
                 &format!("{p}.visual_attention.att"),
                 &format!("{p}.visual_attention.output"),
                 &own,
                 lang,
                 &vec![0.0; lang.len()],
             );
-            let (s, os) = self.attention(
+            let (s, os) = self.w.attention_block(
+                self.cfg,
                 &format!("{p}.visn_self_att.self"),
                 &format!("{p}.visn_self_att.output"),
                 &c,
@@ -134,7 +98,12 @@ impl NaiveTwoStream<'_> {
             own = s
                 .iter()
                 .map(|r| {
-                    self.feed_forward(&format!("{p}.visn_inter"), &format!("{p}.visn_output"), r)
+                    self.w.feed_forward(
+                        self.cfg,
+                        &format!("{p}.visn_inter"),
+                        &format!("{p}.visn_output"),
+                        r,
+                    )
                 })
                 .collect();
             lang_scores = ls;
