@@ -49,16 +49,6 @@ fn episodes(cfg: &ModelConfig) -> Vec<Episode> {
         .collect()
 }
 
-fn cand_inputs(c: &[NaiveCandidate]) -> Vec<CandidateInput<'_>> {
-    c.iter()
-        .map(|c| CandidateInput {
-            feature: &c.feature,
-            heading: c.heading,
-            elevation: c.elevation,
-        })
-        .collect()
-}
-
 #[test]
 fn non_inskv_step_equals_naive_full_attention() {
     let cfg = config();
@@ -72,7 +62,7 @@ fn non_inskv_step_equals_naive_full_attention() {
         .collect();
     // Nothing is cached per layer: the language rows change at every step.
     assert!(caches.iter().all(|c| c.language().kv.is_empty()));
-    let cands: Vec<_> = eps.iter().map(|e| cand_inputs(&e.cands)).collect();
+    let cands: Vec<_> = eps.iter().map(|e| candidate_inputs(&e.cands)).collect();
     let mut states: Vec<Vec<f32>> = caches.iter().map(|c| c.initial_state()).collect();
     let xs: Vec<_> = eps.iter().map(|e| naive.language(&e.ids)).collect();
     let mut naive_states: Vec<Vec<f64>> = xs.iter().map(|x| x[0].clone()).collect();
@@ -167,7 +157,7 @@ fn non_inskv_differentiable_step_equals_naive() {
     let lang = model
         .encode_language(&ids, Some(&valid), Mode::TRAIN_NO_DROPOUT)
         .unwrap();
-    let cands: Vec<_> = eps.iter().map(|e| cand_inputs(&e.cands)).collect();
+    let cands: Vec<_> = eps.iter().map(|e| candidate_inputs(&e.cands)).collect();
     let lists: Vec<&[CandidateInput<'_>]> = cands.iter().map(|c| c.as_slice()).collect();
     let (candidates, candidate_valid) = candidate_tensors(
         &lists,

@@ -53,16 +53,6 @@ fn episodes(cfg: &vln_model::ModelConfig, seed: u64) -> Vec<Episode> {
         .collect()
 }
 
-fn cand_inputs(c: &[NaiveCandidate]) -> Vec<CandidateInput<'_>> {
-    c.iter()
-        .map(|c| CandidateInput {
-            feature: &c.feature,
-            heading: c.heading,
-            elevation: c.elevation,
-        })
-        .collect()
-}
-
 fn to_f64(v: &[f32]) -> Vec<f64> {
     v.iter().map(|x| *x as f64).collect()
 }
@@ -91,8 +81,10 @@ fn check_navigator_against_naive(update: StateUpdate) {
         );
     }
     for t in 0..3 {
-        let cands: Vec<Vec<CandidateInput<'_>>> =
-            eps.iter().map(|e| cand_inputs(&e.steps[t].2)).collect();
+        let cands: Vec<Vec<CandidateInput<'_>>> = eps
+            .iter()
+            .map(|e| candidate_inputs(&e.steps[t].2))
+            .collect();
         let inputs: Vec<StepInput<'_>> = eps
             .iter()
             .enumerate()
@@ -191,8 +183,10 @@ fn two_stream_differentiable_step_equals_naive() {
     let langs: Vec<_> = eps.iter().map(|e| naive.language(&e.ids)).collect();
     let mut naive_states: Vec<Vec<f64>> = langs.iter().map(|(_, s0)| s0.clone()).collect();
     for t in 0..3 {
-        let cands: Vec<Vec<CandidateInput<'_>>> =
-            eps.iter().map(|e| cand_inputs(&e.steps[t].2)).collect();
+        let cands: Vec<Vec<CandidateInput<'_>>> = eps
+            .iter()
+            .map(|e| candidate_inputs(&e.steps[t].2))
+            .collect();
         let lists: Vec<&[CandidateInput<'_>]> = cands.iter().map(|c| c.as_slice()).collect();
         let (candidates, candidate_valid) = candidate_tensors(
             &lists,

@@ -345,6 +345,17 @@ pub struct NaiveCandidate {
     pub elevation: f32,
 }
 
+/// The model's candidate inputs borrowing the naive ones.
+pub fn candidate_inputs(c: &[NaiveCandidate]) -> Vec<vln_model::CandidateInput<'_>> {
+    c.iter()
+        .map(|c| vln_model::CandidateInput {
+            feature: &c.feature,
+            heading: c.heading,
+            elevation: c.elevation,
+        })
+        .collect()
+}
+
 pub struct NaiveStep {
     pub logits: Vec<f64>,
     pub probabilities: Vec<f64>,
