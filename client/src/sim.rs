@@ -138,6 +138,7 @@ impl Walker {
                     viewpoint_id: c.viewpoint_id.clone(),
                 })
                 .collect(),
+            viewpoint: None,
         })
     }
 

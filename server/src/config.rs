@@ -44,6 +44,13 @@ pub struct ServerConfig {
     #[arg(long, env = "VLN_MODEL")]
     pub model: Option<PathBuf>,
 
+    /// Feature store (36 x D per viewpoint, as `vln-client features convert` or `vln-client
+    /// benchmark generate` writes it) for observations by reference: a Step may then name its
+    /// viewpoint (`Observation.viewpoint`) instead of sending the features. Unset: such steps
+    /// get FAILED_PRECONDITION.
+    #[arg(long, env = "VLN_FEATURES")]
+    pub features: Option<PathBuf>,
+
     /// Arithmetic of the model's dense layers: `f32`; `bf16` (AMX tiles or AVX512-BF16 dot
     /// products, f32 accumulation; f32 where the CPU has neither); `auto` = bf16 where the CPU
     /// has a bf16 unit, f32 elsewhere. The chosen kernel is logged and shown by GetModelInfo.
@@ -181,6 +188,7 @@ impl Default for ServerConfig {
             listen: DEFAULT_LISTEN.parse().expect("valid default address"),
             metrics_listen: DEFAULT_METRICS_LISTEN.into(),
             model: None,
+            features: None,
             precision: "auto".into(),
             max_sessions: 4096,
             max_session_memory: MemoryBudget::default(),

@@ -22,6 +22,17 @@ pub enum ServiceError {
         /// Why (unknown, ended, evicted because idle, ...).
         reason: String,
     },
+    /// An observation names a viewpoint that the server's feature store does not hold.
+    #[error(
+        "observation.viewpoint: scan {scan:?} viewpoint {viewpoint_id:?} is not in the server's \
+         feature store"
+    )]
+    ViewpointNotFound {
+        /// The scan asked for.
+        scan: String,
+        /// The viewpoint asked for.
+        viewpoint_id: String,
+    },
     /// A client-chosen episode id is already in use.
     #[error("episode {episode_id:?} already exists; choose another id or leave it empty")]
     EpisodeExists {
@@ -69,7 +80,7 @@ impl ServiceError {
     pub fn kind(&self) -> &'static str {
         match self {
             Self::InvalidArgument { .. } => "invalid_argument",
-            Self::EpisodeNotFound { .. } => "not_found",
+            Self::EpisodeNotFound { .. } | Self::ViewpointNotFound { .. } => "not_found",
             Self::EpisodeExists { .. } => "already_exists",
             Self::FailedPrecondition { .. } | Self::Incompatible { .. } => "failed_precondition",
             Self::ResourceExhausted(_) => "resource_exhausted",

@@ -18,6 +18,7 @@ pub mod batcher;
 pub mod config;
 pub mod error;
 pub mod failover;
+pub mod features;
 pub mod health;
 pub mod memory;
 pub mod metrics;
@@ -76,6 +77,9 @@ pub enum ServerError {
     /// The session store URL is unusable.
     #[error("{0}")]
     Store(String),
+    /// The feature store of `--features` cannot serve this model.
+    #[error("{0}")]
+    Features(String),
     /// Reflection could not be set up.
     #[error("reflection: {0}")]
     Reflection(String),
@@ -199,6 +203,7 @@ fn model_info(
         precision: d.precision.clone(),
         compute_path: d.compute_path.clone(),
         architecture: d.architecture.clone(),
+        serves_viewpoint_features: config.features.is_some(),
     }
 }
 
@@ -219,6 +224,20 @@ pub async fn start_with_backend(
     let signer = config.resume_secret()?.map(resume::ResumeSigner::new);
     let store_timeout = config.session_store_timeout()?;
     let tls = config.tls()?;
+    let features = match &config.features {
+        None => None,
+        Some(path) => {
+            let dim = backend.description().feature_size;
+            let store =
+                features::ViewpointFeatures::open(path, dim).map_err(ServerError::Features)?;
+            tracing::info!(
+                path = %path.display(),
+                viewpoints = store.len(),
+                "feature store: observations by reference are served"
+            );
+            Some(Arc::new(store))
+        }
+    };
 
     let d = backend.description();
     tracing::info!(
@@ -325,6 +344,7 @@ pub async fn start_with_backend(
         stop: stop_rx.clone(),
         remote,
         signer,
+        features,
     });
 
     // Metrics.

@@ -24,6 +24,7 @@ use crate::backend::{Backend, Instruction};
 use crate::batcher::{Batcher, StepJob};
 use crate::error::{Result, ServiceError};
 use crate::failover::{Mirrored, Source};
+use crate::features::ViewpointFeatures;
 use crate::record::now_unix_ms;
 use crate::remote::RemoteStore;
 use crate::resume::ResumeSigner;
@@ -47,6 +48,8 @@ pub struct Shared {
     pub remote: Option<RemoteStore>,
     /// Signs and checks resume tokens, when a secret is configured.
     pub signer: Option<ResumeSigner>,
+    /// The feature store of by-reference observations (`--features`), when configured.
+    pub features: Option<Arc<ViewpointFeatures>>,
 }
 
 /// The `Navigator` service.
@@ -238,8 +241,11 @@ impl Shared {
             None => validate::require_episode_id(header, &req.episode_id)?,
         };
         tracing::Span::current().record("episode_id", episode_id.as_str());
-        let (mut observation, viewpoint_ids) =
-            validate::observation(req.observation, self.backend.description().feature_size)?;
+        let (mut observation, viewpoint_ids) = validate::observation(
+            req.observation,
+            self.backend.description().feature_size,
+            self.features.as_deref(),
+        )?;
         let candidates = observation.candidates.clone();
         let requested = req.step;
         let mut slot = self.checkout_or_restore(&episode_id, requested).await?;

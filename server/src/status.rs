@@ -8,7 +8,9 @@ use crate::error::ServiceError;
 pub fn code(error: &ServiceError) -> Code {
     match error {
         ServiceError::InvalidArgument { .. } => Code::InvalidArgument,
-        ServiceError::EpisodeNotFound { .. } => Code::NotFound,
+        ServiceError::EpisodeNotFound { .. } | ServiceError::ViewpointNotFound { .. } => {
+            Code::NotFound
+        }
         ServiceError::EpisodeExists { .. } => Code::AlreadyExists,
         ServiceError::FailedPrecondition { .. } | ServiceError::Incompatible { .. } => {
             Code::FailedPrecondition
@@ -93,6 +95,13 @@ mod tests {
                     message: "another model".into(),
                 },
                 Code::FailedPrecondition,
+            ),
+            (
+                ServiceError::ViewpointNotFound {
+                    scan: "s".into(),
+                    viewpoint_id: "v".into(),
+                },
+                Code::NotFound,
             ),
             (ServiceError::Internal("bug".into()), Code::Internal),
         ];

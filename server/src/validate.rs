@@ -5,6 +5,7 @@ use tonic::metadata::MetadataMap;
 
 use crate::batcher::{CandidateObs, ObservationInput};
 use crate::error::{Result, ServiceError};
+use crate::features::ViewpointFeatures;
 
 /// Views per observation.
 pub const VIEWS: usize = 36;
@@ -67,34 +68,19 @@ fn finite(field: &str, v: f32) -> Result<()> {
     }
 }
 
-/// Checks an observation for a model with `dim` floats per view. Returns the model input and
-/// the candidates' viewpoint ids.
-pub fn observation(
-    obs: Option<vln_api::Observation>,
-    dim: usize,
-) -> Result<(ObservationInput, Vec<String>)> {
-    let obs = obs.ok_or_else(|| {
-        ServiceError::invalid(
-            "observation",
-            "required: the features, heading, elevation and candidates",
-        )
-    })?;
+/// Checks the features of a by-value observation: 36 x D finite floats.
+fn by_value(features: Vec<f32>, dim: usize) -> Result<Vec<f32>> {
     let expected = VIEWS * dim;
-    if obs.features.len() != expected {
+    if features.len() != expected {
         return Err(ServiceError::invalid(
             "observation.features",
             format!(
                 "expected {expected} floats ({VIEWS} x {dim}), got {}",
-                obs.features.len()
+                features.len()
             ),
         ));
     }
-    if let Some((i, v)) = obs
-        .features
-        .iter()
-        .enumerate()
-        .find(|(_, v)| !v.is_finite())
-    {
+    if let Some((i, v)) = features.iter().enumerate().find(|(_, v)| !v.is_finite()) {
         return Err(ServiceError::invalid(
             format!("observation.features[{i}]"),
             format!(
@@ -104,6 +90,69 @@ pub fn observation(
             ),
         ));
     }
+    Ok(features)
+}
+
+/// The panorama of an observation: its own `features` (by value), or those of its
+/// `viewpoint` read from the server's feature store (by reference). Exactly one must be set.
+fn panorama(
+    features: Vec<f32>,
+    viewpoint: Option<vln_api::ViewpointRef>,
+    dim: usize,
+    store: Option<&ViewpointFeatures>,
+) -> Result<Vec<f32>> {
+    match (features.is_empty(), viewpoint) {
+        (false, None) => by_value(features, dim),
+        (true, None) => Err(ServiceError::invalid(
+            "observation",
+            format!(
+                "set observation.features ({} floats, {VIEWS} x {dim}) or \
+                 observation.viewpoint (a viewpoint of the server's feature store), got neither",
+                VIEWS * dim
+            ),
+        )),
+        (false, Some(viewpoint)) => Err(ServiceError::invalid(
+            "observation",
+            format!(
+                "set observation.features or observation.viewpoint, not both (got {} floats and \
+                 viewpoint {:?} of scan {:?})",
+                features.len(),
+                viewpoint.viewpoint_id,
+                viewpoint.scan
+            ),
+        )),
+        (true, Some(viewpoint)) => store
+            .ok_or_else(|| ServiceError::Incompatible {
+                field: crate::features::FIELD.into(),
+                message: "this server has no feature store (start it with --features FILE; \
+                          GetModelInfo.serves_viewpoint_features tells); send \
+                          observation.features instead"
+                    .into(),
+            })?
+            .read(&viewpoint),
+    }
+}
+
+/// Checks an observation for a model with `dim` floats per view; a by-reference observation
+/// takes its features from `store` (the server's `--features`, if any). Returns the model
+/// input and the candidates' viewpoint ids.
+pub fn observation(
+    obs: Option<vln_api::Observation>,
+    dim: usize,
+    store: Option<&ViewpointFeatures>,
+) -> Result<(ObservationInput, Vec<String>)> {
+    let mut obs = obs.ok_or_else(|| {
+        ServiceError::invalid(
+            "observation",
+            "required: the features (or a viewpoint), heading, elevation and candidates",
+        )
+    })?;
+    let features = panorama(
+        std::mem::take(&mut obs.features),
+        obs.viewpoint.take(),
+        dim,
+        store,
+    )?;
     finite("observation.heading", obs.heading)?;
     finite("observation.elevation", obs.elevation)?;
     if obs.candidates.len() > MAX_CANDIDATES {
@@ -138,7 +187,7 @@ pub fn observation(
     }
     Ok((
         ObservationInput {
-            features: obs.features,
+            features,
             heading: obs.heading,
             elevation: obs.elevation,
             candidates,
@@ -183,6 +232,7 @@ mod tests {
                 elevation: 0.0,
                 viewpoint_id: "vp".into(),
             }],
+            viewpoint: None,
         }
     }
 
@@ -195,17 +245,20 @@ mod tests {
 
     #[test]
     fn accepts_a_good_observation() {
-        let (o, ids) = observation(Some(obs(4)), 4).unwrap();
+        let (o, ids) = observation(Some(obs(4)), 4, None).unwrap();
         assert_eq!(o.candidates[0].view_index, 13);
         assert_eq!(ids, vec!["vp".to_string()]);
     }
 
     #[test]
     fn names_each_bad_field() {
-        assert_eq!(field_of(observation(None, 4).unwrap_err()), "observation");
+        assert_eq!(
+            field_of(observation(None, 4, None).unwrap_err()),
+            "observation"
+        );
         let mut o = obs(4);
         o.features.pop();
-        let e = observation(Some(o), 4).unwrap_err();
+        let e = observation(Some(o), 4, None).unwrap_err();
         assert_eq!(
             e.to_string(),
             "observation.features: expected 144 floats (36 x 4), got 143"
@@ -213,32 +266,65 @@ mod tests {
         let mut o = obs(4);
         o.features[9] = f32::NAN;
         assert_eq!(
-            field_of(observation(Some(o), 4).unwrap_err()),
+            field_of(observation(Some(o), 4, None).unwrap_err()),
             "observation.features[9]"
         );
         let mut o = obs(4);
         o.heading = f32::INFINITY;
         assert_eq!(
-            field_of(observation(Some(o), 4).unwrap_err()),
+            field_of(observation(Some(o), 4, None).unwrap_err()),
             "observation.heading"
         );
         let mut o = obs(4);
         o.elevation = f32::NAN;
         assert_eq!(
-            field_of(observation(Some(o), 4).unwrap_err()),
+            field_of(observation(Some(o), 4, None).unwrap_err()),
             "observation.elevation"
         );
         let mut o = obs(4);
         o.candidates[0].view_index = 36;
         assert_eq!(
-            field_of(observation(Some(o), 4).unwrap_err()),
+            field_of(observation(Some(o), 4, None).unwrap_err()),
             "observation.candidates[0].view_index"
         );
         let mut o = obs(4);
         o.candidates[0].heading = f32::NAN;
         assert_eq!(
-            field_of(observation(Some(o), 4).unwrap_err()),
+            field_of(observation(Some(o), 4, None).unwrap_err()),
             "observation.candidates[0].heading"
+        );
+    }
+
+    #[test]
+    fn features_and_viewpoint_exactly_one() {
+        let at = Some(vln_api::ViewpointRef {
+            scan: "s".into(),
+            viewpoint_id: "v".into(),
+        });
+        let mut both = obs(4);
+        both.viewpoint = at.clone();
+        let e = observation(Some(both), 4, None).unwrap_err();
+        assert_eq!(field_of(e.clone()), "observation");
+        assert!(
+            e.to_string()
+                .contains("observation.features or observation.viewpoint, not both"),
+            "{e}"
+        );
+        let mut neither = obs(4);
+        neither.features.clear();
+        let e = observation(Some(neither), 4, None).unwrap_err();
+        assert!(e.to_string().contains("observation.viewpoint"), "{e}");
+        assert!(e.to_string().ends_with("got neither"), "{e}");
+        // By reference on a server without a feature store.
+        let mut by_ref = obs(4);
+        by_ref.features.clear();
+        by_ref.viewpoint = at;
+        let e = observation(Some(by_ref), 4, None).unwrap_err();
+        assert_eq!(crate::status::code(&e), tonic::Code::FailedPrecondition);
+        assert!(
+            e.to_string()
+                .starts_with("observation.viewpoint: this server has no feature store"),
+            "{e}"
         );
     }
 
@@ -246,7 +332,11 @@ mod tests {
     fn zero_candidates_is_valid() {
         let mut o = obs(2);
         o.candidates.clear();
-        assert!(observation(Some(o), 2).unwrap().0.candidates.is_empty());
+        assert!(observation(Some(o), 2, None)
+            .unwrap()
+            .0
+            .candidates
+            .is_empty());
     }
 
     #[test]

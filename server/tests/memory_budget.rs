@@ -124,6 +124,7 @@ impl Server {
                     viewpoint_id: "b".into(),
                 },
             ],
+            viewpoint: None,
         };
         self.client
             .step(StepRequest {
@@ -331,6 +332,7 @@ async fn a_resume_that_would_pass_the_budget_is_refused() {
                 heading: 0.0,
                 elevation: 0.0,
                 candidates: vec![],
+                viewpoint: None,
             }),
             return_attention: false,
             step: 0,

@@ -75,6 +75,7 @@ async fn sigterm_drains_and_exits_within_the_bound() {
             heading: 0.0,
             elevation: 0.0,
             candidates: vec![],
+            viewpoint: None,
         }),
         return_attention: false,
         step: number,

@@ -1,0 +1,126 @@
+//! Observations by reference: the feature store of `--features`, from which a Step whose
+//! observation names its viewpoint (`Observation.viewpoint`) gets its 36 x D features, so
+//! simulator clients that share the store need not send them.
+
+use std::path::Path;
+
+use vln_env::FeatureStore;
+
+use crate::error::{Result, ServiceError};
+use crate::validate::VIEWS;
+
+/// The field a by-reference observation names.
+pub const FIELD: &str = "observation.viewpoint";
+
+/// The server's feature store: the one `vln-client features convert` or `vln-client benchmark
+/// generate` writes (memory-mapped, f32 or f16 rows of 36 x D floats).
+#[derive(Debug)]
+pub struct ViewpointFeatures {
+    store: FeatureStore,
+    dim: usize,
+}
+
+impl ViewpointFeatures {
+    /// Opens the store at `path` for a model with `dim` floats per view; refuses a store
+    /// whose rows have another size.
+    pub fn open(path: &Path, dim: usize) -> std::result::Result<Self, String> {
+        let store = FeatureStore::open(path).map_err(|e| format!("--features: {e}"))?;
+        let stored = vln_env::FeatureSource::dim(&store);
+        if stored != dim {
+            return Err(format!(
+                "--features: {} holds {stored} floats per view but the model reads {dim}",
+                path.display()
+            ));
+        }
+        Ok(Self { store, dim })
+    }
+
+    /// Viewpoints in the store.
+    pub fn len(&self) -> usize {
+        self.store.len()
+    }
+
+    /// True when the store holds no viewpoint.
+    pub fn is_empty(&self) -> bool {
+        self.store.is_empty()
+    }
+
+    /// The 36 x D features of a viewpoint, view-major, as f32 (f16 stores are widened).
+    /// An empty id is INVALID_ARGUMENT; a viewpoint the store lacks is NOT_FOUND.
+    pub fn read(&self, viewpoint: &vln_api::ViewpointRef) -> Result<Vec<f32>> {
+        let (scan, id) = (viewpoint.scan.as_str(), viewpoint.viewpoint_id.as_str());
+        if scan.is_empty() {
+            return Err(ServiceError::invalid(
+                format!("{FIELD}.scan"),
+                "required: the scan id of the viewpoint",
+            ));
+        }
+        if id.is_empty() {
+            return Err(ServiceError::invalid(
+                format!("{FIELD}.viewpoint_id"),
+                "required: the viewpoint id within the scan",
+            ));
+        }
+        if !self.store.contains(scan, id) {
+            return Err(ServiceError::ViewpointNotFound {
+                scan: scan.to_string(),
+                viewpoint_id: id.to_string(),
+            });
+        }
+        let mut features = vec![0f32; VIEWS * self.dim];
+        self.store
+            .read_into(scan, id, &mut features)
+            .map_err(|e| ServiceError::Internal(format!("reading the feature store: {e}")))?;
+        Ok(features)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use vln_env::{FeatureStoreWriter, StorePrecision};
+
+    fn store(dir: &Path, dim: usize) -> std::path::PathBuf {
+        let path = dir.join("f.store");
+        let mut w = FeatureStoreWriter::create(&path, dim, StorePrecision::F16).unwrap();
+        let row: Vec<f32> = (0..VIEWS * dim).map(|i| i as f32 * 0.25).collect();
+        w.add("scan", "vp", &row).unwrap();
+        w.finish().unwrap();
+        path
+    }
+
+    fn at(scan: &str, id: &str) -> vln_api::ViewpointRef {
+        vln_api::ViewpointRef {
+            scan: scan.into(),
+            viewpoint_id: id.into(),
+        }
+    }
+
+    #[test]
+    fn reads_a_stored_viewpoint_and_names_a_missing_one() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = ViewpointFeatures::open(&store(dir.path(), 2), 2).unwrap();
+        assert_eq!(f.len(), 1);
+        let row = f.read(&at("scan", "vp")).unwrap();
+        assert_eq!(row.len(), 72);
+        assert_eq!((row[0], row[3], row[71]), (0.0, 0.75, 17.75));
+        let e = f.read(&at("scan", "nope")).unwrap_err();
+        assert_eq!(crate::status::code(&e), tonic::Code::NotFound);
+        assert!(e.to_string().contains("\"nope\""), "{e}");
+        let e = f.read(&at("", "vp")).unwrap_err();
+        assert_eq!(
+            e.to_string(),
+            "observation.viewpoint.scan: required: the scan id of the viewpoint"
+        );
+    }
+
+    #[test]
+    fn a_store_of_another_dimension_is_refused() {
+        let dir = tempfile::tempdir().unwrap();
+        let e = ViewpointFeatures::open(&store(dir.path(), 2), 4).unwrap_err();
+        assert!(
+            e.contains("holds 2 floats per view but the model reads 4"),
+            "{e}"
+        );
+    }
+}
