@@ -463,6 +463,10 @@ impl Navigator {
     /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
     /// step layer's keys/values of X's language rows.
     pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
+        on_compute_threads(|| self.encode_one(token_ids))
+    }
+
+    fn encode_one(&self, token_ids: &[u32]) -> Result<InstructionCache> {
         self.check_token_ids(token_ids)?;
         let ids = Tensor::from_slice(token_ids, (1, token_ids.len()), &self.device)?;
         let language = self.model.encode_language(&ids, None, Mode::INFERENCE)?;
@@ -474,13 +478,17 @@ impl Navigator {
     /// cache equals the one-by-one result to rounding). Each returned cache holds its own
     /// instruction's rows only. Errors name the instruction (`batch[2].token_ids[5]`).
     pub fn encode_instructions(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
+        on_compute_threads(|| self.encode_batch(batch))
+    }
+
+    fn encode_batch(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
         for (i, ids) in batch.iter().enumerate() {
             self.check_token_ids(ids)
                 .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
         }
         match batch {
             [] => return Ok(Vec::new()),
-            [one] => return Ok(vec![self.encode_instruction(one)?]),
+            [one] => return Ok(vec![self.encode_one(one)?]),
             _ => {}
         }
         let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
@@ -565,6 +573,10 @@ impl Navigator {
 
     /// One batched step over episodes with different instruction lengths and candidate counts.
     pub fn step(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
+        on_compute_threads(|| self.step_batch(batch))
+    }
+
+    fn step_batch(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
         if batch.is_empty() {
             return Ok(Vec::new());
         }
@@ -629,4 +641,15 @@ impl Navigator {
         }
         Ok(results)
     }
+}
+
+/// Runs `f` on one of rayon's compute threads (inline when the caller already is one). The
+/// kernels' parallel loops then start from a worker, which shares its work with the other
+/// workers as they steal it; called from any other thread, every loop of a pass would be
+/// handed to the pool and waited for on its own, a sleep and a wake-up per product.
+fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    rayon::scope(|_| f())
 }
