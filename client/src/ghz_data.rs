@@ -13,6 +13,10 @@
 //! - `start.json`: the StartEpisode call data that opens one episode per ghz worker,
 //!   `{"episode_id": "ghz-{{.WorkerID}}", ...}`.
 //! - `manifest.json`: what was written (message counts, bytes, the episode).
+//!
+//! With `--by-reference` every observation names its viewpoint (`Observation.viewpoint`)
+//! instead of carrying the 36 x D features, for a server started with `--features` on the
+//! same store (`deploy/ghz/step-by-reference.json`).
 
 use std::path::{Path, PathBuf};
 
@@ -23,7 +27,7 @@ use vln_api::episode_request::Message as In;
 use vln_api::{EpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
 
 use crate::error::{ClientError, Result};
-use crate::sim::Walker;
+use crate::sim::{ObservationForm, Walker};
 use crate::source::SourceArgs;
 
 /// Arguments of `vln-client ghz-data`.
@@ -43,6 +47,10 @@ pub struct GhzDataArgs {
     /// Most steps recorded.
     #[arg(long, default_value_t = 15)]
     pub max_steps: usize,
+
+    /// Observations by reference (scan and viewpoint) instead of their 36 x D features.
+    #[arg(long)]
+    pub by_reference: bool,
 }
 
 /// What `ghz-data` wrote.
@@ -58,6 +66,8 @@ pub struct Manifest {
     pub episode_bytes: usize,
     /// Size of `step.bin`.
     pub step_bytes: usize,
+    /// True when the observations are by reference (`--by-reference`).
+    pub by_reference: bool,
 }
 
 /// The stream's messages for one episode: `start`, then one `step` per observation.
@@ -95,7 +105,18 @@ pub fn reference_walk(
     episode: &vln_env::Episode,
     max_steps: usize,
 ) -> Result<Vec<Observation>> {
+    reference_walk_as(world, episode, max_steps, ObservationForm::ByValue)
+}
+
+/// [`reference_walk`] with the observations in `form`.
+pub fn reference_walk_as(
+    world: &crate::sim::World,
+    episode: &vln_env::Episode,
+    max_steps: usize,
+    form: ObservationForm,
+) -> Result<Vec<Observation>> {
     let mut walker = Walker::start(world, episode)?;
+    walker.set_form(form);
     let mut out = Vec::new();
     for next in episode.path.iter().skip(1) {
         if out.len() >= max_steps {
@@ -134,7 +155,12 @@ pub fn run(args: &GhzDataArgs) -> Result<()> {
             args.index
         ))
     })?;
-    let observations = reference_walk(&loaded.world, episode, args.max_steps.max(1))?;
+    let observations = reference_walk_as(
+        &loaded.world,
+        episode,
+        args.max_steps.max(1),
+        ObservationForm::from_flag(args.by_reference),
+    )?;
     let messages = stream_messages(&episode.instruction, &observations);
     let episode_bin = count_delimited(&messages);
     let step_bin = count_delimited(&[StepRequest {
@@ -155,6 +181,7 @@ pub fn run(args: &GhzDataArgs) -> Result<()> {
         steps: observations.len(),
         episode_bytes: episode_bin.len(),
         step_bytes: step_bin.len(),
+        by_reference: args.by_reference,
     };
     write(&args.out.join("episode.bin"), &episode_bin)?;
     write(&args.out.join("step.bin"), &step_bin)?;

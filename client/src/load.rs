@@ -15,7 +15,7 @@ use tokio::sync::Mutex;
 
 use crate::error::{ClientError, Result};
 use crate::rpc::{self, percentile, Transport};
-use crate::sim::World;
+use crate::sim::{ObservationForm, World};
 use crate::source::SourceArgs;
 
 /// Arguments of `vln-client load`.
@@ -62,6 +62,11 @@ pub struct LoadArgs {
 
     #[command(flatten)]
     pub retry: rpc::RetryArgs,
+
+    /// Send each observation by reference (its scan and viewpoint) instead of its 36 x D
+    /// features; the server must have been started with `--features` on the same store.
+    #[arg(long)]
+    pub by_reference: bool,
 
     /// Print the summary as one JSON object.
     #[arg(long)]
@@ -130,7 +135,11 @@ pub async fn load(
     if episodes.is_empty() {
         return Err(ClientError::Invalid("no episodes to run".into()));
     }
-    let client = rpc::connect_with(&args.server, &args.connect).await?;
+    let mut client = rpc::connect_with(&args.server, &args.connect).await?;
+    let form = ObservationForm::from_flag(args.by_reference);
+    if form == ObservationForm::ByReference {
+        rpc::check_form(&rpc::model_info(&mut client).await?, form)?;
+    }
     let duration = match (args.requests, args.duration) {
         (_, Some(d)) => Some(Duration::try_from_secs_f64(d).map_err(|_| {
             ClientError::Invalid(format!(
@@ -183,7 +192,7 @@ pub async fn load(
                     retry,
                 };
                 let result =
-                    rpc::run_episode_with(&mut client, &world, episode, "", &options).await;
+                    rpc::run_episode_as(&mut client, &world, episode, "", &options, form).await;
                 let mut t = tally.lock().await;
                 match result {
                     Ok(run) => {

@@ -15,7 +15,7 @@ use vln_env::{score_submission, write_submission, Episode, Summary, TrajectoryEn
 
 use crate::error::{ClientError, Result};
 use crate::rpc::{self, percentile, Client, Transport};
-use crate::sim::World;
+use crate::sim::{ObservationForm, World};
 use crate::source::SourceArgs;
 
 /// Arguments of `vln-client replay`.
@@ -49,6 +49,11 @@ pub struct ReplayArgs {
 
     #[command(flatten)]
     pub retry: rpc::RetryArgs,
+
+    /// Send each observation by reference (its scan and viewpoint) instead of its 36 x D
+    /// features; the server must have been started with `--features` on the same store.
+    #[arg(long)]
+    pub by_reference: bool,
 
     /// Write the trajectories here (R2R submission JSON; .gz compresses).
     #[arg(long)]
@@ -132,7 +137,7 @@ pub async fn replay(
     replay_with(client, world, episodes, concurrency, &options, progress).await
 }
 
-/// [`replay`] with every option of an episode run.
+/// [`replay`] with every option of an episode run (observations by value).
 pub async fn replay_with(
     client: &Client,
     world: &World,
@@ -141,12 +146,34 @@ pub async fn replay_with(
     options: &rpc::RunOptions,
     progress: &ProgressBar,
 ) -> Result<ReplayOutcome> {
+    replay_as(
+        client,
+        world,
+        episodes,
+        concurrency,
+        options,
+        ObservationForm::ByValue,
+        progress,
+    )
+    .await
+}
+
+/// [`replay_with`], sending the observations in `form`.
+pub async fn replay_as(
+    client: &Client,
+    world: &World,
+    episodes: &[Episode],
+    concurrency: usize,
+    options: &rpc::RunOptions,
+    form: ObservationForm,
+    progress: &ProgressBar,
+) -> Result<ReplayOutcome> {
     let started = Instant::now();
     let runs: Vec<Result<rpc::EpisodeRun>> = stream::iter(episodes.iter())
         .map(|episode| {
             let mut client = client.clone();
             async move {
-                let r = rpc::run_episode_with(&mut client, world, episode, "", options).await;
+                let r = rpc::run_episode_as(&mut client, world, episode, "", options, form).await;
                 progress.inc(1);
                 r
             }
@@ -192,6 +219,8 @@ pub async fn run(args: &ReplayArgs) -> Result<()> {
             loaded.world.dim()
         )));
     }
+    let form = ObservationForm::from_flag(args.by_reference);
+    rpc::check_form(&info, form)?;
     if !info.trained {
         eprintln!(
             "warning: the server's model {} is UNTRAINED; expect random behaviour",
@@ -215,12 +244,13 @@ pub async fn run(args: &ReplayArgs) -> Result<()> {
         ignore_stop: false,
         retry: args.retry.policy(),
     };
-    let outcome = replay_with(
+    let outcome = replay_as(
         &client,
         &loaded.world,
         &episodes,
         args.concurrency,
         &options,
+        form,
         &progress,
     )
     .await?;

@@ -24,7 +24,7 @@ use vln_api::{
 use vln_env::Episode;
 
 use crate::error::{ClientError, Result};
-use crate::sim::{Walker, World};
+use crate::sim::{ObservationForm, Walker, World};
 
 /// Largest message the client sends or accepts.
 pub const MAX_MESSAGE_BYTES: usize = 64 * 1024 * 1024;
@@ -217,6 +217,20 @@ pub fn with_episode_header<T>(message: T, episode_id: &str) -> Request<T> {
         request.metadata_mut().insert(vln_api::EPISODE_ID_HEADER, v);
     }
     request
+}
+
+/// Checks that the server can take observations in `form`: by reference, its ModelInfo must
+/// say `serves_viewpoint_features`.
+pub fn check_form(info: &ModelInfo, form: ObservationForm) -> Result<()> {
+    if form == ObservationForm::ByReference && !info.serves_viewpoint_features {
+        return Err(ClientError::Invalid(
+            "--by-reference: the server has no feature store (start it with --features FILE, \
+             the same store as this client's --features); drop --by-reference to send the \
+             features"
+                .into(),
+        ));
+    }
+    Ok(())
 }
 
 /// Fetches the model description.
@@ -416,7 +430,7 @@ fn chosen_action(reply: &StepResponse, candidates: usize, ignore_stop: bool) -> 
         .map_or(action, |(i, _)| i)
 }
 
-/// [`run_episode`] with all the options.
+/// [`run_episode`] with all the options (observations by value).
 pub async fn run_episode_with(
     client: &mut Client,
     world: &World,
@@ -424,7 +438,29 @@ pub async fn run_episode_with(
     episode_id: &str,
     options: &RunOptions,
 ) -> Result<EpisodeRun> {
+    run_episode_as(
+        client,
+        world,
+        episode,
+        episode_id,
+        options,
+        ObservationForm::ByValue,
+    )
+    .await
+}
+
+/// [`run_episode_with`], sending every observation in `form` (by reference: the server must
+/// serve the world's feature store, `vln-server --features`).
+pub async fn run_episode_as(
+    client: &mut Client,
+    world: &World,
+    episode: &Episode,
+    episode_id: &str,
+    options: &RunOptions,
+    form: ObservationForm,
+) -> Result<EpisodeRun> {
     let mut walker = Walker::start(world, episode)?;
+    walker.set_form(form);
     let chosen;
     let episode_id = if episode_id.is_empty() && options.transport == Transport::Unary {
         chosen = client_episode_id(&episode.instr_id);

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::sync::Arc;
 
-use vln_api::{Candidate as WireCandidate, Observation};
+use vln_api::{Candidate as WireCandidate, Observation, ViewpointRef};
 use vln_env::{
     candidates, Candidate, Connectivity, Episode, FeatureSource, FeatureStore, ScanGraph,
     TrajectoryEntry,
@@ -39,8 +39,31 @@ impl World {
     }
 }
 
+/// How an observation carries the panorama.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ObservationForm {
+    /// The 36 x D features in `Observation.features` (any server).
+    #[default]
+    ByValue,
+    /// Only the viewpoint (`Observation.viewpoint`): the server reads the features from its
+    /// own copy of the store (`vln-server --features`).
+    ByReference,
+}
+
+impl ObservationForm {
+    /// `ByReference` when `by_reference`, else `ByValue` (the `--by-reference` flags).
+    pub fn from_flag(by_reference: bool) -> Self {
+        if by_reference {
+            Self::ByReference
+        } else {
+            Self::ByValue
+        }
+    }
+}
+
 /// One agent walking one episode.
 pub struct Walker {
+    form: ObservationForm,
     graph: ScanGraphRef,
     features: Arc<dyn FeatureSource>,
     scan: String,
@@ -86,6 +109,7 @@ impl Walker {
         })?;
         let heading = wrap(episode.heading);
         Ok(Self {
+            form: ObservationForm::ByValue,
             graph: ScanGraphRef {
                 connectivity: world.connectivity.clone(),
                 scan: episode.scan.clone(),
@@ -99,6 +123,11 @@ impl Walker {
             trajectory: vec![(episode.start().to_string(), heading, 0.0)],
             stopped: false,
         })
+    }
+
+    /// Sends later observations in `form` (by value from the start).
+    pub fn set_form(&mut self, form: ObservationForm) {
+        self.form = form;
     }
 
     /// The current viewpoint id.
@@ -116,14 +145,25 @@ impl Walker {
         &self.candidates
     }
 
-    /// What the agent sees now (also remembers the candidates for [`Walker::apply`]).
+    /// What the agent sees now, in the walker's [`ObservationForm`] (also remembers the
+    /// candidates for [`Walker::apply`]).
     pub fn observation(&mut self) -> Result<Observation> {
         let graph = self.graph.get();
         self.candidates = candidates(graph, self.at, self.heading);
-        let features = self
-            .features
-            .view_features(&self.scan, &graph.viewpoint(self.at).id)?
-            .into_owned();
+        let id = &graph.viewpoint(self.at).id;
+        let (features, viewpoint) = match self.form {
+            ObservationForm::ByValue => (
+                self.features.view_features(&self.scan, id)?.into_owned(),
+                None,
+            ),
+            ObservationForm::ByReference => (
+                Vec::new(),
+                Some(ViewpointRef {
+                    scan: self.scan.clone(),
+                    viewpoint_id: id.clone(),
+                }),
+            ),
+        };
         Ok(Observation {
             features,
             heading: self.heading as f32,
@@ -138,7 +178,7 @@ impl Walker {
                     viewpoint_id: c.viewpoint_id.clone(),
                 })
                 .collect(),
-            viewpoint: None,
+            viewpoint,
         })
     }
 
