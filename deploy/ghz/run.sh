@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # ghz load tests of a vln-server (or of Envoy in front of several):
 #
-#   deploy/ghz/run.sh [HOST:PORT]        default 127.0.0.1:50051
+#   deploy/ghz/run.sh [HOST:PORT] [--by-reference]        default 127.0.0.1:50051
 #
 # 1. `vln-client ghz-data` writes binary call data (-B) from the bundled benchmark into
 #    .cache/ghz: one episode's Episode-stream messages, one Step, the StartEpisode data.
@@ -11,11 +11,26 @@
 #    id in the x-episode-id metadata (one episode per worker, so one step at a time each;
 #    1440 steps over 16 workers stays under the default --max-steps 100 per episode).
 #
+# --by-reference: the same runs with observations by reference (each names its scan and
+# viewpoint, a few dozen bytes instead of 295 KB of features), from .cache/ghz/by-reference
+# and step-by-reference.json. The server must be started with --features on the bundled
+# benchmark's store (.cache/benchmark/features.f16.store).
+#
 # The client's own `vln-client load` remains the load test that CI runs; this is for ghz users.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 HOST="${1:-127.0.0.1:50051}"
 DATA=.cache/ghz
+STEP=step-unary
+GHZ_DATA_FLAGS=""
+if [ "${2:-}" = "--by-reference" ]; then
+  DATA=.cache/ghz/by-reference
+  STEP=step-by-reference
+  GHZ_DATA_FLAGS="--by-reference"
+elif [ -n "${2:-}" ]; then
+  echo "usage: deploy/ghz/run.sh [HOST:PORT] [--by-reference]" >&2
+  exit 2
+fi
 
 if ! command -v ghz >/dev/null 2>&1; then
   cat >&2 <<MSG
@@ -32,14 +47,15 @@ fi
 if [ ! -x target/release/vln-client ]; then
   cargo build --release -p vln-client
 fi
-target/release/vln-client ghz-data --out "$DATA" >/dev/null
+target/release/vln-client ghz-data --out "$DATA" $GHZ_DATA_FLAGS >/dev/null
 MESSAGES=$(sed -n 's/.*"stream_messages": *\([0-9]*\).*/\1/p' "$DATA/manifest.json")
 RUN="$DATA/run-$$"
 mkdir -p "$RUN"
 trap 'rm -rf "$RUN"' EXIT
-for c in episode-stream start-unary step-unary; do
+for c in episode-stream start-unary "$STEP"; do
   sed -e "s/\"host\": \"[^\"]*\"/\"host\": \"$HOST\"/" \
       -e "s/\"stream-call-count\": [0-9]*/\"stream-call-count\": $MESSAGES/" \
+      -e "s|\"binary-file\": \".cache/ghz/episode.bin\"|\"binary-file\": \"$DATA/episode.bin\"|" \
       "deploy/ghz/$c.json" >"$RUN/$c.json"
 done
 
@@ -48,4 +64,4 @@ ghz --config "$RUN/episode-stream.json"
 echo "== StartEpisode: one episode per ghz worker (ids ghz-<worker>)"
 ghz --config "$RUN/start-unary.json"
 echo "== Step (unary) on those episodes, the id in the x-episode-id metadata"
-ghz --config "$RUN/step-unary.json"
+ghz --config "$RUN/$STEP.json"

@@ -396,6 +396,16 @@ fn ghz_configs_call_real_methods_with_the_episode_header() {
                 .contains("{{.WorkerID}}"));
         }
     }
-    assert_eq!(seen, 3);
+    assert_eq!(seen, 4);
     assert!(dir.join("run.sh").is_file());
+    // The by-reference Step reads the call data `ghz-data --by-reference` writes for run.sh.
+    let by_ref: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(dir.join("step-by-reference.json")).unwrap())
+            .unwrap();
+    assert_eq!(
+        by_ref["binary-file"].as_str(),
+        Some(".cache/ghz/by-reference/step.bin")
+    );
+    let run = std::fs::read_to_string(dir.join("run.sh")).unwrap();
+    assert!(run.contains("DATA=.cache/ghz/by-reference") && run.contains("--by-reference"));
 }
