@@ -347,27 +347,33 @@ pub async fn start_with_backend(
         features,
     });
 
-    // Metrics.
+    // Metrics, on their own port.
     let mut bound_metrics = None;
     if let Some(addr) = metrics_addr {
-        let handle = metrics::install().map_err(ServerError::Metrics)?;
-        metrics::model_info(&d.compute_path, &d.precision, d.trained);
-        metrics::session_memory_budget(sessions.limits().max_memory_bytes);
-        let listener = metrics::bind(addr)
-            .await
-            .map_err(|source| ServerError::Bind {
+        let exporter = metrics::export(addr).map_err(|e| match e {
+            metrics::ExportError::Bind(source) => ServerError::Bind {
                 what: "metrics",
                 addr,
                 source,
-            })?;
-        let local = listener.local_addr().map_err(|source| ServerError::Bind {
-            what: "metrics",
-            addr,
-            source,
+            },
+            other => ServerError::Metrics(other.to_string()),
         })?;
+        metrics::model_info(&d.compute_path, &d.precision, d.trained);
+        metrics::session_memory_budget(sessions.limits().max_memory_bytes);
+        let local = exporter.addr;
         tracing::info!(addr = %local, "metrics on http://{local}/metrics");
         bound_metrics = Some(local);
-        tokio::spawn(metrics::serve(listener, handle, stop_rx.clone()));
+        let mut stop = stop_rx.clone();
+        tokio::spawn(async move {
+            tokio::select! {
+                served = exporter.serve => {
+                    if let Err(e) = served {
+                        tracing::error!(error = ?e, "the metrics listener failed");
+                    }
+                }
+                () = service::stopped(&mut stop) => {}
+            }
+        });
     }
 
     // Health and reflection.

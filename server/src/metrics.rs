@@ -1,4 +1,5 @@
-//! Prometheus metrics, served on their own port (`--metrics-listen`, `GET /metrics`).
+//! Prometheus metrics, served on their own port (`--metrics-listen`, `GET /metrics`) by
+//! `metrics-exporter-prometheus`'s HTTP listener.
 //!
 //! | name | kind | labels |
 //! |---|---|---|
@@ -23,15 +24,14 @@
 //! | `vln_model_info` | gauge (1) | `compute_path`, `precision`, `trained` |
 
 use std::net::SocketAddr;
-use std::sync::OnceLock;
+use std::sync::{Arc, Once, RwLock};
 use std::time::Duration;
 
-use metrics::{counter, gauge, histogram};
-use metrics_exporter_prometheus::{Matcher, PrometheusBuilder, PrometheusHandle};
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
-use tokio::net::TcpListener;
-
-static HANDLE: OnceLock<PrometheusHandle> = OnceLock::new();
+use metrics::{counter, gauge, histogram, Counter, Gauge, Histogram, Key, KeyName, Metadata};
+use metrics::{Recorder, SharedString, Unit};
+use metrics_exporter_prometheus::{
+    BuildError, ExporterFuture, Matcher, PrometheusBuilder, PrometheusRecorder,
+};
 
 const LATENCY_BUCKETS: &[f64] = &[
     0.000_05, 0.000_1, 0.000_25, 0.000_5, 0.001, 0.002_5, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5,
@@ -40,37 +40,97 @@ const LATENCY_BUCKETS: &[f64] = &[
 const BATCH_BUCKETS: &[f64] = &[1.0, 2.0, 4.0, 8.0, 16.0, 32.0, 64.0, 128.0, 256.0];
 const STEP_BUCKETS: &[f64] = &[0.0, 1.0, 2.0, 5.0, 10.0, 15.0, 20.0, 30.0, 50.0, 100.0];
 
-/// Installs the process-wide Prometheus recorder (once; later calls return the same handle).
-pub fn install() -> Result<PrometheusHandle, String> {
-    if let Some(h) = HANDLE.get() {
-        return Ok(h.clone());
+/// The Prometheus recorder that the process-wide recorder forwards to.
+static TARGET: RwLock<Option<Arc<PrometheusRecorder>>> = RwLock::new(None);
+static INSTALL: Once = Once::new();
+
+/// The process-wide recorder. The `metrics` macros reach one global recorder for the whole
+/// process, while each exporter listener serves the registry it was built with; forwarding
+/// lets every server started in the process (tests start many) export live metrics: the one
+/// that exported last receives them.
+struct Forward;
+
+impl Forward {
+    fn target() -> Option<Arc<PrometheusRecorder>> {
+        TARGET.read().unwrap_or_else(|p| p.into_inner()).clone()
     }
-    let builder = PrometheusBuilder::new()
-        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)
-        .and_then(|b| {
-            b.set_buckets_for_metric(Matcher::Full("vln_batch_size".into()), BATCH_BUCKETS)
-        })
-        .and_then(|b| {
-            b.set_buckets_for_metric(Matcher::Full("vln_episode_steps".into()), STEP_BUCKETS)
-        })
-        .map_err(|e| e.to_string())?;
-    let recorder = builder.build_recorder();
-    let handle = recorder.handle();
-    match metrics::set_global_recorder(recorder) {
-        Ok(()) => {
-            let _ = HANDLE.set(handle);
-        }
-        Err(_) => {
-            // Another recorder was installed first (e.g. by an embedding program): keep ours
-            // for rendering only if none was stored yet.
-            let _ = HANDLE.set(handle);
+}
+
+impl Recorder for Forward {
+    fn describe_counter(&self, key: KeyName, unit: Option<Unit>, description: SharedString) {
+        if let Some(r) = Self::target() {
+            r.describe_counter(key, unit, description);
         }
     }
+    fn describe_gauge(&self, key: KeyName, unit: Option<Unit>, description: SharedString) {
+        if let Some(r) = Self::target() {
+            r.describe_gauge(key, unit, description);
+        }
+    }
+    fn describe_histogram(&self, key: KeyName, unit: Option<Unit>, description: SharedString) {
+        if let Some(r) = Self::target() {
+            r.describe_histogram(key, unit, description);
+        }
+    }
+    fn register_counter(&self, key: &Key, metadata: &Metadata<'_>) -> Counter {
+        Self::target().map_or_else(Counter::noop, |r| r.register_counter(key, metadata))
+    }
+    fn register_gauge(&self, key: &Key, metadata: &Metadata<'_>) -> Gauge {
+        Self::target().map_or_else(Gauge::noop, |r| r.register_gauge(key, metadata))
+    }
+    fn register_histogram(&self, key: &Key, metadata: &Metadata<'_>) -> Histogram {
+        Self::target().map_or_else(Histogram::noop, |r| r.register_histogram(key, metadata))
+    }
+}
+
+/// Why metrics could not be exported.
+#[derive(Debug, thiserror::Error)]
+pub enum ExportError {
+    /// The address could not be bound.
+    #[error(transparent)]
+    Bind(#[from] std::io::Error),
+    /// The exporter could not be built.
+    #[error(transparent)]
+    Build(#[from] BuildError),
+}
+
+/// One server's metrics listener (`metrics-exporter-prometheus`'s own HTTP listener).
+pub struct Exporter {
+    /// The bound address (the real port when port 0 was asked for).
+    pub addr: SocketAddr,
+    /// Serves `GET /metrics` (any path but `/health`) in the Prometheus text format; run it
+    /// until shutdown. Must be polled on the runtime it was built on.
+    pub serve: ExporterFuture,
+}
+
+/// Builds the Prometheus recorder and its HTTP listener on `addr`, and routes the process's
+/// metrics to it. Call it inside a tokio runtime.
+pub fn export(addr: SocketAddr) -> Result<Exporter, ExportError> {
+    // The exporter binds the address itself and does not report the port it got: pick a
+    // free port first when 0 was asked for (the listener binds it right after).
+    let addr = if addr.port() == 0 {
+        std::net::TcpListener::bind(addr)?.local_addr()?
+    } else {
+        // Fail with the real I/O error (the exporter's is a string).
+        drop(std::net::TcpListener::bind(addr)?);
+        addr
+    };
+    let (recorder, serve) = PrometheusBuilder::new()
+        .with_http_listener(addr)
+        .set_buckets_for_metric(Matcher::Suffix("_seconds".into()), LATENCY_BUCKETS)?
+        .set_buckets_for_metric(Matcher::Full("vln_batch_size".into()), BATCH_BUCKETS)?
+        .set_buckets_for_metric(Matcher::Full("vln_episode_steps".into()), STEP_BUCKETS)?
+        .build()?;
+    *TARGET.write().unwrap_or_else(|p| p.into_inner()) = Some(Arc::new(recorder));
+    INSTALL.call_once(|| {
+        if metrics::set_global_recorder(Forward).is_err() {
+            tracing::warn!(
+                "another metrics recorder was installed first: the metrics endpoint stays empty"
+            );
+        }
+    });
     describe();
-    HANDLE
-        .get()
-        .cloned()
-        .ok_or_else(|| "metrics recorder unavailable".to_string())
+    Ok(Exporter { addr, serve })
 }
 
 fn describe() {
@@ -120,42 +180,6 @@ fn describe() {
         "vln_session_store_conflicts_total",
         "Steps whose local session was stale (another replica had advanced the episode)"
     );
-}
-
-/// Serves `GET /metrics` (any path, in fact) in the Prometheus text format until `stop`.
-pub async fn serve(
-    listener: TcpListener,
-    handle: PrometheusHandle,
-    mut stop: tokio::sync::watch::Receiver<bool>,
-) {
-    loop {
-        let accepted = tokio::select! {
-            a = listener.accept() => a,
-            _ = stop.changed() => return,
-        };
-        let Ok((mut socket, _)) = accepted else {
-            continue;
-        };
-        let handle = handle.clone();
-        tokio::spawn(async move {
-            let mut buf = [0u8; 2048];
-            // Read the request head; its content does not matter.
-            let _ = tokio::time::timeout(Duration::from_secs(5), socket.read(&mut buf)).await;
-            let body = handle.render();
-            let head = format!(
-                "HTTP/1.1 200 OK\r\ncontent-type: text/plain; version=0.0.4\r\ncontent-length: {}\r\nconnection: close\r\n\r\n",
-                body.len()
-            );
-            let _ = socket.write_all(head.as_bytes()).await;
-            let _ = socket.write_all(body.as_bytes()).await;
-            let _ = socket.shutdown().await;
-        });
-    }
-}
-
-/// Binds the metrics listener.
-pub async fn bind(addr: SocketAddr) -> std::io::Result<TcpListener> {
-    TcpListener::bind(addr).await
 }
 
 /// Counts one answered RPC.

@@ -12,10 +12,11 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use tonic::Code;
-use vln_api::{EndEpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
-use vln_client::rpc::{self, with_episode_header, Client};
-use vln_client::sim::{Walker, World};
+use vln_api::{Observation, StartEpisodeRequest, StepRequest};
+use vln_client::rpc;
 use vln_env::Episode;
+use vln_test_support::rpc::{end, send_step as numbered_step, start_text as start, step};
+use vln_test_support::{first_candidate_walk, max_abs_diff, val_seen};
 
 /// Steps taken on replica A before it is killed.
 const STEPS_BEFORE_KILL: usize = 3;
@@ -26,91 +27,21 @@ const EPISODES: usize = 4;
 
 mod common;
 
-use common::{redis_url, replay_killing, replay_world, HashFeatures, Replica};
+use common::{redis_url, replay_killing, replay_world, Replica};
 
 /// `STEPS` observations per episode, walking to the first candidate each time (so the walk
 /// does not depend on the model).
 fn observations(dim: usize) -> Vec<(Episode, Vec<Observation>)> {
-    let data = vln_env::repo_data_dir().join("r2r");
-    let text = vln_env::read_maybe_gz(&data.join("R2R_val_seen.json")).expect("val_seen");
-    let all = vln_env::Connectivity::load_bundled().expect("graphs");
-    let episodes = vln_env::parse_r2r("R2R_val_seen.json", &text, &all).expect("parse");
-    let world = World {
-        connectivity: Arc::new(all),
-        features: Arc::new(HashFeatures(dim)),
-    };
+    let (world, episodes) = val_seen(dim);
     episodes
         .into_iter()
         .step_by(131)
         .take(EPISODES)
         .map(|ep| {
-            let mut walker = Walker::start(&world, &ep).expect("walker");
-            let mut obs = Vec::new();
-            while obs.len() < STEPS {
-                let o = walker.observation().expect("observation");
-                let stop = o.candidates.is_empty();
-                obs.push(o);
-                if stop || walker.apply(0).expect("move") {
-                    break;
-                }
-            }
+            let obs = first_candidate_walk(&world, &ep, STEPS);
             (ep, obs)
         })
         .collect()
-}
-
-async fn start(client: &mut Client, id: &str, text: &str) -> Result<(), tonic::Status> {
-    let req = StartEpisodeRequest {
-        episode_id: id.into(),
-        instruction: text.into(),
-        ..Default::default()
-    };
-    client.start_episode(with_episode_header(req, id)).await?;
-    Ok(())
-}
-
-async fn step(
-    client: &mut Client,
-    id: &str,
-    obs: &Observation,
-) -> Result<vln_api::StepResponse, tonic::Status> {
-    let req = StepRequest {
-        episode_id: id.into(),
-        observation: Some(obs.clone()),
-        return_attention: false,
-        step: 0,
-    };
-    numbered_step(client, req).await
-}
-
-async fn numbered_step(
-    client: &mut Client,
-    req: StepRequest,
-) -> Result<vln_api::StepResponse, tonic::Status> {
-    let id = req.episode_id.clone();
-    Ok(client
-        .step(with_episode_header(req, &id))
-        .await?
-        .into_inner())
-}
-
-async fn end(client: &mut Client, id: &str) -> Result<u32, tonic::Status> {
-    let req = EndEpisodeRequest {
-        episode_id: id.into(),
-    };
-    Ok(client
-        .end_episode(with_episode_header(req, id))
-        .await?
-        .into_inner()
-        .steps)
-}
-
-fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 4)]

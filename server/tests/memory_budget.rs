@@ -7,7 +7,6 @@
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
-use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tonic::Code;
 use vln_api::navigator_client::NavigatorClient;
 use vln_api::{
@@ -18,6 +17,7 @@ use vln_server::backend::{bundled_model_dir, Backend, Instruction};
 use vln_server::memory::MemoryBudget;
 use vln_server::sessions::SessionStore;
 use vln_server::{RunningServer, ServerConfig};
+use vln_test_support::metrics::{gauge, scrape};
 
 type Client = NavigatorClient<tonic::transport::Channel>;
 
@@ -154,27 +154,6 @@ impl Server {
             r.wait().await.expect("clean shutdown");
         }
     }
-}
-
-async fn scrape(addr: std::net::SocketAddr) -> String {
-    let mut socket = tokio::net::TcpStream::connect(addr).await.expect("metrics");
-    socket
-        .write_all(b"GET /metrics HTTP/1.1\r\nHost: x\r\n\r\n")
-        .await
-        .expect("request");
-    let mut body = String::new();
-    socket.read_to_string(&mut body).await.expect("response");
-    body
-}
-
-fn gauge(metrics: &str, name: &str) -> f64 {
-    metrics
-        .lines()
-        .find_map(|l| l.strip_prefix(name).and_then(|v| v.strip_prefix(' ')))
-        .unwrap_or_else(|| panic!("{name} missing from:\n{metrics}"))
-        .trim()
-        .parse()
-        .expect("a number")
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -8,7 +8,6 @@ use common::{max_abs_diff, world_and_episodes, TestServer};
 use tonic::Code;
 use vln_api::{EndEpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
 use vln_client::rpc::{self, with_episode_header, Client, Transport};
-use vln_client::sim::Walker;
 
 async fn start(client: &mut Client, id: &str, text: &str) -> Result<String, tonic::Status> {
     let req = StartEpisodeRequest {
@@ -25,8 +24,7 @@ async fn start(client: &mut Client, id: &str, text: &str) -> Result<String, toni
 
 fn first_observation() -> Observation {
     let (world, episodes) = world_and_episodes();
-    let mut walker = Walker::start(&world, &episodes[0]).unwrap();
-    walker.observation().unwrap()
+    vln_test_support::first_candidate_walk(&world, &episodes[0], 1).remove(0)
 }
 
 async fn step(
@@ -589,17 +587,7 @@ async fn metrics_are_served_on_their_own_port() {
     .await
     .unwrap();
     let addr = server.server.as_ref().unwrap().metrics_addr.unwrap();
-    let body = tokio::task::spawn_blocking(move || {
-        use std::io::{Read, Write};
-        let mut s = std::net::TcpStream::connect(addr).unwrap();
-        s.write_all(b"GET /metrics HTTP/1.1\r\nhost: x\r\n\r\n")
-            .unwrap();
-        let mut out = String::new();
-        s.read_to_string(&mut out).unwrap();
-        out
-    })
-    .await
-    .unwrap();
+    let body = vln_test_support::metrics::scrape(addr).await;
     assert!(body.starts_with("HTTP/1.1 200"), "{body}");
     for name in [
         "vln_requests_total",

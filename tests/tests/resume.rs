@@ -8,12 +8,13 @@ use common::{max_abs_diff, world_and_episodes, TestServer};
 use tonic::Code;
 use vln_api::episode_request::Message as In;
 use vln_api::episode_response::Message as Out;
-use vln_api::{EpisodeRequest, Observation, StartEpisodeRequest, StepRequest, StepResponse};
-use vln_client::rpc::{with_episode_header, Client};
-use vln_client::sim::Walker;
+use vln_api::{EpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
+use vln_client::rpc::Client;
 use vln_server::record::SessionRecord;
 use vln_server::resume::ResumeSigner;
 use vln_server::ServerConfig;
+use vln_test_support::first_candidate_walk;
+use vln_test_support::rpc::{step, text_request};
 
 const SECRET: &str = "test-secret-0123456789abcdef";
 
@@ -28,16 +29,7 @@ fn with_secret(secret: &str) -> ServerConfig {
 fn walk() -> (String, Vec<Observation>) {
     let (world, episodes) = world_and_episodes();
     let ep = &episodes[1];
-    let mut walker = Walker::start(&world, ep).unwrap();
-    let mut obs = Vec::new();
-    while obs.len() < 6 {
-        let o = walker.observation().unwrap();
-        let stop = o.candidates.is_empty();
-        obs.push(o);
-        if stop || walker.apply(0).unwrap() {
-            break;
-        }
-    }
+    let obs = first_candidate_walk(&world, ep, 6);
     assert!(obs.len() >= 4, "the walk is long enough");
     (ep.instruction.clone(), obs)
 }
@@ -47,31 +39,6 @@ async fn start(
     req: StartEpisodeRequest,
 ) -> Result<vln_api::StartEpisodeResponse, tonic::Status> {
     client.start_episode(req).await.map(|r| r.into_inner())
-}
-
-async fn step(
-    client: &mut Client,
-    id: &str,
-    obs: &Observation,
-) -> Result<StepResponse, tonic::Status> {
-    let req = StepRequest {
-        episode_id: id.into(),
-        observation: Some(obs.clone()),
-        return_attention: false,
-        step: 0,
-    };
-    client
-        .step(with_episode_header(req, id))
-        .await
-        .map(|r| r.into_inner())
-}
-
-fn text(instruction: &str, id: &str) -> StartEpisodeRequest {
-    StartEpisodeRequest {
-        episode_id: id.into(),
-        instruction: instruction.into(),
-        ..Default::default()
-    }
 }
 
 fn token(resume_token: Vec<u8>) -> StartEpisodeRequest {
@@ -87,7 +54,9 @@ async fn uninterrupted(
     instruction: &str,
     obs: &[Observation],
 ) -> Vec<Vec<f32>> {
-    start(client, text(instruction, "reference")).await.unwrap();
+    start(client, text_request(instruction, "reference"))
+        .await
+        .unwrap();
     let mut out = Vec::new();
     for o in obs {
         out.push(step(client, "reference", o).await.unwrap().probabilities);
@@ -104,7 +73,9 @@ async fn a_resume_token_continues_the_episode_on_another_server() {
     let expected = uninterrupted(&mut ca, &instruction, &obs).await;
 
     // Two steps on A, then A is gone (shut down) and the episode goes on on B (unary).
-    let started = start(&mut ca, text(&instruction, "travels")).await.unwrap();
+    let started = start(&mut ca, text_request(&instruction, "travels"))
+        .await
+        .unwrap();
     assert!(!started.resume_token.is_empty());
     let mut last = Vec::new();
     for (t, o) in obs.iter().take(2).enumerate() {
@@ -174,7 +145,9 @@ async fn bad_tokens_are_refused_with_a_clear_code() {
     let server = TestServer::start(with_secret(SECRET)).await;
     let mut client = server.client().await;
     let (instruction, obs) = walk();
-    start(&mut client, text(&instruction, "src")).await.unwrap();
+    start(&mut client, text_request(&instruction, "src"))
+        .await
+        .unwrap();
     let good = step(&mut client, "src", &obs[0])
         .await
         .unwrap()
@@ -264,7 +237,9 @@ async fn bad_tokens_are_refused_with_a_clear_code() {
     let s = start(&mut cp, token(good)).await.unwrap_err();
     assert_eq!(s.code(), Code::FailedPrecondition);
     assert!(s.message().contains("--resume-secret"), "{}", s.message());
-    start(&mut cp, text(&instruction, "plain")).await.unwrap();
+    start(&mut cp, text_request(&instruction, "plain"))
+        .await
+        .unwrap();
     assert!(step(&mut cp, "plain", &obs[0])
         .await
         .unwrap()
@@ -295,7 +270,7 @@ async fn an_unreachable_session_store_changes_no_answer() {
     assert_eq!(info.session_store, "redis://127.0.0.1:1");
     let (instruction, obs) = walk();
     let expected = uninterrupted(&mut cp, &instruction, &obs).await;
-    start(&mut cd, text(&instruction, "degraded"))
+    start(&mut cd, text_request(&instruction, "degraded"))
         .await
         .unwrap();
     for (t, o) in obs.iter().enumerate() {
@@ -321,7 +296,9 @@ async fn a_token_of_an_episode_at_its_step_limit_is_refused() {
     let b = TestServer::start(limited()).await;
     let (mut ca, mut cb) = (a.client().await, b.client().await);
     let (instruction, obs) = walk();
-    start(&mut ca, text(&instruction, "full")).await.unwrap();
+    start(&mut ca, text_request(&instruction, "full"))
+        .await
+        .unwrap();
     let mut last = Vec::new();
     for o in obs.iter().take(2) {
         last = step(&mut ca, "full", o).await.unwrap().resume_token;

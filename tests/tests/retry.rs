@@ -10,9 +10,10 @@ use tonic::Code;
 use vln_api::episode_request::Message as In;
 use vln_api::episode_response::Message as Out;
 use vln_api::{EpisodeRequest, Observation, StartEpisodeRequest, StepRequest, StepResponse};
-use vln_client::rpc::{with_episode_header, Client};
-use vln_client::sim::Walker;
+use vln_client::rpc::Client;
 use vln_server::ServerConfig;
+use vln_test_support::first_candidate_walk;
+use vln_test_support::rpc::{send_step, step_request, text_request};
 
 const SECRET: &str = "retry-secret-0123456789abcdef";
 
@@ -20,16 +21,7 @@ const SECRET: &str = "retry-secret-0123456789abcdef";
 fn walk() -> (String, Vec<Observation>) {
     let (world, episodes) = world_and_episodes();
     let ep = &episodes[2];
-    let mut walker = Walker::start(&world, ep).unwrap();
-    let mut obs = Vec::new();
-    while obs.len() < 5 {
-        let o = walker.observation().unwrap();
-        let stop = o.candidates.is_empty();
-        obs.push(o);
-        if stop || walker.apply(0).unwrap() {
-            break;
-        }
-    }
+    let obs = first_candidate_walk(&world, ep, 5);
     assert!(obs.len() >= 4, "the walk is long enough");
     (ep.instruction.clone(), obs)
 }
@@ -38,30 +30,18 @@ async fn start(client: &mut Client, req: StartEpisodeRequest) -> vln_api::StartE
     client.start_episode(req).await.unwrap().into_inner()
 }
 
-fn text(instruction: &str, id: &str) -> StartEpisodeRequest {
-    StartEpisodeRequest {
-        episode_id: id.into(),
-        instruction: instruction.into(),
-        ..Default::default()
-    }
-}
-
 async fn step(
     client: &mut Client,
     id: &str,
     number: u32,
     obs: &Observation,
 ) -> Result<StepResponse, tonic::Status> {
+    // With attention, so that a replayed reply is compared on every field.
     let req = StepRequest {
-        episode_id: id.into(),
-        observation: Some(obs.clone()),
         return_attention: true,
-        step: number,
+        ..step_request(id, number, obs)
     };
-    client
-        .step(with_episode_header(req, id))
-        .await
-        .map(|r| r.into_inner())
+    send_step(client, req).await
 }
 
 /// Every step's reply of an uninterrupted, unchecked run.
@@ -70,7 +50,7 @@ async fn reference(
     instruction: &str,
     obs: &[Observation],
 ) -> Vec<StepResponse> {
-    start(client, text(instruction, "reference")).await;
+    start(client, text_request(instruction, "reference")).await;
     let mut out = Vec::new();
     for o in obs {
         out.push(step(client, "reference", 0, o).await.unwrap());
@@ -85,7 +65,7 @@ async fn a_retried_step_gets_the_same_reply_and_does_not_advance_the_episode() {
     let (instruction, obs) = walk();
     let expected = reference(&mut client, &instruction, &obs).await;
 
-    start(&mut client, text(&instruction, "retried")).await;
+    start(&mut client, text_request(&instruction, "retried")).await;
     let first = step(&mut client, "retried", 1, &obs[0]).await.unwrap();
     let second = step(&mut client, "retried", 2, &obs[1]).await.unwrap();
     assert_eq!(second.step, 2);
@@ -121,7 +101,7 @@ async fn a_retried_step_gets_the_same_reply_and_does_not_advance_the_episode() {
         .into_inner();
     assert_eq!(ended.steps as usize, obs.len());
     // A step number before any step: nothing to retry.
-    start(&mut client, text(&instruction, "fresh")).await;
+    start(&mut client, text_request(&instruction, "fresh")).await;
     let s = step(&mut client, "fresh", 2, &obs[0]).await.unwrap_err();
     assert_eq!(s.code(), Code::FailedPrecondition);
     assert!(
@@ -147,7 +127,7 @@ async fn a_retry_over_the_stream_gets_the_same_reply() {
     };
     let requests = vec![
         EpisodeRequest {
-            message: Some(In::Start(text(&instruction, ""))),
+            message: Some(In::Start(text_request(&instruction, ""))),
         },
         msg(1, &obs[0]),
         msg(1, &obs[0]),
@@ -182,7 +162,7 @@ async fn the_resume_token_carries_the_last_reply_to_another_server() {
     let (instruction, obs) = walk();
     let expected = reference(&mut ca, &instruction, &obs).await;
 
-    start(&mut ca, text(&instruction, "carried")).await;
+    start(&mut ca, text_request(&instruction, "carried")).await;
     step(&mut ca, "carried", 1, &obs[0]).await.unwrap();
     let on_a = step(&mut ca, "carried", 2, &obs[1]).await.unwrap();
     a.stop().await;

@@ -1,18 +1,18 @@
-//! Helpers of the tests that run real `vln-server` processes: replicas, hashed features, a
-//! replay world, a replay that kills a replica mid-run, and the outside-part checks.
+//! Helpers of the tests that run real `vln-server` processes: replicas, a replay world, a
+//! replay that kills a replica mid-run, and the outside-part checks (the helpers every test
+//! shares are in `vln-test-support`).
 
 #![allow(dead_code)]
 
-use std::borrow::Cow;
 use std::io::{BufRead, BufReader};
 use std::net::SocketAddr;
 use std::process::{Child, Command, Stdio};
-use std::sync::{mpsc, Arc};
+use std::sync::mpsc;
 use std::time::Duration;
 
 use vln_client::rpc::{self, Client};
 use vln_client::sim::World;
-use vln_env::{EnvError, Episode, FeatureSource};
+use vln_env::Episode;
 
 include!("../../../tests/support/outside_part.rs");
 
@@ -132,41 +132,9 @@ impl Drop for Replica {
     }
 }
 
-/// Deterministic pseudo-random features per (scan, viewpoint).
-pub struct HashFeatures(pub usize);
-
-impl FeatureSource for HashFeatures {
-    fn dim(&self) -> usize {
-        self.0
-    }
-    fn view_features(&self, scan: &str, viewpoint: &str) -> Result<Cow<'_, [f32]>, EnvError> {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in scan.bytes().chain([b'/']).chain(viewpoint.bytes()) {
-            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-        Ok(Cow::Owned(
-            (0..36 * self.0)
-                .map(|_| {
-                    h ^= h << 13;
-                    h ^= h >> 7;
-                    h ^= h << 17;
-                    (h >> 40) as f32 / (1u64 << 24) as f32
-                })
-                .collect(),
-        ))
-    }
-}
-
 /// Real val_seen episodes over their graphs, with hashed features.
 pub fn replay_world(dim: usize, count: usize) -> (World, Vec<Episode>) {
-    let data = vln_env::repo_data_dir().join("r2r");
-    let text = vln_env::read_maybe_gz(&data.join("R2R_val_seen.json")).expect("val_seen");
-    let all = vln_env::Connectivity::load_bundled().expect("graphs");
-    let episodes = vln_env::parse_r2r("R2R_val_seen.json", &text, &all).expect("parse");
-    let world = World {
-        connectivity: Arc::new(all),
-        features: Arc::new(HashFeatures(dim)),
-    };
+    let (world, episodes) = vln_test_support::val_seen(dim);
     (
         world,
         episodes.into_iter().step_by(53).take(count).collect(),

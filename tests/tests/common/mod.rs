@@ -1,42 +1,17 @@
 //! Shared fixtures: one loaded model per test binary, servers on ephemeral ports, a few real
-//! R2R val_seen episodes over their real graphs, and deterministic synthetic features.
+//! R2R val_seen episodes over their real graphs with the shared hashed features
+//! (`vln-test-support`).
 
 #![allow(dead_code)]
 
-use std::borrow::Cow;
 use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use tokio::sync::oneshot;
 use vln_client::rpc::{self, Client};
 use vln_client::sim::World;
-use vln_env::{Connectivity, EnvError, Episode, FeatureSource};
+use vln_env::{Connectivity, Episode};
 use vln_server::{Backend, RunningServer, ServerConfig};
-
-/// Deterministic pseudo-random features per (scan, viewpoint), generated on demand.
-pub struct HashFeatures {
-    pub dim: usize,
-}
-
-impl FeatureSource for HashFeatures {
-    fn dim(&self) -> usize {
-        self.dim
-    }
-    fn view_features(&self, scan: &str, viewpoint: &str) -> Result<Cow<'_, [f32]>, EnvError> {
-        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
-        for b in scan.bytes().chain([b'/']).chain(viewpoint.bytes()) {
-            h = (h ^ u64::from(b)).wrapping_mul(0x0100_0000_01b3);
-        }
-        let mut out = Vec::with_capacity(36 * self.dim);
-        for _ in 0..36 * self.dim {
-            h ^= h << 13;
-            h ^= h >> 7;
-            h ^= h << 17;
-            out.push((h >> 40) as f32 / (1u64 << 24) as f32);
-        }
-        Ok(Cow::Owned(out))
-    }
-}
 
 /// The bundled model, loaded once.
 pub fn backend() -> Arc<Backend> {
@@ -51,19 +26,8 @@ pub fn backend() -> Arc<Backend> {
 pub fn world_and_episodes() -> (World, Vec<Episode>) {
     static W: OnceLock<(World, Vec<Episode>)> = OnceLock::new();
     W.get_or_init(|| {
-        let data = vln_env::repo_data_dir().join("r2r");
-        let text =
-            vln_env::read_maybe_gz(&data.join("R2R_val_seen.json")).expect("val_seen is bundled");
-        let all = vln_env::Connectivity::load_bundled().expect("bundled graphs load");
-        let episodes =
-            vln_env::parse_r2r("R2R_val_seen.json", &text, &all).expect("val_seen parses");
-        let picked: Vec<Episode> = episodes.into_iter().step_by(97).take(8).collect();
-        let dim = backend().description().feature_size;
-        let world = World {
-            connectivity: Arc::new(all),
-            features: Arc::new(HashFeatures { dim }),
-        };
-        (world, picked)
+        let (world, episodes) = vln_test_support::val_seen(backend().description().feature_size);
+        (world, episodes.into_iter().step_by(97).take(8).collect())
     })
     .clone()
 }
@@ -125,14 +89,7 @@ impl TestServer {
     }
 }
 
-/// The largest absolute difference of two equally long slices.
-pub fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len(), "lengths differ");
-    a.iter()
-        .zip(b)
-        .map(|(x, y)| (x - y).abs())
-        .fold(0.0, f32::max)
-}
+pub use vln_test_support::max_abs_diff;
 
 /// Connectivity for tests that need the graphs directly.
 pub fn connectivity() -> Arc<Connectivity> {
