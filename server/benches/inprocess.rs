@@ -133,7 +133,8 @@ fn main() {
                 .enumerate()
                 .map(|(i, a)| {
                     let obs = a.walker.observation().expect("observation");
-                    let (observation, _) = validate::observation(Some(obs), dim).expect("valid");
+                    let (observation, _) =
+                        validate::observation(Some(obs), dim, None).expect("valid");
                     StepJob {
                         episode_id: format!("e{i}"),
                         instruction: a.job_instruction.clone(),
