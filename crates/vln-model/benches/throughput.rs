@@ -10,7 +10,10 @@
 //! packed f32 / bf16 kernels on 2048^3 and the step's skinny products; `--steps-only` times the
 //! language pass only once; `--no-baseline` skips the matmul/bandwidth measurements, e.g. for
 //! profiling; `--paths` picks the compute paths, default the f32 kernel and every bf16 kernel;
-//! `--system-malloc` leaves glibc's malloc thresholds as they are, see `vln_model::allocator`).
+//! `--system-malloc` leaves glibc's malloc thresholds as they are, see `vln_model::allocator`;
+//! `--cpu-clock` times each call by the process's CPU time instead of the wall clock: with
+//! `RAYON_NUM_THREADS=1` that is the work a call costs, whatever else the machine runs, for
+//! comparing two builds on a busy machine; `--batches x` skips the steps).
 
 use std::time::{Duration, Instant};
 
@@ -43,14 +46,41 @@ fn median(mut v: Vec<f64>) -> f64 {
 }
 
 /// Runs `f` once to warm up, then until `budget` has passed (at least 3 times); median seconds.
+/// Set by `--cpu-clock`: time calls by the process's CPU time instead of the wall clock.
+static CPU_CLOCK: std::sync::atomic::AtomicBool = std::sync::atomic::AtomicBool::new(false);
+
+/// Seconds of CPU time used by every thread of the process so far.
+fn process_cpu_seconds() -> f64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: `ts` is a valid timespec to write; the clock id is a constant libc knows.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as f64 + ts.tv_nsec as f64 * 1e-9
+}
+
+/// Median seconds per call of `f` (wall clock, or CPU time with `--cpu-clock`).
 fn time(budget: Duration, mut f: impl FnMut()) -> f64 {
+    let cpu = CPU_CLOCK.load(std::sync::atomic::Ordering::Relaxed);
+    let clock = || {
+        if cpu {
+            process_cpu_seconds()
+        } else {
+            0.0
+        }
+    };
     f();
     let start = Instant::now();
     let mut samples = Vec::new();
     while samples.len() < 3 || (start.elapsed() < budget && samples.len() < 200) {
-        let t = Instant::now();
+        let (t, c) = (Instant::now(), clock());
         f();
-        samples.push(t.elapsed().as_secs_f64());
+        samples.push(if cpu {
+            clock() - c
+        } else {
+            t.elapsed().as_secs_f64()
+        });
     }
     median(samples)
 }
@@ -365,6 +395,7 @@ fn main() {
             "--no-baseline" => baseline = false,
             "--linear" => linear = true,
             "--steps-only" => steps_only = true,
+            "--cpu-clock" => CPU_CLOCK.store(true, std::sync::atomic::Ordering::Relaxed),
             "--kernels" => kernels = true,
             "--paths" => {
                 let all = ComputePath::available();

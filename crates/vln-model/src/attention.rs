@@ -21,6 +21,10 @@ pub struct CrossShapes {
     pub batch: usize,
     /// Query rows per episode (state + candidates + STOP + padding).
     pub queries: usize,
+    /// Query rows whose context is computed: the first `outputs` of the `queries` (all of
+    /// them, or 1 in the last step layer, where only the state row is read on). The own keys
+    /// are still all `queries` rows.
+    pub outputs: usize,
     /// Language rows per episode in the batch's masks and score outputs (the longest).
     pub language: usize,
     /// Heads.
@@ -87,6 +91,13 @@ impl CrossInputs<'_> {
     /// Checks every slice against the shapes (a wrong size would read out of bounds).
     pub fn check(&self, s: CrossShapes) -> Result<()> {
         let h_all = s.heads * s.head_size;
+        if s.outputs > s.queries || (s.queries > 0 && s.outputs == 0) {
+            candle_core::bail!(
+                "fused attention: {} output rows of {} queries (expected 1 ..= queries)",
+                s.outputs,
+                s.queries
+            );
+        }
         let rows = s.batch * s.queries;
         let need = if rows == 0 {
             0
@@ -169,7 +180,7 @@ pub fn cross_attention_with(
     };
     let h_all = s.heads * s.head_size;
     let width = s.language + s.own();
-    let mut ctx = vec![0f32; s.batch * s.queries * h_all];
+    let mut ctx = vec![0f32; s.batch * s.outputs * h_all];
     let mut state_scores = vec![0f32; s.batch * s.heads * width];
     let ctx_ptr = SendPtr(ctx.as_mut_ptr());
     let sc_ptr = SendPtr(state_scores.as_mut_ptr());
@@ -235,7 +246,7 @@ impl<'a> HeadView<'a> {
 
     /// Offset of this head's slice of row `r` of the context output (heads merged).
     fn ctx_row(&self, s: CrossShapes, r: usize) -> usize {
-        (self.b * s.queries + r) * s.heads * s.head_size + self.h * s.head_size
+        (self.b * s.outputs + r) * s.heads * s.head_size + self.h * s.head_size
     }
 }
 
@@ -253,7 +264,7 @@ unsafe fn head_plain(
     sc: *mut f32,
 ) {
     let view = HeadView::new(x, s, bh);
-    let (nq, nt, hd) = (s.queries, s.language, s.head_size);
+    let (nq, nt, hd) = (s.outputs, s.language, s.head_size);
     let HeadView {
         tb,
         width,
@@ -396,7 +407,8 @@ mod avx512 {
         sc: *mut f32,
     ) {
         let view = HeadView::new(x, s, bh);
-        let (nq, nt, hd) = (s.queries, s.language, s.head_size);
+        // Only the output rows are queried; the own keys are all `no` rows.
+        let (nq, nt, hd) = (s.outputs, s.language, s.head_size);
         let HeadView {
             tb,
             no,
@@ -578,6 +590,7 @@ mod tests {
             s: CrossShapes {
                 batch,
                 queries,
+                outputs: queries,
                 language,
                 heads,
                 head_size: hd,
@@ -708,6 +721,36 @@ mod tests {
         ] {
             let c = case(heads, hd, nq, &lens, hd as u64);
             both_kernels_match_naive(&c);
+        }
+    }
+
+    #[test]
+    fn state_row_only_matches_the_first_row_of_the_full_attention() {
+        // The last step layer computes only the state row's context, over every own key.
+        for (heads, hd, nq, lens) in [(3, 32, 9, vec![1, 16, 33]), (2, 24, 5, vec![6, 9])] {
+            let mut c = case(heads, hd, nq, &lens, 7);
+            let scale = 1.0 / (hd as f64).sqrt();
+            let (full_ctx, want_sc) = naive(&c, scale);
+            let h_all = heads * hd;
+            let want_ctx: Vec<f64> = (0..lens.len())
+                .flat_map(|b| full_ctx[b * nq * h_all..][..h_all].to_vec())
+                .collect();
+            c.s.outputs = 1;
+            for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
+                let (ctx, sc) = cross_attention_with(&inputs(&c), c.s, scale as f32, kernel)
+                    .expect("valid inputs");
+                let (ec, es) = (worst(&ctx, &want_ctx), worst(&sc, &want_sc));
+                assert!(ec < 2e-5 && es < 2e-5, "{kernel:?}: ctx {ec}, scores {es}");
+            }
+        }
+    }
+
+    #[test]
+    fn output_rows_outside_one_to_queries_are_errors() {
+        let mut c = case(2, 16, 4, &[5], 1);
+        for bad in [0, 5] {
+            c.s.outputs = bad;
+            assert!(cross_attention(&inputs(&c), c.s, 0.25).is_err(), "outputs {bad}");
         }
     }
 

@@ -343,20 +343,41 @@ impl BertLayer {
         parts: &[&LayerKv],
         language_mask: &Tensor,
     ) -> Result<CrossLayerOutput> {
+        self.forward_cross_rows(hidden, own_mask, parts, language_mask, false)
+    }
+
+    /// [`Self::forward_cross_episodes`]; with `state_only` the output `hidden` is the state
+    /// row alone (`[B, 1, H]`): its context over every key, then the attention output and
+    /// feed-forward blocks of that row only. The last step layer needs no more (its other rows
+    /// are read by nothing), and each row's products are independent of the others, so the
+    /// state row is the one the full layer computes.
+    pub fn forward_cross_rows(
+        &self,
+        hidden: &Tensor,
+        own_mask: &Tensor,
+        parts: &[&LayerKv],
+        language_mask: &Tensor,
+        state_only: bool,
+    ) -> Result<CrossLayerOutput> {
         let (_, nq, _) = hidden.dims3()?;
         let nt = language_mask.dim(D::Minus1)?;
         // Queries, keys and values as column blocks of one [B, Q, 3H] tensor.
         let qkv = self.qkv_rows(hidden)?;
+        let outputs = if state_only { nq.min(1) } else { nq };
         let (context, scores) = fused_cached_attention(
             &qkv,
             Some(own_mask),
             parts,
             language_mask,
-            self.heads,
-            self.head_size,
+            (self.heads, self.head_size, outputs),
             self.scale() as f32,
         )?;
-        let hidden = self.finish(&context, hidden, Mode::INFERENCE)?;
+        let residual = if state_only {
+            hidden.narrow(1, 0, outputs)?
+        } else {
+            hidden.clone()
+        };
+        let hidden = self.finish(&context, &residual, Mode::INFERENCE)?;
         Ok(CrossLayerOutput {
             hidden,
             scores_language: scores.narrow(3, 0, nt)?,
@@ -369,15 +390,16 @@ impl BertLayer {
 /// (`parts` in batch order, each `[b_i, heads, head_size, T_i]` / `[b_i, heads, T_i,
 /// head_size]`; additive `language_mask` `[B, 1, 1, T']`), on the fused kernel. `rows` is
 /// `[B, Q, H]` queries, or with `own_mask` (additive `[B, 1, 1, Q]`) `[B, Q, 3H]` queries, keys
-/// and values whose own keys are attended to as well (one softmax). Returns the context
-/// `[B, Q, H]` and the state row's scores `[B, heads, 1, T' (+ Q)]`.
+/// and values whose own keys are attended to as well (one softmax). `(heads, head_size,
+/// outputs)`: the context is computed for the first `outputs` rows (`Q`, or 1 for the state
+/// row alone). Returns the context `[B, outputs, H]` and the state row's scores
+/// `[B, heads, 1, T' (+ Q)]`.
 pub(crate) fn fused_cached_attention(
     rows: &Tensor,
     own_mask: Option<&Tensor>,
     parts: &[&LayerKv],
     language_mask: &Tensor,
-    heads: usize,
-    head_size: usize,
+    (heads, head_size, outputs): (usize, usize, usize),
     scale: f32,
 ) -> Result<(Tensor, Tensor)> {
     use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
@@ -401,6 +423,7 @@ pub(crate) fn fused_cached_attention(
     let shapes = CrossShapes {
         batch: b,
         queries: nq,
+        outputs,
         language: nt,
         heads,
         head_size,
@@ -435,7 +458,7 @@ pub(crate) fn fused_cached_attention(
     let dev = rows.device();
     let own = if own_mask.is_some() { nq } else { 0 };
     Ok((
-        Tensor::from_vec(ctx, (b, nq, h_all), dev)?,
+        Tensor::from_vec(ctx, (b, outputs, h_all), dev)?,
         Tensor::from_vec(scores, (b, heads, 1, nt + own), dev)?,
     ))
 }
@@ -572,6 +595,7 @@ pub(crate) fn fused_self_attention(
     let shapes = CrossShapes {
         batch: b,
         queries: t,
+        outputs: t,
         language: t,
         heads,
         head_size,

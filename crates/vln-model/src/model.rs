@@ -444,7 +444,9 @@ impl GrvlnBert {
         }
     }
 
-    /// Step-pass layer `l` over the own rows `hidden` `[B, Q, H]`.
+    /// Step-pass layer `l` over the own rows `hidden` `[B, Q, H]`. With `state_only` (the
+    /// last layer of a no-grad single-stream step) the fused path returns the state row alone.
+    #[allow(clippy::too_many_arguments)]
     fn step_layer(
         &self,
         l: usize,
@@ -453,17 +455,23 @@ impl GrvlnBert {
         language: LanguageKv<'_>,
         language_mask: &Tensor,
         mode: Mode,
+        state_only: bool,
     ) -> Result<CrossLayerOutput> {
         let missing = || candle_core::Error::Msg(format!("step: model has no step layer {l}"));
         match (&self.backbone, language) {
-            (Backbone::Single { layers, .. }, LanguageKv::Batch(kv)) => layers
-                .get(l)
-                .ok_or_else(missing)?
-                .forward_cross(hidden, own_mask, kv, language_mask, mode),
+            (Backbone::Single { layers, .. }, LanguageKv::Batch(kv)) => {
+                let layer = layers.get(l).ok_or_else(missing)?;
+                if state_only && !mode.differentiable && !mode.dropout && hidden.device().is_cpu()
+                {
+                    layer.forward_cross_rows(hidden, own_mask, &[kv], language_mask, true)
+                } else {
+                    layer.forward_cross(hidden, own_mask, kv, language_mask, mode)
+                }
+            }
             (Backbone::Single { layers, .. }, LanguageKv::Episodes(kvs)) => layers
                 .get(l)
                 .ok_or_else(missing)?
-                .forward_cross_episodes(hidden, own_mask, &kvs, language_mask),
+                .forward_cross_rows(hidden, own_mask, &kvs, language_mask, state_only),
             (Backbone::Two { cross_layers, .. }, LanguageKv::Batch(kv)) => {
                 let layer = cross_layers.get(l).ok_or_else(missing)?;
                 if !mode.differentiable && !mode.dropout && hidden.device().is_cpu() {
@@ -480,8 +488,9 @@ impl GrvlnBert {
     }
 
     /// The insKV step layers: queries from the own rows, language keys/values from the cache.
-    /// Returns the last hidden rows `[B, Q, H]` and the state row's head-mean scores over the
-    /// language rows `[B, T']` and over the candidates `[B, C]`.
+    /// Returns the last hidden rows `[B, Q, H]` (on the no-grad fused path of the single-stream
+    /// model the state row alone, `[B, 1, H]`: nothing reads the others) and the state row's
+    /// head-mean scores over the language rows `[B, T']` and over the candidates `[B, C]`.
     fn step_cached(
         &self,
         mut hidden: Tensor,
@@ -494,7 +503,8 @@ impl GrvlnBert {
         let no_cache =
             |l: usize| candle_core::Error::Msg(format!("step: no language cache of layer {l}"));
         let mut last = None;
-        for l in 0..self.config.step_layers() {
+        let layers = self.config.step_layers();
+        for l in 0..layers {
             let language = match batch.language_parts {
                 Some(parts) => LanguageKv::Episodes(
                     parts
@@ -505,7 +515,17 @@ impl GrvlnBert {
                 ),
                 None => LanguageKv::Batch(lang.kv.get(l).ok_or_else(|| no_cache(l))?),
             };
-            let out = self.step_layer(l, &hidden, own_mask, language, &lang.mask, mode)?;
+            // Past the last layer only the state row is read (pooler, scores).
+            let state_only = l + 1 == layers;
+            let out = self.step_layer(
+                l,
+                &hidden,
+                own_mask,
+                language,
+                &lang.mask,
+                mode,
+                state_only,
+            )?;
             hidden = out.hidden.clone();
             last = Some(out);
         }

@@ -172,13 +172,13 @@ impl AttentionBlock {
         language_mask: &Tensor,
     ) -> Result<(Tensor, Tensor)> {
         let q = self.query.forward(hidden)?;
+        let outputs = hidden.dim(1)?;
         let (context, scores) = crate::bert::fused_cached_attention(
             &q,
             None,
             parts,
             language_mask,
-            self.heads,
-            self.head_size,
+            (self.heads, self.head_size, outputs),
             self.scale() as f32,
         )?;
         Ok((self.finish(&context, hidden, Mode::INFERENCE)?, scores))
