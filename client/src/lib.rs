@@ -9,6 +9,7 @@ pub mod load;
 pub mod replay;
 pub mod rpc;
 pub mod sim;
+pub mod soak;
 pub mod source;
 
 pub use error::{ClientError, Result};

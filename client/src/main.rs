@@ -35,6 +35,8 @@ enum Command {
     Health(vln_client::health::HealthArgs),
     /// Write binary call data for ghz (-B) from the benchmark.
     GhzData(vln_client::ghz_data::GhzDataArgs),
+    /// Soak a server: many episodes for a set time, good and bad requests, churn.
+    Soak(vln_client::soak::SoakArgs),
 }
 
 /// Runs an async subcommand on a tokio runtime.
@@ -53,5 +55,6 @@ fn main() -> anyhow::Result<()> {
         Command::Features(args) => features_cmd::run(&args),
         Command::Health(args) => block_on(vln_client::health::run(&args)),
         Command::GhzData(args) => Ok(vln_client::ghz_data::run(&args)?),
+        Command::Soak(args) => block_on(vln_client::soak::run(&args)),
     }
 }
