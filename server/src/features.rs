@@ -3,6 +3,7 @@
 //! simulator clients that share the store need not send them.
 
 use std::path::Path;
+use std::sync::atomic::{AtomicU64, Ordering};
 
 use vln_env::FeatureStore;
 
@@ -13,11 +14,14 @@ use crate::validate::VIEWS;
 pub const FIELD: &str = "observation.viewpoint";
 
 /// The server's feature store: the one `vln-client features convert` or `vln-client benchmark
-/// generate` writes (memory-mapped, f32 or f16 rows of 36 x D floats).
+/// generate` writes (memory-mapped, f32 or f16 rows of 36 x D floats). Every row is checked
+/// for non-finite values the first time it is read (one bit per row remembers it), so the
+/// steps that follow pay only the read.
 #[derive(Debug)]
 pub struct ViewpointFeatures {
     store: FeatureStore,
     dim: usize,
+    checked: Vec<AtomicU64>,
 }
 
 impl ViewpointFeatures {
@@ -32,7 +36,14 @@ impl ViewpointFeatures {
                 path.display()
             ));
         }
-        Ok(Self { store, dim })
+        let checked = (0..store.len().div_ceil(64))
+            .map(|_| AtomicU64::new(0))
+            .collect();
+        Ok(Self {
+            store,
+            dim,
+            checked,
+        })
     }
 
     /// Viewpoints in the store.
@@ -45,8 +56,9 @@ impl ViewpointFeatures {
         self.store.is_empty()
     }
 
-    /// The 36 x D features of a viewpoint, view-major, as f32 (f16 stores are widened).
-    /// An empty id is INVALID_ARGUMENT; a viewpoint the store lacks is NOT_FOUND.
+    /// The 36 x D finite features of a viewpoint, view-major, as f32 (f16 stores are
+    /// widened). An empty id is INVALID_ARGUMENT; a viewpoint the store lacks is NOT_FOUND; a
+    /// row holding NaN or infinity is INTERNAL (a damaged store is the server's fault).
     pub fn read(&self, viewpoint: &vln_api::ViewpointRef) -> Result<Vec<f32>> {
         let (scan, id) = (viewpoint.scan.as_str(), viewpoint.viewpoint_id.as_str());
         if scan.is_empty() {
@@ -61,16 +73,29 @@ impl ViewpointFeatures {
                 "required: the viewpoint id within the scan",
             ));
         }
-        if !self.store.contains(scan, id) {
-            return Err(ServiceError::ViewpointNotFound {
-                scan: scan.to_string(),
-                viewpoint_id: id.to_string(),
-            });
+        let row =
+            self.store
+                .row_index(scan, id)
+                .ok_or_else(|| ServiceError::ViewpointNotFound {
+                    scan: scan.to_string(),
+                    viewpoint_id: id.to_string(),
+                })?;
+        let features = self.store.read_row_vec(row);
+        debug_assert_eq!(features.len(), VIEWS * self.dim);
+        let (word, bit) = (&self.checked[row / 64], 1u64 << (row % 64));
+        if word.load(Ordering::Relaxed) & bit == 0 {
+            // A fold, not an early exit, so that the check vectorizes.
+            if !features.iter().fold(true, |ok, v| ok & v.is_finite()) {
+                let i = features.iter().position(|v| !v.is_finite()).unwrap_or(0);
+                return Err(ServiceError::Internal(format!(
+                    "the feature store holds a non-finite value for viewpoint {id:?} of scan \
+                     {scan:?} (view {}, element {})",
+                    i / self.dim.max(1),
+                    i % self.dim.max(1)
+                )));
+            }
+            word.fetch_or(bit, Ordering::Relaxed);
         }
-        let mut features = vec![0f32; VIEWS * self.dim];
-        self.store
-            .read_into(scan, id, &mut features)
-            .map_err(|e| ServiceError::Internal(format!("reading the feature store: {e}")))?;
         Ok(features)
     }
 }
@@ -112,6 +137,25 @@ mod tests {
             e.to_string(),
             "observation.viewpoint.scan: required: the scan id of the viewpoint"
         );
+    }
+
+    #[test]
+    fn a_row_with_a_non_finite_value_is_internal_every_time() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nan.store");
+        let mut w = FeatureStoreWriter::create(&path, 2, StorePrecision::F32).unwrap();
+        let mut row = vec![0.5f32; VIEWS * 2];
+        w.add("scan", "good", &row).unwrap();
+        row[5] = f32::INFINITY;
+        w.add("scan", "bad", &row).unwrap();
+        w.finish().unwrap();
+        let f = ViewpointFeatures::open(&path, 2).unwrap();
+        for _ in 0..2 {
+            assert_eq!(f.read(&at("scan", "good")).unwrap(), vec![0.5; VIEWS * 2]);
+            let e = f.read(&at("scan", "bad")).unwrap_err();
+            assert_eq!(crate::status::code(&e), tonic::Code::Internal);
+            assert!(e.to_string().contains("(view 2, element 1)"), "{e}");
+        }
     }
 
     #[test]

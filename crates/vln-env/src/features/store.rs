@@ -27,7 +27,6 @@ use std::io::{BufWriter, Seek, SeekFrom, Write};
 use std::path::{Path, PathBuf};
 
 use half::f16;
-use half::slice::HalfFloatSliceExt;
 use memmap2::Mmap;
 
 use super::{panorama_len, FeatureSource};
@@ -403,20 +402,120 @@ impl FeatureStore {
     }
 }
 
-/// Little-endian f16 bytes to f32 (hardware conversion where the CPU has it).
-fn widen_f16(bytes: &[u8], out: &mut [f32]) {
-    #[cfg(target_endian = "little")]
-    {
-        // SAFETY: f16 is a transparent u16; every bit pattern is valid.
-        let (pre, halves, post) = unsafe { bytes.align_to::<f16>() };
-        if pre.is_empty() && post.is_empty() {
-            halves.convert_to_f32_slice(out);
-            return;
+impl FeatureStore {
+    /// A viewpoint's `36 * dim` features as a new vector, written once (no zero fill first):
+    /// what a server answering observations by reference needs per step.
+    pub fn read_vec(&self, scan: &str, viewpoint: &str) -> Result<Vec<f32>> {
+        let row = self
+            .row_index(scan, viewpoint)
+            .ok_or_else(|| self.missing(scan, viewpoint))?;
+        Ok(self.read_row_vec(row))
+    }
+
+    /// The row of a viewpoint (`0..len()`, in [`FeatureStore::keys`] order), if stored.
+    pub fn row_index(&self, scan: &str, viewpoint: &str) -> Option<usize> {
+        self.row_of(scan, viewpoint)
+    }
+
+    /// [`FeatureStore::read_vec`] by row (from [`FeatureStore::row_index`]).
+    ///
+    /// # Panics
+    /// When `row >= len()`.
+    pub fn read_row_vec(&self, row: usize) -> Vec<f32> {
+        assert!(
+            row < self.len(),
+            "row {row} of a store of {} rows",
+            self.len()
+        );
+        let bytes = self.row_bytes_at(row);
+        let n = panorama_len(self.dim);
+        match self.precision {
+            StorePrecision::F32 => bytes
+                .chunks_exact(4)
+                .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]]))
+                .collect(),
+            StorePrecision::F16 => {
+                let mut out = Vec::with_capacity(n);
+                // SAFETY: the row holds 2 * n bytes and `out` has room for n floats; all n are
+                // written before the length is set.
+                unsafe {
+                    widen_f16_raw(bytes, out.as_mut_ptr(), n);
+                    out.set_len(n);
+                }
+                out
+            }
         }
     }
-    for (o, c) in out.iter_mut().zip(bytes.chunks_exact(2)) {
-        *o = f16::from_le_bytes([c[0], c[1]]).to_f32();
+}
+
+/// Little-endian f16 bytes to f32 (hardware conversion where the CPU has it).
+fn widen_f16(bytes: &[u8], out: &mut [f32]) {
+    let n = out.len().min(bytes.len() / 2);
+    // SAFETY: `out` holds at least n floats and `bytes` at least 2 * n bytes.
+    unsafe { widen_f16_raw(bytes, out.as_mut_ptr(), n) }
+}
+
+/// Widens the first `n` little-endian f16 values of `bytes` into `out[..n]`: AVX-512 (16 per
+/// instruction) or F16C (8) where the CPU has them, else one at a time.
+///
+/// # Safety
+/// `bytes` must hold at least `2 * n` bytes and `out` must be valid for `n` writes.
+unsafe fn widen_f16_raw(bytes: &[u8], out: *mut f32, n: usize) {
+    debug_assert!(bytes.len() >= 2 * n);
+    #[cfg(target_arch = "x86_64")]
+    {
+        if std::arch::is_x86_feature_detected!("avx512f") {
+            return widen_avx512(bytes, out, n);
+        }
+        if std::arch::is_x86_feature_detected!("f16c") && std::arch::is_x86_feature_detected!("avx")
+        {
+            return widen_f16c(bytes, out, n);
+        }
     }
+    widen_scalar(bytes, out, 0, n);
+}
+
+/// Elements `from..n`, one at a time.
+///
+/// # Safety
+/// As [`widen_f16_raw`].
+unsafe fn widen_scalar(bytes: &[u8], out: *mut f32, from: usize, n: usize) {
+    for i in from..n {
+        let h = f16::from_le_bytes([bytes[2 * i], bytes[2 * i + 1]]);
+        out.add(i).write(h.to_f32());
+    }
+}
+
+/// # Safety
+/// As [`widen_f16_raw`], on a CPU with AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn widen_avx512(bytes: &[u8], out: *mut f32, n: usize) {
+    use std::arch::x86_64::{__m256i, _mm256_loadu_si256, _mm512_cvtph_ps, _mm512_storeu_ps};
+    let src = bytes.as_ptr();
+    let mut i = 0;
+    while i + 16 <= n {
+        let halves = _mm256_loadu_si256(src.add(2 * i) as *const __m256i);
+        _mm512_storeu_ps(out.add(i), _mm512_cvtph_ps(halves));
+        i += 16;
+    }
+    widen_scalar(bytes, out, i, n);
+}
+
+/// # Safety
+/// As [`widen_f16_raw`], on a CPU with F16C and AVX.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "f16c,avx")]
+unsafe fn widen_f16c(bytes: &[u8], out: *mut f32, n: usize) {
+    use std::arch::x86_64::{__m128i, _mm256_cvtph_ps, _mm256_storeu_ps, _mm_loadu_si128};
+    let src = bytes.as_ptr();
+    let mut i = 0;
+    while i + 8 <= n {
+        let halves = _mm_loadu_si128(src.add(2 * i) as *const __m128i);
+        _mm256_storeu_ps(out.add(i), _mm256_cvtph_ps(halves));
+        i += 8;
+    }
+    widen_scalar(bytes, out, i, n);
 }
 
 impl FeatureSource for FeatureStore {
@@ -448,11 +547,7 @@ impl FeatureSource for FeatureStore {
                         .collect(),
                 ))
             }
-            StorePrecision::F16 => {
-                let mut out = vec![0f32; panorama_len(self.dim)];
-                widen_f16(bytes, &mut out);
-                Ok(Cow::Owned(out))
-            }
+            StorePrecision::F16 => self.read_vec(scan, viewpoint).map(Cow::Owned),
         }
     }
 }
@@ -498,6 +593,42 @@ mod tests {
     }
 
     #[test]
+    fn every_widening_path_gives_halfs_value_for_every_f16() {
+        let bytes: Vec<u8> = (0..=u16::MAX).flat_map(|h| h.to_le_bytes()).collect();
+        let n = 1 << 16;
+        let expected: Vec<f32> = (0..=u16::MAX).map(|h| f16::from_bits(h).to_f32()).collect();
+        let same = |got: &[f32], path: &str| {
+            for (i, (g, e)) in got.iter().zip(&expected).enumerate() {
+                assert!(
+                    g.to_bits() == e.to_bits() || (g.is_nan() && e.is_nan()),
+                    "{path}: f16 {i:#06x} gave {g}, expected {e}"
+                );
+            }
+        };
+        let mut out = vec![0f32; n];
+        widen_f16(&bytes, &mut out);
+        same(&out, "dispatched");
+        // An odd length leaves a scalar tail on every path.
+        let odd = n - 5;
+        let mut out = vec![0f32; odd];
+        unsafe { widen_scalar(&bytes, out.as_mut_ptr(), 0, odd) };
+        same(&out, "scalar");
+        #[cfg(target_arch = "x86_64")]
+        {
+            if std::arch::is_x86_feature_detected!("avx512f") {
+                let mut out = vec![0f32; odd];
+                unsafe { widen_avx512(&bytes, out.as_mut_ptr(), odd) };
+                same(&out, "avx512");
+            }
+            if std::arch::is_x86_feature_detected!("f16c") {
+                let mut out = vec![0f32; odd];
+                unsafe { widen_f16c(&bytes, out.as_mut_ptr(), odd) };
+                same(&out, "f16c");
+            }
+        }
+    }
+
+    #[test]
     fn f16_rounds_to_nearest_half() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("h.bin");
@@ -512,6 +643,10 @@ mod tests {
         let mut into = vec![1f32; 36];
         store.read_into("s", "v", &mut into).unwrap();
         assert_eq!(into, got);
+        assert_eq!(store.read_vec("s", "v").unwrap(), got);
+        assert_eq!(store.row_index("s", "v"), Some(0));
+        assert_eq!(store.row_index("s", "w"), None);
+        assert_eq!(store.read_row_vec(0), got);
         assert!(store.read_into("s", "v", &mut [0f32; 35]).is_err());
         // nearest f16 to 0.1 is 0.0999755859375; spacing at 1000 is 0.5 -> 1000.5
         assert_eq!(got[0], 0.099_975_586);
