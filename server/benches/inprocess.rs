@@ -20,16 +20,17 @@
 //! language passes of the episodes started during the measurement, which the server pays too).
 
 use std::path::PathBuf;
+use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use vln_client::sim::{Walker, World};
 use vln_server::backend::Backend;
 use vln_server::batcher::{StepBackend, StepJob};
-use vln_server::validate;
+use vln_server::{step, validate};
 
 struct Agent {
     walker: Walker,
-    job_instruction: std::sync::Arc<vln_server::backend::Instruction>,
+    job_instruction: Arc<vln_server::backend::Instruction>,
     state: Vec<f32>,
     steps: usize,
 }
@@ -156,11 +157,11 @@ fn main() {
             round += 1;
             for (i, r) in results.into_iter().enumerate() {
                 let a = &mut agents[i];
-                let mut action = validate::argmax(&r.probabilities);
+                let mut action = step::argmax(&r.probabilities);
                 let moves = a.walker.candidates().len();
                 if ignore_stop && action == moves && moves > 0 {
                     // As `vln-client load --ignore-stop`: the most probable move instead.
-                    action = validate::argmax(&r.probabilities[..moves]);
+                    action = step::argmax(&r.probabilities[..moves]);
                 }
                 a.state = r.state;
                 a.steps += 1;

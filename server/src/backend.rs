@@ -14,8 +14,9 @@ use vln_model::{
     CandidateInput, InferenceOptions, InstructionCache, Navigator, Precision, StepInput,
 };
 
-use crate::batcher::{StepBackend, StepJob, StepResult};
+use crate::batcher::StepBackend;
 use crate::error::{Result, ServiceError};
+use crate::step::{StepJob, StepResult};
 
 /// The encoded instruction a session keeps (language pass and per-layer K/V).
 pub type Instruction = InstructionCache;
@@ -157,14 +158,7 @@ pub struct Tokens {
 }
 
 /// An encoded instruction ready to become a session.
-pub struct Encoded {
-    /// The cached language pass.
-    pub instruction: Arc<Instruction>,
-    /// s_0.
-    pub initial_state: Vec<f32>,
-    /// Bytes the cache holds ([`instruction_bytes`]).
-    pub memory_bytes: usize,
-}
+pub type Encoded = crate::step::Encoded<Instruction>;
 
 /// The loaded model.
 pub struct Backend {
@@ -350,21 +344,6 @@ impl Backend {
             truncated: false,
         })
     }
-
-    /// Runs the language pass (costly: call it off the async reactor).
-    pub fn encode(&self, ids: &[u32]) -> Result<Encoded> {
-        let cache = self
-            .navigator
-            .encode_instruction(ids)
-            .map_err(|e| ServiceError::invalid("token_ids", e.to_string()))?;
-        let initial_state = cache.initial_state();
-        let memory_bytes = instruction_bytes(&cache);
-        Ok(Encoded {
-            instruction: Arc::new(cache),
-            initial_state,
-            memory_bytes,
-        })
-    }
 }
 
 fn strip_field(message: &str, field: &str) -> String {
@@ -374,19 +353,22 @@ fn strip_field(message: &str, field: &str) -> String {
         .to_string()
 }
 
+/// The compute engine's entrance to the model. Its inputs were checked once, at the request
+/// (the observation by [`crate::validate::observation`], the token ids by
+/// [`Backend::tokenize`] or [`Backend::check_token_ids`], a rebuilt session's by the failover
+/// checks), so the model is asked not to check them again.
 impl StepBackend for Backend {
     type Instruction = Instruction;
 
     fn step_batch(&self, jobs: &[&StepJob<Instruction>]) -> Result<Vec<StepResult>> {
-        let d = self.description.feature_size;
         let candidates: Vec<Vec<CandidateInput<'_>>> = jobs
             .iter()
             .map(|job| {
                 let obs = &job.observation;
-                obs.candidates
+                obs.candidates()
                     .iter()
                     .map(|c| CandidateInput {
-                        feature: &obs.features[c.view_index * d..(c.view_index + 1) * d],
+                        feature: obs.view(c.view_index),
                         heading: c.heading,
                         elevation: c.elevation,
                     })
@@ -399,14 +381,14 @@ impl StepBackend for Backend {
             .map(|(job, cands)| StepInput {
                 instruction: &job.instruction,
                 state: &job.state,
-                heading: job.observation.heading,
-                elevation: job.observation.elevation,
+                heading: job.observation.heading(),
+                elevation: job.observation.elevation(),
                 candidates: cands,
             })
             .collect();
         let outputs = self
             .navigator
-            .step(&inputs)
+            .step_prevalidated(&inputs)
             .map_err(|e| ServiceError::Internal(format!("model step: {e}")))?;
         Ok(outputs
             .into_iter()
@@ -416,6 +398,21 @@ impl StepBackend for Backend {
                 language_attention: o.language_attention,
             })
             .collect())
+    }
+
+    /// The language pass (costly: the compute threads run it, never the reactor).
+    fn encode(&self, ids: &[u32]) -> Result<Encoded> {
+        let cache = self
+            .navigator
+            .encode_instruction_prevalidated(ids)
+            .map_err(|e| ServiceError::invalid("token_ids", e.to_string()))?;
+        let initial_state = cache.initial_state();
+        let memory_bytes = instruction_bytes(&cache);
+        Ok(Encoded {
+            instruction: Arc::new(cache),
+            initial_state,
+            memory_bytes,
+        })
     }
 }
 

@@ -1,6 +1,8 @@
-//! Cross-session dynamic batching. Steps are queued through a channel, each with a oneshot
-//! reply; dedicated compute threads (never the tokio reactor) collect batches and run ONE
-//! batched model call per batch.
+//! The compute engine, the only entrance to the model: cross-session dynamic batching of
+//! steps, and the language passes of new and rebuilt sessions. Work is queued through a
+//! channel, each item with a oneshot reply and the tracing span of the request that queued
+//! it; dedicated compute threads (never the tokio reactor) collect batches and run ONE batched
+//! model call per batch, or one language pass.
 //!
 //! A batch is dispatched as soon as one of these holds:
 //! - it has `max_batch_size` steps;
@@ -11,6 +13,9 @@
 //! Steps whose caller has gone (cancelled, timed out) are dropped before the call; two steps
 //! of one episode never share a batch (the later one waits for the next batch). If a batched
 //! call fails, its steps are retried one by one so only the faulty step gets the error.
+//!
+//! A language pass runs on its own between batches; when both wait, the threads take a step
+//! batch and a language pass in turn, so neither starves the other.
 //!
 //! The compute threads are watched ([`Batcher::health`]): a model call that panics fails its
 //! steps (INTERNAL) and the thread goes on; a thread that dies anyway is counted and can be
@@ -29,59 +34,16 @@ use tokio::sync::oneshot;
 use crate::error::{Result, ServiceError};
 use crate::metrics;
 
-/// A validated candidate of an observation.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CandidateObs {
-    /// View index 0..36.
-    pub view_index: usize,
-    /// Heading relative to the agent's, radians.
-    pub heading: f32,
-    /// Elevation, radians.
-    pub elevation: f32,
-}
+pub use crate::step::{Encoded, Observation, StepJob, StepResult};
 
-/// A validated observation.
-#[derive(Debug, Clone, Default, PartialEq)]
-pub struct ObservationInput {
-    /// 36 x D features, view-major.
-    pub features: Vec<f32>,
-    /// The agent's heading, radians.
-    pub heading: f32,
-    /// The agent's elevation, radians.
-    pub elevation: f32,
-    /// The candidates.
-    pub candidates: Vec<CandidateObs>,
-}
-
-/// One step to compute.
-pub struct StepJob<I> {
-    /// The episode (two jobs of one episode never share a batch).
-    pub episode_id: String,
-    /// The encoded instruction.
-    pub instruction: Arc<I>,
-    /// s_t.
-    pub state: Vec<f32>,
-    /// What the agent sees.
-    pub observation: ObservationInput,
-}
-
-/// The model's answer for one step.
-#[derive(Debug, Clone, PartialEq)]
-pub struct StepResult {
-    /// Candidates then STOP.
-    pub probabilities: Vec<f32>,
-    /// s_{t+1}.
-    pub state: Vec<f32>,
-    /// One weight per instruction token.
-    pub language_attention: Vec<f32>,
-}
-
-/// What the compute threads run: one batched model call.
+/// What the compute threads run: one batched model call, or one language pass.
 pub trait StepBackend: Send + Sync + 'static {
     /// The encoded instruction kept per session.
     type Instruction: Send + Sync + 'static;
     /// Runs every job in ONE call; one result per job, in order.
     fn step_batch(&self, jobs: &[&StepJob<Self::Instruction>]) -> Result<Vec<StepResult>>;
+    /// The language pass over checked token ids (`[CLS] .. [SEP]`).
+    fn encode(&self, token_ids: &[u32]) -> Result<Encoded<Self::Instruction>>;
 }
 
 /// Batching settings.
@@ -97,15 +59,41 @@ pub struct BatchConfig {
     pub max_queue: usize,
 }
 
+/// A queued step.
 struct Pending<I> {
     job: StepJob<I>,
     reply: oneshot::Sender<Result<StepResult>>,
     enqueued: Instant,
+    /// The span of the request that queued it, so the compute thread's lines join it.
+    span: tracing::Span,
+}
+
+/// A queued language pass.
+struct PendingEncode<I> {
+    token_ids: Vec<u32>,
+    reply: oneshot::Sender<Result<Encoded<I>>>,
+    span: tracing::Span,
+}
+
+/// What goes through the queue.
+enum Work<I> {
+    Step(Pending<I>),
+    Encode(PendingEncode<I>),
+}
+
+/// What a compute thread takes off the queue at once.
+enum Unit<I> {
+    Steps(Vec<Pending<I>>),
+    Encode(PendingEncode<I>),
 }
 
 struct Queue<I> {
-    rx: mpsc::Receiver<Pending<I>>,
+    rx: mpsc::Receiver<Work<I>>,
     deferred: VecDeque<Pending<I>>,
+    /// Language passes that arrived while a batch was being collected.
+    encodes: VecDeque<PendingEncode<I>>,
+    /// True after a language pass: the next unit is a step batch if any step waits.
+    steps_turn: bool,
 }
 
 struct Counters {
@@ -162,7 +150,7 @@ type Spawner = dyn Fn(usize) -> std::io::Result<()> + Send + Sync;
 /// The handle the service submits steps to. Cloning is cheap; the compute threads stop when
 /// every handle is dropped.
 pub struct Batcher<I> {
-    tx: mpsc::Sender<Pending<I>>,
+    tx: mpsc::Sender<Work<I>>,
     counters: Arc<Counters>,
     max_queue: usize,
     faults: Arc<ComputeFaults>,
@@ -213,6 +201,8 @@ impl<I: Send + Sync + 'static> Batcher<I> {
         let queue = Arc::new(Mutex::new(Queue {
             rx,
             deferred: VecDeque::new(),
+            encodes: VecDeque::new(),
+            steps_turn: false,
         }));
         let threads = config.threads.max(1);
         let max_queue = config.max_queue;
@@ -317,16 +307,29 @@ impl<I: Send + Sync + 'static> Batcher<I> {
             )));
         }
         let (reply, rx) = oneshot::channel();
-        if self
-            .tx
-            .send(Pending {
-                job,
-                reply,
-                enqueued: Instant::now(),
-            })
-            .is_err()
-        {
+        let pending = Pending {
+            job,
+            reply,
+            enqueued: Instant::now(),
+            span: tracing::Span::current(),
+        };
+        if self.tx.send(Work::Step(pending)).is_err() {
             self.counters.queued.fetch_sub(1, Ordering::Relaxed);
+            return Err(stopped());
+        }
+        rx.await.map_err(|_| stopped())?
+    }
+
+    /// Queues the language pass over checked `token_ids` and waits for it. Not held to
+    /// `--max-queue`: the sessions' reservations already bound the passes in flight.
+    pub async fn encode(&self, token_ids: Vec<u32>) -> Result<Encoded<I>> {
+        let (reply, rx) = oneshot::channel();
+        let pending = PendingEncode {
+            token_ids,
+            reply,
+            span: tracing::Span::current(),
+        };
+        if self.tx.send(Work::Encode(pending)).is_err() {
             return Err(stopped());
         }
         rx.await.map_err(|_| stopped())?
@@ -347,14 +350,16 @@ fn compute_loop<B: StepBackend>(
     slot: usize,
 ) {
     loop {
-        let batch = {
+        let unit = {
             let mut q = queue.lock().unwrap_or_else(|p| p.into_inner());
-            match collect_batch(&mut q, config, counters, active) {
-                Some(batch) => batch,
+            match collect(&mut q, config, counters, active) {
+                Some(unit) => unit,
                 None => return,
             }
         };
-        counters.queued.fetch_sub(batch.len(), Ordering::Relaxed);
+        if let Unit::Steps(batch) = &unit {
+            counters.queued.fetch_sub(batch.len(), Ordering::Relaxed);
+        }
         if faults
             .crash
             .fetch_update(Ordering::SeqCst, Ordering::SeqCst, |n| n.checked_sub(1))
@@ -363,6 +368,19 @@ fn compute_loop<B: StepBackend>(
             // Test hook: the thread dies with its batch (the callers see UNAVAILABLE).
             panic!("compute thread {slot}: injected crash (test hook)");
         }
+        let batch = match unit {
+            Unit::Encode(pending) => {
+                if pending.reply.is_closed() {
+                    continue;
+                }
+                counters.busy_since[slot].store(counters.now_ms(), Ordering::SeqCst);
+                stall(faults);
+                run_encode(backend, pending);
+                counters.busy_since[slot].store(0, Ordering::SeqCst);
+                continue;
+            }
+            Unit::Steps(batch) => batch,
+        };
         // Skip the steps whose caller has gone.
         let batch: Vec<Pending<B::Instruction>> =
             batch.into_iter().filter(|p| !p.reply.is_closed()).collect();
@@ -371,14 +389,47 @@ fn compute_loop<B: StepBackend>(
         }
         counters.computing.fetch_add(batch.len(), Ordering::SeqCst);
         counters.busy_since[slot].store(counters.now_ms(), Ordering::SeqCst);
-        let stall_until = Instant::now() + Duration::from_secs(60);
-        while faults.stall.load(Ordering::SeqCst) && Instant::now() < stall_until {
-            // Test hook: a stuck model call.
-            std::thread::sleep(Duration::from_millis(1));
-        }
+        stall(faults);
         run_batch(backend, batch, counters);
         counters.busy_since[slot].store(0, Ordering::SeqCst);
     }
+}
+
+/// Test hook: while `faults.stall` is set, a model call waits (a stuck call), at most 60 s.
+fn stall(faults: &ComputeFaults) {
+    let stall_until = Instant::now() + Duration::from_secs(60);
+    while faults.stall.load(Ordering::SeqCst) && Instant::now() < stall_until {
+        std::thread::sleep(Duration::from_millis(1));
+    }
+}
+
+/// Runs a panicking model call as an INTERNAL error instead of a dead thread.
+fn guarded<R>(what: &str, call: impl FnOnce() -> Result<R>) -> Result<R> {
+    catch_unwind(AssertUnwindSafe(call)).unwrap_or_else(|panic| {
+        let message = panic
+            .downcast_ref::<&str>()
+            .map(|s| s.to_string())
+            .or_else(|| panic.downcast_ref::<String>().cloned())
+            .unwrap_or_else(|| "a panic".into());
+        tracing::error!(panic = %message, "the model panicked in {what}");
+        Err(ServiceError::Internal(format!(
+            "the model panicked: {message}"
+        )))
+    })
+}
+
+/// One language pass, in the span of the request that asked for it.
+fn run_encode<B: StepBackend>(backend: &B, pending: PendingEncode<B::Instruction>) {
+    let _entered = pending.span.enter();
+    let started = Instant::now();
+    let encoded = guarded("a language pass", || backend.encode(&pending.token_ids));
+    tracing::debug!(
+        tokens = pending.token_ids.len(),
+        compute_us = started.elapsed().as_micros() as u64,
+        "language pass"
+    );
+    // The caller may have gone meanwhile; nothing to do then.
+    let _ = pending.reply.send(encoded);
 }
 
 /// One batched model call; a panic in the model fails the call (INTERNAL) instead of the
@@ -387,26 +438,25 @@ fn guarded_step<B: StepBackend>(
     backend: &B,
     jobs: &[&StepJob<B::Instruction>],
 ) -> Result<Vec<StepResult>> {
-    catch_unwind(AssertUnwindSafe(|| backend.step_batch(jobs))).unwrap_or_else(|panic| {
-        let what = panic
-            .downcast_ref::<&str>()
-            .map(|s| s.to_string())
-            .or_else(|| panic.downcast_ref::<String>().cloned())
-            .unwrap_or_else(|| "a panic".into());
-        tracing::error!(steps = jobs.len(), panic = %what, "the model panicked in a batched call");
-        Err(ServiceError::Internal(format!(
-            "the model panicked: {what}"
-        )))
-    })
+    guarded("a batched call", || backend.step_batch(jobs))
 }
 
-/// Takes the next batch off the queue; `None` once every sender is gone and the queue drained.
-fn collect_batch<I>(
+/// Takes the next unit off the queue: a language pass, or a batch of steps; `None` once every
+/// sender is gone and the queue drained.
+fn collect<I>(
     q: &mut Queue<I>,
     config: &BatchConfig,
     counters: &Counters,
     active: &AtomicUsize,
-) -> Option<Vec<Pending<I>>> {
+) -> Option<Unit<I>> {
+    // A language pass that waited goes first, unless one just ran.
+    if !q.steps_turn {
+        if let Some(e) = q.encodes.pop_front() {
+            q.steps_turn = true;
+            return Some(Unit::Encode(e));
+        }
+    }
+    q.steps_turn = false;
     let max = config.max_batch_size.max(1);
     let mut batch: Vec<Pending<I>> = Vec::with_capacity(max);
     let mut episodes: HashSet<String> = HashSet::new();
@@ -423,18 +473,29 @@ fn collect_batch<I>(
     q.deferred = still_deferred;
 
     if batch.is_empty() {
-        match q.rx.recv() {
-            Ok(p) => {
+        // With a language pass waiting, take a step only if one is queued already.
+        let first = if q.encodes.is_empty() {
+            q.rx.recv().ok()
+        } else {
+            q.rx.try_recv().ok()
+        };
+        match first {
+            Some(Work::Step(p)) => {
                 episodes.insert(p.job.episode_id.clone());
                 batch.push(p);
             }
-            Err(_) => return None,
+            Some(Work::Encode(e)) => q.encodes.push_back(e),
+            None => {}
+        }
+        if batch.is_empty() {
+            q.steps_turn = true;
+            return q.encodes.pop_front().map(Unit::Encode);
         }
     }
     let deadline = Instant::now() + config.max_queue_delay;
     while batch.len() < max {
         let next = match q.rx.try_recv() {
-            Ok(p) => Some(p),
+            Ok(w) => Some(w),
             Err(TryRecvError::Disconnected) => break,
             Err(TryRecvError::Empty) => {
                 let everyone_in = batch.len() + counters.computing.load(Ordering::SeqCst)
@@ -444,20 +505,25 @@ fn collect_batch<I>(
                     break;
                 }
                 match q.rx.recv_timeout(deadline - now) {
-                    Ok(p) => Some(p),
+                    Ok(w) => Some(w),
                     Err(RecvTimeoutError::Timeout) | Err(RecvTimeoutError::Disconnected) => break,
                 }
             }
         };
-        if let Some(p) = next {
-            if episodes.insert(p.job.episode_id.clone()) {
-                batch.push(p);
-            } else {
-                q.deferred.push_back(p);
+        match next {
+            Some(Work::Step(p)) => {
+                if episodes.insert(p.job.episode_id.clone()) {
+                    batch.push(p);
+                } else {
+                    q.deferred.push_back(p);
+                }
             }
+            // It waits for this batch to go (then it goes first).
+            Some(Work::Encode(e)) => q.encodes.push_back(e),
+            None => {}
         }
     }
-    Some(batch)
+    Some(Unit::Steps(batch))
 }
 
 fn run_batch<B: StepBackend>(
@@ -466,13 +532,18 @@ fn run_batch<B: StepBackend>(
     counters: &Counters,
 ) {
     let started = Instant::now();
+    // The batch's own lines (a panic, say) link to every request in it.
+    let span = tracing::debug_span!("batch", steps = batch.len());
     for p in &batch {
         metrics::queue_wait(started.saturating_duration_since(p.enqueued));
+        span.follows_from(&p.span);
     }
+    let _entered = span.enter();
     metrics::batch_size(batch.len());
     let jobs: Vec<&StepJob<B::Instruction>> = batch.iter().map(|p| &p.job).collect();
     let outcome = guarded_step(backend, &jobs);
-    metrics::compute_time(started.elapsed());
+    let compute = started.elapsed();
+    metrics::compute_time(compute);
     let results: Vec<Result<StepResult>> = match outcome {
         Ok(results) if results.len() == batch.len() => results.into_iter().map(Ok).collect(),
         Ok(results) => {
@@ -500,7 +571,18 @@ fn run_batch<B: StepBackend>(
     };
     drop(jobs);
     counters.computing.fetch_sub(batch.len(), Ordering::SeqCst);
+    let size = batch.len();
     for (p, result) in batch.into_iter().zip(results) {
+        // In the request's own span, so its log lines join up across the queue.
+        p.span.in_scope(|| {
+            tracing::debug!(
+                batch = size,
+                queue_wait_us = started.saturating_duration_since(p.enqueued).as_micros() as u64,
+                compute_us = compute.as_micros() as u64,
+                ok = result.is_ok(),
+                "step computed"
+            );
+        });
         // The caller may have gone meanwhile; nothing to do then.
         let _ = p.reply.send(result);
     }
@@ -543,6 +625,18 @@ mod tests {
                 })
                 .collect())
         }
+
+        fn encode(&self, token_ids: &[u32]) -> Result<Encoded<()>> {
+            self.batches.lock().unwrap().push(vec!["encode".into()]);
+            if token_ids.is_empty() {
+                panic!("the fake model panics on no tokens");
+            }
+            Ok(Encoded {
+                instruction: Arc::new(()),
+                initial_state: token_ids.iter().map(|&t| t as f32).collect(),
+                memory_bytes: token_ids.len(),
+            })
+        }
     }
 
     fn job(id: &str, x: f32) -> StepJob<()> {
@@ -550,12 +644,7 @@ mod tests {
             episode_id: id.into(),
             instruction: Arc::new(()),
             state: vec![x],
-            observation: ObservationInput {
-                features: vec![],
-                heading: 0.0,
-                elevation: 0.0,
-                candidates: vec![],
-            },
+            observation: Arc::new(Observation::default()),
         }
     }
 
@@ -733,6 +822,46 @@ mod tests {
             stalled = b.health(Duration::ZERO).stalled;
         }
         assert_eq!(stalled, 0);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn language_passes_run_on_the_compute_threads_between_batches() {
+        let (fake, b) = setup(1, 0);
+        fake.gate.store(true, Ordering::SeqCst); // hold a batch so the others queue up
+        let hold = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let encode = {
+            let b = b.clone();
+            tokio::spawn(async move { b.encode(vec![1, 2, 3]).await })
+        };
+        tokio::time::sleep(Duration::from_millis(10)).await;
+        let step = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("next", 1.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        fake.gate.store(false, Ordering::SeqCst);
+        hold.await.unwrap().unwrap();
+        let encoded = encode.await.unwrap().unwrap();
+        assert_eq!(encoded.initial_state, vec![1.0, 2.0, 3.0]);
+        assert_eq!(step.await.unwrap().unwrap().state, vec![2.0]);
+        let order: Vec<Vec<String>> = fake.batches.lock().unwrap().clone();
+        let names: Vec<&str> = order.iter().map(|b| b[0].as_str()).collect();
+        assert_eq!(
+            names,
+            ["hold", "encode", "next"],
+            "in the order they were queued"
+        );
+        // A panicking language pass fails its call, and the thread goes on.
+        let err = b.encode(vec![]).await.unwrap_err();
+        assert!(
+            matches!(&err, ServiceError::Internal(m) if m.contains("panicked")),
+            "{err:?}"
+        );
+        assert_eq!(b.run(job("after", 1.0)).await.unwrap().state, vec![2.0]);
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

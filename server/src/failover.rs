@@ -6,18 +6,34 @@
 //! (the language pass is deterministic) and s_t is restored bit for bit, so the next step's
 //! probabilities are those the lost replica would have given. A record from another model
 //! (its weights checksum differs) is refused, never used.
+//!
+//! [`Failover`] owns all of it: the service holds one and calls it at the start of a Step
+//! ([`Failover::checkout_or_restore`]) and at its end ([`Failover::commit`]); it never calls
+//! back into the service.
 
 use std::sync::Arc;
 
 use prost::Message;
+use vln_api::StepResponse;
 
-use crate::backend::Instruction;
+use crate::backend::{Backend, Instruction};
+use crate::batcher::Batcher;
 use crate::error::{Result, ServiceError};
 use crate::metrics;
 use crate::record::{now_unix_ms, SessionRecord};
-use crate::remote::{StepWrite, StoreError};
-use crate::service::Shared;
-use crate::sessions::{EndReason, Resumed, StepSlot};
+use crate::remote::{RemoteStore, StepWrite, StoreError};
+use crate::resume::ResumeSigner;
+use crate::sessions::{Checkout, EndReason, Resumed, SessionStore, StepSlot};
+
+/// The outcome of committing a step ([`Failover::commit`]).
+#[derive(Debug)]
+pub enum Committed {
+    /// Stored (and mirrored where configured): send this reply.
+    Answered(StepResponse),
+    /// The local session was stale (another replica advanced the episode) and was dropped:
+    /// check the session out again ([`Failover::checkout_or_restore`]) and redo the step.
+    Stale,
+}
 
 /// The outcome of mirroring a step.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -58,11 +74,91 @@ fn store_warning(e: &StoreError, episode_id: &str) {
     );
 }
 
-impl Shared {
+/// Mirroring, rebuilding and resume tokens: everything that lets an episode outlive its
+/// replica. Without a session store and resume secret it only passes steps through to the
+/// sessions.
+pub struct Failover {
+    backend: Arc<Backend>,
+    sessions: Arc<SessionStore<Instruction>>,
+    engine: Batcher<Instruction>,
+    remote: Option<RemoteStore>,
+    signer: Option<ResumeSigner>,
+}
+
+impl Failover {
+    /// Failover over these sessions: `engine` re-encodes rebuilt sessions' instructions;
+    /// `remote` is the session store and `signer` the resume-token signer, when configured.
+    pub fn new(
+        backend: Arc<Backend>,
+        sessions: Arc<SessionStore<Instruction>>,
+        engine: Batcher<Instruction>,
+        remote: Option<RemoteStore>,
+        signer: Option<ResumeSigner>,
+    ) -> Self {
+        Self {
+            backend,
+            sessions,
+            engine,
+            remote,
+            signer,
+        }
+    }
+
+    /// True when a session store is configured (a step may then have to be redone).
+    pub fn has_store(&self) -> bool {
+        self.remote.is_some()
+    }
+
+    /// Stores a computed step: mirrors its record to the session store (before the reply is
+    /// sent) and adds a resume token when configured, then checks the session back in with
+    /// the new state and the reply kept for a retry. A step the store shows was taken
+    /// elsewhere drops the local session ([`Committed::Stale`]); one whose episode was ended
+    /// elsewhere is NOT_FOUND.
+    pub async fn commit(
+        &self,
+        checkout: Checkout<Instruction>,
+        state: Vec<f32>,
+        mut reply: StepResponse,
+    ) -> Result<Committed> {
+        if self.remote.is_none() && self.signer.is_none() {
+            checkout.commit_with_reply(state, reply.encode_to_vec().into());
+            return Ok(Committed::Answered(reply));
+        }
+        let episode_id = checkout.episode_id().to_string();
+        let record = self.record(
+            &episode_id,
+            checkout.step(),
+            checkout.created_unix_ms(),
+            checkout.instruction(),
+            &state,
+            reply.encode_to_vec(),
+        );
+        match self.mirror_step(checkout.step() - 1, &record).await {
+            Mirrored::Stored => {
+                reply.resume_token = self.resume_token(&record);
+                checkout.commit_with_reply(state, reply.encode_to_vec().into());
+                Ok(Committed::Answered(reply))
+            }
+            Mirrored::Ended => {
+                drop(checkout);
+                self.sessions.discard(&episode_id);
+                Err(ServiceError::EpisodeNotFound {
+                    episode_id,
+                    reason: "it was ended on another replica".into(),
+                })
+            }
+            Mirrored::Stale => {
+                drop(checkout);
+                self.sessions.discard(&episode_id);
+                Ok(Committed::Stale)
+            }
+        }
+    }
+
     /// The portable record of a session after `steps` steps with state `state`;
     /// `last_reply` is the encoded reply of step `steps` without its resume token (empty
     /// before the first step).
-    pub(crate) fn record(
+    pub fn record(
         &self,
         episode_id: &str,
         steps: u32,
@@ -106,7 +202,7 @@ impl Shared {
     }
 
     /// A resume token for `record`, when resume tokens are enabled.
-    pub(crate) fn resume_token(&self, record: &SessionRecord) -> Vec<u8> {
+    pub fn resume_token(&self, record: &SessionRecord) -> Vec<u8> {
         self.signer
             .as_ref()
             .map(|s| s.sign(record))
@@ -114,7 +210,7 @@ impl Shared {
     }
 
     /// Mirrors a new episode to the store. Refuses an id the store already holds.
-    pub(crate) async fn mirror_start(&self, record: &SessionRecord) -> Result<()> {
+    pub async fn mirror_start(&self, record: &SessionRecord) -> Result<()> {
         let Some(remote) = &self.remote else {
             return Ok(());
         };
@@ -131,7 +227,7 @@ impl Shared {
     }
 
     /// Mirrors a continued episode to the store, overwriting what is there.
-    pub(crate) async fn mirror_put(&self, record: &SessionRecord) {
+    pub async fn mirror_put(&self, record: &SessionRecord) {
         if let Some(remote) = &self.remote {
             if let Err(e) = remote.put(record).await {
                 store_warning(&e, &record.episode_id);
@@ -142,11 +238,7 @@ impl Shared {
     /// Mirrors a step (before its reply is sent). [`Mirrored::Stale`] when the store holds
     /// other progress than this replica (the step must be redone from the store),
     /// [`Mirrored::Ended`] when the episode was ended elsewhere.
-    pub(crate) async fn mirror_step(
-        &self,
-        previous_steps: u32,
-        record: &SessionRecord,
-    ) -> Mirrored {
+    async fn mirror_step(&self, previous_steps: u32, record: &SessionRecord) -> Mirrored {
         let Some(remote) = &self.remote else {
             return Mirrored::Stored;
         };
@@ -172,7 +264,7 @@ impl Shared {
     }
 
     /// Forgets an ended episode in the store.
-    pub(crate) async fn forget(&self, episode_id: &str) {
+    pub async fn forget(&self, episode_id: &str) {
         if let Some(remote) = &self.remote {
             if let Err(e) = remote.delete(episode_id).await {
                 store_warning(&e, episode_id);
@@ -182,11 +274,7 @@ impl Shared {
 
     /// Ends an episode that this replica does not hold but the store does (it moved here only
     /// to be ended). Returns its step count, or the local NOT_FOUND.
-    pub(crate) async fn end_remote(
-        &self,
-        episode_id: &str,
-        not_found: ServiceError,
-    ) -> Result<u32> {
+    pub async fn end_remote(&self, episode_id: &str, not_found: ServiceError) -> Result<u32> {
         let Some(remote) = &self.remote else {
             return Err(not_found);
         };
@@ -258,7 +346,7 @@ impl Shared {
     }
 
     /// Rebuilds a session from its record: re-encodes the instruction, restores s_t.
-    pub(crate) async fn restore(&self, record: SessionRecord, source: Source) -> Result<()> {
+    pub async fn restore(&self, record: SessionRecord, source: Source) -> Result<()> {
         let field = match source {
             Source::Store => "session store record",
             Source::Token => crate::resume::FIELD,
@@ -274,11 +362,7 @@ impl Shared {
             Err(ServiceError::EpisodeExists { .. }) if source == Source::Store => return Ok(()),
             Err(e) => return Err(e),
         };
-        let backend = self.backend.clone();
-        let ids = record.token_ids.clone();
-        let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
-            .await
-            .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
+        let encoded = self.engine.encode(record.token_ids.clone()).await?;
         let last_reply = self.kept_reply(&record);
         let opened = self.sessions.open(
             reservation,
@@ -311,8 +395,8 @@ impl Shared {
     /// Checks out a session for step number `step` (0: unchecked; see
     /// [`crate::sessions::SessionStore::checkout_step`]); on a miss, rebuilds it from the
     /// session store when there is one.
-    pub(crate) async fn checkout_or_restore(
-        self: &Arc<Self>,
+    pub async fn checkout_or_restore(
+        &self,
         episode_id: &str,
         step: u32,
     ) -> Result<StepSlot<Instruction>> {
@@ -351,7 +435,7 @@ impl Shared {
     }
 
     /// Verifies a resume token: integrity first, then that it fits this replica.
-    pub(crate) fn open_token(&self, token: &[u8]) -> Result<SessionRecord> {
+    pub fn open_token(&self, token: &[u8]) -> Result<SessionRecord> {
         let Some(signer) = &self.signer else {
             return Err(ServiceError::Incompatible {
                 field: crate::resume::FIELD.into(),

@@ -30,6 +30,7 @@ pub mod sessions;
 pub mod shutdown;
 pub mod size_limit;
 pub mod status;
+pub mod step;
 pub mod tls;
 pub mod validate;
 
@@ -332,18 +333,24 @@ pub async fn start_with_backend(
     let (stop_tx, stop_rx) = watch::channel(false);
     let (draining_tx, draining_rx) = watch::channel(false);
     let sessions = Arc::new(SessionStore::new(limits));
-    let batcher = batcher::Batcher::start(backend.clone(), batch, sessions.active_counter())
+    let engine = batcher::Batcher::start(backend.clone(), batch, sessions.active_counter())
         .map_err(ServerError::Threads)?;
-    let compute_faults = batcher.faults();
-    let watched = batcher.clone();
+    let compute_faults = engine.faults();
+    let watched = engine.clone();
+    let failover = failover::Failover::new(
+        backend.clone(),
+        sessions.clone(),
+        engine.clone(),
+        remote,
+        signer,
+    );
     let shared = Arc::new(Shared {
         backend: backend.clone(),
         sessions: sessions.clone(),
-        batcher,
+        engine,
         info: model_info(&backend, &config, sessions.limits()),
         stop: stop_rx.clone(),
-        remote,
-        signer,
+        failover,
         features,
     });
 

@@ -1,6 +1,8 @@
-//! The tonic implementation of `vln.v1.Navigator`. A Step's path, one way: validate (here)
-//! -> check out the session, one step in flight (sessions) -> enqueue (batcher) -> batched
-//! model step (compute thread) -> reply and check the session back in.
+//! The tonic implementation of `vln.v1.Navigator`. A Step goes one way, top to bottom in
+//! [`Shared::step`]: validate and convert the request once (validate -> step) -> check the
+//! session out, rebuilding it when another replica held it (failover -> sessions) -> the
+//! compute engine (batcher -> backend -> model) -> the reply (step) -> commit: mirror, check
+//! the session back in (failover -> sessions) -> send.
 
 use std::pin::Pin;
 use std::sync::Arc;
@@ -21,33 +23,31 @@ use vln_api::{
 };
 
 use crate::backend::{Backend, Instruction};
-use crate::batcher::{Batcher, StepJob};
+use crate::batcher::Batcher;
 use crate::error::{Result, ServiceError};
-use crate::failover::{Mirrored, Source};
+use crate::failover::{Committed, Failover, Source};
 use crate::features::ViewpointFeatures;
 use crate::record::now_unix_ms;
-use crate::remote::RemoteStore;
-use crate::resume::ResumeSigner;
 use crate::sessions::{EndReason, Resumed, SessionStore, StepSlot};
 use crate::status::code_label;
-use crate::{metrics, validate};
+use crate::step::StepJob;
+use crate::validate::InstructionInput;
+use crate::{metrics, step, validate};
 
 /// State shared by every RPC.
 pub struct Shared {
-    /// The model.
+    /// The model (its description, the tokenizer and the token-id checks).
     pub backend: Arc<Backend>,
     /// Open sessions.
     pub sessions: Arc<SessionStore<Instruction>>,
-    /// The queue to the compute threads.
-    pub batcher: Batcher<Instruction>,
+    /// The compute engine: the only way to the model (steps and language passes).
+    pub engine: Batcher<Instruction>,
     /// GetModelInfo's static part.
     pub info: ModelInfo,
     /// Turns true when shutdown begins.
     pub stop: watch::Receiver<bool>,
-    /// The external session store, when configured.
-    pub remote: Option<RemoteStore>,
-    /// Signs and checks resume tokens, when a secret is configured.
-    pub signer: Option<ResumeSigner>,
+    /// Mirroring, rebuilding and resume tokens.
+    pub failover: Failover,
     /// The feature store of by-reference observations (`--features`), when configured.
     pub features: Option<Arc<ViewpointFeatures>>,
 }
@@ -98,37 +98,19 @@ impl Shared {
         }
         let requested = validate::resolve_episode_id(header, &req.episode_id)?;
         self.sessions.admit(requested.as_deref())?;
-        let has_text = !req.instruction.is_empty();
-        let has_ids = !req.token_ids.is_empty();
-        let tokens = match (has_text, has_ids) {
-            (true, false) => self.backend.tokenize(&req.instruction)?,
-            (false, true) => self.backend.check_token_ids(&req.token_ids)?,
-            (true, true) => {
-                return Err(ServiceError::invalid(
-                    "instruction",
-                    "set either instruction or token_ids, not both",
-                ))
-            }
-            (false, false) => {
-                return Err(ServiceError::invalid(
-                    "instruction",
-                    "expected the instruction text (or token_ids), got an empty instruction",
-                ))
-            }
+        let tokens = match validate::instruction(&req.instruction, &req.token_ids)? {
+            InstructionInput::Text(text) => self.backend.tokenize(text)?,
+            InstructionInput::Ids(ids) => self.backend.check_token_ids(ids)?,
         };
         // Room for the session, held while the instruction is encoded.
         let reservation = self.sessions.reserve(
             requested.as_deref(),
             self.backend.session_bytes_for(tokens.ids.len()),
         )?;
-        let backend = self.backend.clone();
-        let ids = tokens.ids.clone();
-        let encoded = tokio::task::spawn_blocking(move || backend.encode(&ids))
-            .await
-            .map_err(|e| ServiceError::Internal(format!("instruction encoding task: {e}")))??;
+        let encoded = self.engine.encode(tokens.ids.clone()).await?;
         let episode_id = requested.unwrap_or_else(crate::sessions::new_episode_id);
         let created_unix_ms = now_unix_ms();
-        let record = self.record(
+        let record = self.failover.record(
             &episode_id,
             0,
             created_unix_ms,
@@ -136,7 +118,7 @@ impl Shared {
             &encoded.initial_state,
             Vec::new(),
         );
-        self.mirror_start(&record).await?;
+        self.failover.mirror_start(&record).await?;
         let opened = self.sessions.open(
             reservation,
             Some(episode_id.clone()),
@@ -151,7 +133,7 @@ impl Shared {
         );
         if let Err(e) = opened {
             if !matches!(e, ServiceError::EpisodeExists { .. }) {
-                self.forget(&episode_id).await;
+                self.failover.forget(&episode_id).await;
             }
             return Err(e);
         }
@@ -170,7 +152,7 @@ impl Shared {
             model_version: self.info.version.clone(),
             max_steps: self.sessions.limits().max_steps,
             resumed_steps: 0,
-            resume_token: self.resume_token(&record),
+            resume_token: self.failover.resume_token(&record),
         })
     }
 
@@ -186,7 +168,7 @@ impl Shared {
                 "a resumed episode keeps its instruction: leave instruction and token_ids empty",
             ));
         }
-        let record = self.open_token(&req.resume_token)?;
+        let record = self.failover.open_token(&req.resume_token)?;
         if let Some(asked) = validate::resolve_episode_id(header, &req.episode_id)? {
             if asked != record.episode_id {
                 return Err(ServiceError::invalid(
@@ -206,8 +188,8 @@ impl Shared {
             record.steps,
             record.token_ids.clone(),
         );
-        self.restore(record.clone(), Source::Token).await?;
-        self.mirror_put(&record).await;
+        self.failover.restore(record.clone(), Source::Token).await?;
+        self.failover.mirror_put(&record).await;
         Ok(StartEpisodeResponse {
             episode_id,
             token_ids,
@@ -217,38 +199,32 @@ impl Shared {
             model_version: self.info.version.clone(),
             max_steps: self.sessions.limits().max_steps,
             resumed_steps: steps,
-            resume_token: self.resume_token(&record),
+            resume_token: self.failover.resume_token(&record),
         })
     }
 
+    /// One Step, from the request to its reply; `stream_id` is the episode of the Episode
+    /// stream that carries it.
     async fn step(
-        self: &Arc<Self>,
+        &self,
         req: StepRequest,
         header: Option<&str>,
         stream_id: Option<&str>,
     ) -> Result<StepResponse> {
-        let episode_id = match stream_id {
-            Some(id) => {
-                let body = validate::resolve_episode_id(header, &req.episode_id)?;
-                if let Some(body) = body.filter(|b| b != id) {
-                    return Err(ServiceError::invalid(
-                        "step.episode_id",
-                        format!("this stream's episode is {id:?}, got {body:?}; leave it empty or send the same id"),
-                    ));
-                }
-                id.to_string()
-            }
-            None => validate::require_episode_id(header, &req.episode_id)?,
-        };
+        // 1. The request, checked and converted once.
+        let episode_id = validate::step_episode_id(header, &req.episode_id, stream_id)?;
         tracing::Span::current().record("episode_id", episode_id.as_str());
-        let (mut observation, viewpoint_ids) = validate::observation(
+        let observation = Arc::new(validate::observation(
             req.observation,
             self.backend.description().feature_size,
             self.features.as_deref(),
-        )?;
-        let candidates = observation.candidates.clone();
+        )?);
         let requested = req.step;
-        let mut slot = self.checkout_or_restore(&episode_id, requested).await?;
+        // 2. The session, checked out for this step (rebuilt here if another replica had it).
+        let mut slot = self
+            .failover
+            .checkout_or_restore(&episode_id, requested)
+            .await?;
         // At most one redo: when the store shows that another replica advanced the episode,
         // the local copy is dropped, rebuilt from the store and the step computed again (or,
         // when the store holds the very step asked for, its recorded reply sent).
@@ -256,98 +232,41 @@ impl Shared {
         loop {
             let checkout = match slot {
                 StepSlot::Run(checkout) => checkout,
-                StepSlot::Replay(bytes) => return self.replay(&episode_id, requested, &bytes),
+                StepSlot::Replay(bytes) => return replay(&episode_id, requested, &bytes),
             };
+            // 3. The model, through the compute engine's queue.
             let job = StepJob {
                 episode_id: episode_id.clone(),
                 instruction: checkout.instruction().clone(),
                 state: checkout.state().to_vec(),
-                // Keep a copy only while a redo is possible (a session store is configured).
-                observation: if self.remote.is_some() && !redone {
-                    observation.clone()
-                } else {
-                    std::mem::take(&mut observation)
-                },
+                observation: observation.clone(),
             };
-            let result = self.batcher.run(job).await?;
-            if result.probabilities.len() != candidates.len() + 1 {
-                return Err(ServiceError::Internal(format!(
-                    "the model returned {} probabilities for {} candidates + STOP",
-                    result.probabilities.len(),
-                    candidates.len()
-                )));
-            }
-            let action = validate::argmax(&result.probabilities);
-            let stop = action == candidates.len();
-            let mut reply = StepResponse {
-                episode_id: episode_id.clone(),
-                view_probabilities: validate::view_probabilities(
-                    &candidates,
-                    &result.probabilities,
-                ),
-                probabilities: result.probabilities,
-                action: action as u32,
-                step: checkout.step(),
-                language_attention: if req.return_attention {
-                    result.language_attention
-                } else {
-                    Vec::new()
-                },
-                action_viewpoint_id: viewpoint_ids.get(action).cloned().unwrap_or_default(),
-                stop,
-                resume_token: Vec::new(),
-            };
-            if self.remote.is_none() && self.signer.is_none() {
-                checkout.commit_with_reply(result.state, reply.encode_to_vec().into());
-                return Ok(reply);
-            }
-            let record = self.record(
+            let result = self.engine.run(job).await?;
+            // 4. The reply, and 5. the step stored: mirrored, then checked back in.
+            let reply = step::reply(
                 &episode_id,
                 checkout.step(),
-                checkout.created_unix_ms(),
-                checkout.instruction(),
-                &result.state,
-                reply.encode_to_vec(),
-            );
-            match self.mirror_step(checkout.step() - 1, &record).await {
-                Mirrored::Stored => {
-                    reply.resume_token = self.resume_token(&record);
-                    checkout.commit_with_reply(result.state, reply.encode_to_vec().into());
-                    return Ok(reply);
+                &observation,
+                &result,
+                req.return_attention,
+            )?;
+            match self.failover.commit(checkout, result.state, reply).await? {
+                Committed::Answered(reply) => return Ok(reply),
+                Committed::Stale if redone => {
+                    return Err(ServiceError::Unavailable(format!(
+                        "episode {episode_id:?} is being advanced by another replica at the \
+                         same time; send one step at a time"
+                    )))
                 }
-                Mirrored::Ended => {
-                    drop(checkout);
-                    self.sessions.discard(&episode_id);
-                    return Err(ServiceError::EpisodeNotFound {
-                        episode_id,
-                        reason: "it was ended on another replica".into(),
-                    });
+                Committed::Stale => {
+                    redone = true;
+                    slot = self
+                        .failover
+                        .checkout_or_restore(&episode_id, requested)
+                        .await?;
                 }
-                Mirrored::Stale => {}
             }
-            drop(checkout);
-            self.sessions.discard(&episode_id);
-            if redone {
-                return Err(ServiceError::Unavailable(format!(
-                    "episode {episode_id:?} is being advanced by another replica at the same \
-                     time; send one step at a time"
-                )));
-            }
-            redone = true;
-            slot = self.checkout_or_restore(&episode_id, requested).await?;
         }
-    }
-
-    /// The recorded reply of a retried step, sent again as it was.
-    fn replay(&self, episode_id: &str, step: u32, bytes: &[u8]) -> Result<StepResponse> {
-        let reply = StepResponse::decode(bytes).map_err(|e| {
-            ServiceError::Internal(format!(
-                "the recorded reply of step {step} of episode {episode_id:?} does not decode: {e}"
-            ))
-        })?;
-        metrics::step_replayed();
-        tracing::info!(step, "step retried: its recorded reply is sent again");
-        Ok(reply)
     }
 
     async fn end_episode(
@@ -359,11 +278,11 @@ impl Shared {
         tracing::Span::current().record("episode_id", episode_id.as_str());
         let steps = match self.sessions.end(&episode_id, EndReason::Ended) {
             Ok(ended) => {
-                self.forget(&episode_id).await;
+                self.failover.forget(&episode_id).await;
                 ended.steps
             }
             Err(e @ ServiceError::EpisodeNotFound { .. }) => {
-                self.end_remote(&episode_id, e).await?
+                self.failover.end_remote(&episode_id, e).await?
             }
             Err(e) => return Err(e),
         };
@@ -474,7 +393,7 @@ impl Shared {
                 && !*self.stop.borrow()
                 && !broken
             {
-                self.forget(&id).await;
+                self.failover.forget(&id).await;
             } else if broken {
                 tracing::info!(
                     episode_id = %id,
@@ -483,6 +402,18 @@ impl Shared {
             }
         }
     }
+}
+
+/// The recorded reply of a retried step, sent again as it was.
+fn replay(episode_id: &str, step: u32, bytes: &[u8]) -> Result<StepResponse> {
+    let reply = StepResponse::decode(bytes).map_err(|e| {
+        ServiceError::Internal(format!(
+            "the recorded reply of step {step} of episode {episode_id:?} does not decode: {e}"
+        ))
+    })?;
+    metrics::step_replayed();
+    tracing::info!(step, "step retried: its recorded reply is sent again");
+    Ok(reply)
 }
 
 /// Resolves once the shutdown flag is true (never if its sender is gone while false).

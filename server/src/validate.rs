@@ -1,14 +1,15 @@
-//! Input validation for the service: every malformed request is rejected here, before it
-//! touches a session, with a message naming the field and what was expected.
+//! Input validation for the service, and the one conversion of a request into the step's
+//! domain types ([`crate::step`]): every malformed request is rejected here, before it touches
+//! a session, with a message naming the field and what was expected. Nothing downstream
+//! checks the values again.
 
 use tonic::metadata::MetadataMap;
 
-use crate::batcher::{CandidateObs, ObservationInput};
 use crate::error::{Result, ServiceError};
 use crate::features::ViewpointFeatures;
+use crate::step::{Candidate, Observation};
 
-/// Views per observation.
-pub const VIEWS: usize = 36;
+pub use crate::step::VIEWS;
 
 /// Most candidates per observation (a real panorama has at most a few dozen).
 pub const MAX_CANDIDATES: usize = 256;
@@ -55,6 +56,48 @@ pub fn require_episode_id(header: Option<&str>, body: &str) -> Result<String> {
             ),
         )
     })
+}
+
+/// The episode a Step is for: the request's (body or header, which must agree), or on an
+/// Episode stream the stream's, which the request may repeat but not contradict.
+pub fn step_episode_id(header: Option<&str>, body: &str, stream: Option<&str>) -> Result<String> {
+    let Some(id) = stream else {
+        return require_episode_id(header, body);
+    };
+    if let Some(other) = resolve_episode_id(header, body)?.filter(|b| b != id) {
+        return Err(ServiceError::invalid(
+            "step.episode_id",
+            format!(
+                "this stream's episode is {id:?}, got {other:?}; leave it empty or send the same id"
+            ),
+        ));
+    }
+    Ok(id.to_string())
+}
+
+/// How a new episode gives its instruction.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InstructionInput<'a> {
+    /// Text, tokenized by the server.
+    Text(&'a str),
+    /// Token ids, `[CLS] .. [SEP]` (checked against the model by the backend).
+    Ids(&'a [u32]),
+}
+
+/// The instruction of a StartEpisode: text or token ids, exactly one.
+pub fn instruction<'a>(text: &'a str, ids: &'a [u32]) -> Result<InstructionInput<'a>> {
+    match (text.is_empty(), ids.is_empty()) {
+        (false, true) => Ok(InstructionInput::Text(text)),
+        (true, false) => Ok(InstructionInput::Ids(ids)),
+        (false, false) => Err(ServiceError::invalid(
+            "instruction",
+            "set either instruction or token_ids, not both",
+        )),
+        (true, true) => Err(ServiceError::invalid(
+            "instruction",
+            "expected the instruction text (or token_ids), got an empty instruction",
+        )),
+    }
 }
 
 fn finite(field: &str, v: f32) -> Result<()> {
@@ -121,26 +164,40 @@ fn panorama(
                 viewpoint.scan
             ),
         )),
-        (true, Some(viewpoint)) => store
-            .ok_or_else(|| ServiceError::Incompatible {
-                field: crate::features::FIELD.into(),
-                message: "this server has no feature store (start it with --features FILE; \
-                          GetModelInfo.serves_viewpoint_features tells); send \
-                          observation.features instead"
-                    .into(),
-            })?
-            .read(&viewpoint),
+        (true, Some(viewpoint)) => {
+            let features = store
+                .ok_or_else(|| ServiceError::Incompatible {
+                    field: crate::features::FIELD.into(),
+                    message: "this server has no feature store (start it with --features FILE; \
+                              GetModelInfo.serves_viewpoint_features tells); send \
+                              observation.features instead"
+                        .into(),
+                })?
+                .read(&viewpoint)?;
+            // The model is not asked to check again: a damaged store is the server's fault.
+            if let Some(i) = features.iter().position(|v| !v.is_finite()) {
+                return Err(ServiceError::Internal(format!(
+                    "the feature store holds a non-finite value for viewpoint {:?} of scan {:?} \
+                     (view {}, element {})",
+                    viewpoint.viewpoint_id,
+                    viewpoint.scan,
+                    i / dim.max(1),
+                    i % dim.max(1)
+                )));
+            }
+            Ok(features)
+        }
     }
 }
 
-/// Checks an observation for a model with `dim` floats per view; a by-reference observation
-/// takes its features from `store` (the server's `--features`, if any). Returns the model
-/// input and the candidates' viewpoint ids.
+/// Checks an observation for a model with `dim` floats per view and converts it into the
+/// step's [`Observation`]; a by-reference observation takes its features from `store` (the
+/// server's `--features`, if any).
 pub fn observation(
     obs: Option<vln_api::Observation>,
     dim: usize,
     store: Option<&ViewpointFeatures>,
-) -> Result<(ObservationInput, Vec<String>)> {
+) -> Result<Observation> {
     let mut obs = obs.ok_or_else(|| {
         ServiceError::invalid(
             "observation",
@@ -165,7 +222,6 @@ pub fn observation(
         ));
     }
     let mut candidates = Vec::with_capacity(obs.candidates.len());
-    let mut ids = Vec::with_capacity(obs.candidates.len());
     for (i, c) in obs.candidates.into_iter().enumerate() {
         if c.view_index as usize >= VIEWS {
             return Err(ServiceError::invalid(
@@ -178,43 +234,19 @@ pub fn observation(
             &format!("observation.candidates[{i}].elevation"),
             c.elevation,
         )?;
-        candidates.push(CandidateObs {
+        candidates.push(Candidate {
             view_index: c.view_index as usize,
             heading: c.heading,
             elevation: c.elevation,
+            viewpoint_id: c.viewpoint_id,
         });
-        ids.push(c.viewpoint_id);
     }
-    Ok((
-        ObservationInput {
-            features,
-            heading: obs.heading,
-            elevation: obs.elevation,
-            candidates,
-        },
-        ids,
+    Ok(Observation::from_checked(
+        features,
+        obs.heading,
+        obs.elevation,
+        candidates,
     ))
-}
-
-/// Probability mass per view: the sum of the candidates' probabilities in each view (STOP,
-/// the last probability, belongs to no view).
-pub fn view_probabilities(candidates: &[CandidateObs], probabilities: &[f32]) -> Vec<f32> {
-    let mut views = vec![0.0f32; VIEWS];
-    for (c, p) in candidates.iter().zip(probabilities) {
-        views[c.view_index] += p;
-    }
-    views
-}
-
-/// Index of the most probable entry (the first one on ties).
-pub fn argmax(probabilities: &[f32]) -> usize {
-    let mut best = 0;
-    for (i, &p) in probabilities.iter().enumerate() {
-        if p > probabilities[best] {
-            best = i;
-        }
-    }
-    best
 }
 
 #[cfg(test)]
@@ -245,9 +277,10 @@ mod tests {
 
     #[test]
     fn accepts_a_good_observation() {
-        let (o, ids) = observation(Some(obs(4)), 4, None).unwrap();
-        assert_eq!(o.candidates[0].view_index, 13);
-        assert_eq!(ids, vec!["vp".to_string()]);
+        let o = observation(Some(obs(4)), 4, None).unwrap();
+        assert_eq!(o.candidates()[0].view_index, 13);
+        assert_eq!(o.candidates()[0].viewpoint_id, "vp");
+        assert_eq!(o.view(13), &[0.5; 4]);
     }
 
     #[test]
@@ -334,8 +367,7 @@ mod tests {
         o.candidates.clear();
         assert!(observation(Some(o), 2, None)
             .unwrap()
-            .0
-            .candidates
+            .candidates()
             .is_empty());
     }
 
@@ -353,23 +385,23 @@ mod tests {
             .to_string()
             .contains("must agree"));
         assert!(require_episode_id(None, " ").is_err());
+        assert_eq!(step_episode_id(None, "", Some("s")).unwrap(), "s");
+        assert_eq!(step_episode_id(Some("s"), "s", Some("s")).unwrap(), "s");
+        assert_eq!(
+            field_of(step_episode_id(None, "t", Some("s")).unwrap_err()),
+            "step.episode_id"
+        );
+        assert!(step_episode_id(None, "", None).is_err());
     }
 
     #[test]
-    fn per_view_sums_by_hand() {
-        // Two candidates in view 3 (0.2 + 0.3), one in view 20 (0.1); STOP 0.4 in no view.
-        let c = |v| CandidateObs {
-            view_index: v,
-            heading: 0.0,
-            elevation: 0.0,
-        };
-        let views = view_probabilities(&[c(3), c(20), c(3)], &[0.2, 0.1, 0.3, 0.4]);
-        assert_eq!(views.len(), 36);
-        assert!((views[3] - 0.5).abs() < 1e-7);
-        assert!((views[20] - 0.1).abs() < 1e-7);
-        assert!((views.iter().sum::<f32>() - 0.6).abs() < 1e-6);
-        assert_eq!(argmax(&[0.2, 0.1, 0.3, 0.4]), 3);
-        assert_eq!(argmax(&[0.5, 0.5]), 0);
-        assert_eq!(argmax(&[1.0]), 0);
+    fn an_instruction_is_text_or_ids() {
+        assert_eq!(
+            instruction("go", &[]).unwrap(),
+            InstructionInput::Text("go")
+        );
+        assert_eq!(instruction("", &[1]).unwrap(), InstructionInput::Ids(&[1]));
+        assert!(instruction("go", &[1]).is_err());
+        assert!(instruction("", &[]).is_err());
     }
 }

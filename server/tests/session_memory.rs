@@ -12,6 +12,7 @@ use std::sync::Arc;
 use std::time::Duration;
 
 use vln_server::backend::{bundled_model_dir, Backend, Instruction};
+use vln_server::batcher::StepBackend;
 use vln_server::sessions::{EndReason, Limits, Resumed, SessionStore};
 
 struct Counting;

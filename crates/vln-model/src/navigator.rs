@@ -463,11 +463,21 @@ impl Navigator {
     /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
     /// step layer's keys/values of X's language rows.
     pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
+        on_compute_threads(|| {
+            self.check_token_ids(token_ids)?;
+            self.encode_one(token_ids)
+        })
+    }
+
+    /// [`Self::encode_instruction`] for ids the caller has already checked at its own boundary
+    /// (at least `[CLS] word [SEP]`, at most `max_position_embeddings`, every id below the
+    /// vocabulary size), so they are not checked a second time. Ids that would fail the check
+    /// give an error from the tensor code, never undefined behaviour.
+    pub fn encode_instruction_prevalidated(&self, token_ids: &[u32]) -> Result<InstructionCache> {
         on_compute_threads(|| self.encode_one(token_ids))
     }
 
     fn encode_one(&self, token_ids: &[u32]) -> Result<InstructionCache> {
-        self.check_token_ids(token_ids)?;
         let ids = Tensor::from_slice(token_ids, (1, token_ids.len()), &self.device)?;
         let language = self.model.encode_language(&ids, None, Mode::INFERENCE)?;
         self.cache(token_ids, language)
@@ -488,7 +498,7 @@ impl Navigator {
         }
         match batch {
             [] => return Ok(Vec::new()),
-            [one] => return Ok(vec![self.encode_one(one)?]),
+            [one] => return Ok(vec![self.encode_one(one)?]), // checked above
             _ => {}
         }
         let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
@@ -573,16 +583,27 @@ impl Navigator {
 
     /// One batched step over episodes with different instruction lengths and candidate counts.
     pub fn step(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
+        on_compute_threads(|| {
+            for (i, input) in batch.iter().enumerate() {
+                self.validate_step_input(input)
+                    .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
+            }
+            self.step_batch(batch)
+        })
+    }
+
+    /// [`Self::step`] for inputs the caller has already validated at its own boundary (what
+    /// [`Self::validate_step_input`] checks: a cache of this model, H finite state floats,
+    /// finite angles, D finite floats per candidate feature), so they are not checked a second
+    /// time. An input that would fail validation gives an error from the tensor code or
+    /// meaningless numbers, never undefined behaviour.
+    pub fn step_prevalidated(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
         on_compute_threads(|| self.step_batch(batch))
     }
 
     fn step_batch(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
         if batch.is_empty() {
             return Ok(Vec::new());
-        }
-        for (i, input) in batch.iter().enumerate() {
-            self.validate_step_input(input)
-                .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
         }
         let cfg = &self.config;
         let (h, d, a) = (
