@@ -330,8 +330,11 @@ mod avx512 {
     use super::{CrossInputs, CrossShapes, HeadView};
     use std::arch::x86_64::*;
 
-    /// Query rows per pass.
-    const RB: usize = 4;
+    thread_local! {
+        /// Each thread's working buffer of [`head_w`], reused from one (episode, head) to the
+        /// next (its contents are rewritten before they are read).
+        static SCRATCH: std::cell::Cell<Vec<f32>> = const { std::cell::Cell::new(Vec::new()) };
+    }
 
     /// e^x for 16 lanes: 2^n * p(r) with n = round(x log2 e), r = x - n ln 2 (two-part ln 2)
     /// and Cephes' expf polynomial; inputs below -127 give exactly 0.
@@ -374,7 +377,59 @@ mod avx512 {
         }
     }
 
-    /// One (episode, head), four query rows per pass over the keys and the values.
+    /// Scaled query rows `[rows, hd]` (rows a whole number of passes).
+    struct Queries {
+        qs: *const f32,
+        hd: usize,
+        rows: usize,
+    }
+
+    /// Score rows `width` floats apart.
+    struct ScoreRows {
+        p: *mut f32,
+        width: usize,
+    }
+
+    /// Scores of every query row over `n` keys stored transposed (`keys[j * stride + t]`),
+    /// `RB` rows x 16 keys per register block, each block starting from its additive mask, into
+    /// columns `at..at + n` of the score rows.
+    ///
+    /// # Safety
+    /// AVX-512F; the pointers valid for those sizes.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn score_blocks<const RB: usize>(
+        q: &Queries,
+        keys: *const f32,
+        stride: usize,
+        n: usize,
+        mask: *const f32,
+        out: &ScoreRows,
+        at: usize,
+    ) {
+        let hd = q.hd;
+        let mut t0 = 0;
+        while t0 < n {
+            let m = lane_mask(n - t0);
+            let lm = _mm512_maskz_loadu_ps(m, mask.add(t0));
+            for r0 in (0..q.rows).step_by(RB) {
+                let mut acc = [lm; RB];
+                let qr = q.qs.add(r0 * hd);
+                for j in 0..hd {
+                    let kv = _mm512_maskz_loadu_ps(m, keys.add(j * stride + t0));
+                    for (i, a) in acc.iter_mut().enumerate() {
+                        *a = _mm512_fmadd_ps(_mm512_set1_ps(*qr.add(i * hd + j)), kv, *a);
+                    }
+                }
+                for (i, a) in acc.iter().enumerate() {
+                    _mm512_mask_storeu_ps(out.p.add((r0 + i) * out.width + at + t0), m, *a);
+                }
+            }
+            t0 += 16;
+        }
+    }
+
+    /// One (episode, head), `RB` query rows per pass over the keys and the values.
     ///
     /// # Safety
     /// As `super::head_plain`; the CPU must have AVX-512F and `head_size` be a multiple of 16
@@ -389,16 +444,26 @@ mod avx512 {
         sc: *mut f32,
     ) {
         match s.head_size / 16 {
-            1 => head_w::<1>(x, s, scale, bh, ctx, sc),
-            2 => head_w::<2>(x, s, scale, bh, ctx, sc),
-            3 => head_w::<3>(x, s, scale, bh, ctx, sc),
-            _ => head_w::<4>(x, s, scale, bh, ctx, sc),
+            // Query rows per pass: 8 where the context accumulators (8 x W) fit the registers
+            // (more independent FMA chains), 4 otherwise, 1 for the state row alone.
+            _ if s.outputs < 4 => match s.head_size / 16 {
+                1 => head_w::<1, 1>(x, s, scale, bh, ctx, sc),
+                2 => head_w::<2, 1>(x, s, scale, bh, ctx, sc),
+                3 => head_w::<3, 1>(x, s, scale, bh, ctx, sc),
+                _ => head_w::<4, 1>(x, s, scale, bh, ctx, sc),
+            },
+            1 if s.outputs >= 8 => head_w::<1, 8>(x, s, scale, bh, ctx, sc),
+            2 if s.outputs >= 8 => head_w::<2, 8>(x, s, scale, bh, ctx, sc),
+            1 => head_w::<1, 4>(x, s, scale, bh, ctx, sc),
+            2 => head_w::<2, 4>(x, s, scale, bh, ctx, sc),
+            3 => head_w::<3, 4>(x, s, scale, bh, ctx, sc),
+            _ => head_w::<4, 4>(x, s, scale, bh, ctx, sc),
         }
     }
 
     /// `W` = head size / 16 (zmm registers per row of the context).
     #[target_feature(enable = "avx512f")]
-    unsafe fn head_w<const W: usize>(
+    unsafe fn head_w<const W: usize, const RB: usize>(
         x: &CrossInputs<'_>,
         s: CrossShapes,
         scale: f32,
@@ -419,57 +484,52 @@ mod avx512 {
         let (kt, vl, lmask) = (view.kt.as_ptr(), view.vl.as_ptr(), view.lmask.as_ptr());
         let row = |r: usize| view.row(x, s, r);
         let nq_pad = nq.div_ceil(RB) * RB;
-        // Scaled query rows (zero rows up to a whole pass), then the scores / probabilities.
-        let mut qs = vec![0f32; nq_pad * hd];
-        for r in 0..nq {
-            for j in 0..hd {
-                qs[r * hd + j] = x.q[row(r) + j] * scale;
+        // This thread's scratch: scaled query rows (zero rows up to a whole pass), the own keys
+        // transposed `[hd, no]`, the scores / probabilities and the row sums' inverses.
+        let mut scratch = SCRATCH.with(|c| c.take());
+        let (q_len, ko_len, p_len) = (nq_pad * hd, hd * no, nq_pad * width);
+        scratch.resize(q_len + ko_len + p_len + nq_pad, 0.0);
+        let (qs, rest) = scratch.split_at_mut(q_len);
+        let (kto, rest) = rest.split_at_mut(ko_len);
+        let (p, inv) = rest.split_at_mut(p_len);
+        let sv = _mm512_set1_ps(scale);
+        for r in 0..nq_pad {
+            for w in 0..W {
+                let v = if r < nq {
+                    _mm512_mul_ps(_mm512_loadu_ps(x.q.as_ptr().add(row(r) + 16 * w)), sv)
+                } else {
+                    _mm512_setzero_ps()
+                };
+                _mm512_storeu_ps(qs.as_mut_ptr().add(r * hd + 16 * w), v);
             }
         }
-        let mut p = vec![0f32; nq_pad * width];
-        // Language scores: 4 rows x 16 keys per register block.
-        let mut t0 = 0;
-        while t0 < tb {
-            let m = lane_mask(tb - t0);
-            let lm = _mm512_maskz_loadu_ps(m, lmask.add(t0));
-            for r0 in (0..nq_pad).step_by(RB) {
-                let mut acc = [lm; RB];
-                let q = qs.as_ptr().add(r0 * hd);
-                for j in 0..hd {
-                    let kv = _mm512_maskz_loadu_ps(m, kt.add(j * tb + t0));
-                    for (i, a) in acc.iter_mut().enumerate() {
-                        *a = _mm512_fmadd_ps(_mm512_set1_ps(*q.add(i * hd + j)), kv, *a);
-                    }
-                }
-                for (i, a) in acc.iter().enumerate() {
-                    _mm512_mask_storeu_ps(p.as_mut_ptr().add((r0 + i) * width + t0), m, *a);
-                }
+        for u in 0..no {
+            let kr = &x.k[row(u)..row(u) + hd];
+            for (j, k) in kr.iter().enumerate() {
+                kto[j * no + u] = *k;
             }
-            t0 += 16;
         }
+        // Scores: 4 rows x 16 keys per register block, over the language keys (`kt`, `T_b`
+        // apart) and then the own keys (`kto`, `no` apart), each block starting from its mask.
+        let q = Queries {
+            qs: qs.as_ptr(),
+            hd,
+            rows: nq_pad,
+        };
+        let out = ScoreRows {
+            p: p.as_mut_ptr(),
+            width,
+        };
+        score_blocks::<RB>(&q, kt, tb, tb, lmask, &out, 0);
+        score_blocks::<RB>(&q, kto.as_ptr(), no, no, omask.as_ptr(), &out, nt);
         for r in 0..nq {
             let pr = &mut p[r * width..(r + 1) * width];
             for (t, o) in pr.iter_mut().enumerate().take(nt).skip(tb) {
                 *o = *lmask.add(t);
             }
-            // Own keys (unscaled dot product, then scale, as the plain kernel).
-            let qr = x.q.as_ptr().add(row(r));
-            for (u, o) in pr[nt..].iter_mut().enumerate() {
-                let kr = x.k.as_ptr().add(row(u));
-                let mut d = _mm512_setzero_ps();
-                for w in 0..W {
-                    d = _mm512_fmadd_ps(
-                        _mm512_loadu_ps(qr.add(16 * w)),
-                        _mm512_loadu_ps(kr.add(16 * w)),
-                        d,
-                    );
-                }
-                *o = _mm512_reduce_add_ps(d) * scale + omask[u];
-            }
         }
         std::ptr::copy_nonoverlapping(p.as_ptr(), sc.add(bh * width), width);
         // Softmax per real row; the probabilities stay unnormalised, 1/sum is applied last.
-        let mut inv = vec![0f32; nq_pad];
         for (r, inv_r) in inv.iter_mut().enumerate().take(nq) {
             let pr = p.as_mut_ptr().add(r * width);
             let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
@@ -535,6 +595,7 @@ mod avx512 {
                 }
             }
         }
+        SCRATCH.with(|c| c.set(scratch));
     }
 }
 
@@ -750,7 +811,10 @@ mod tests {
         let mut c = case(2, 16, 4, &[5], 1);
         for bad in [0, 5] {
             c.s.outputs = bad;
-            assert!(cross_attention(&inputs(&c), c.s, 0.25).is_err(), "outputs {bad}");
+            assert!(
+                cross_attention(&inputs(&c), c.s, 0.25).is_err(),
+                "outputs {bad}"
+            );
         }
     }
 
