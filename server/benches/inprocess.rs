@@ -134,8 +134,9 @@ fn main() {
                 .enumerate()
                 .map(|(i, a)| {
                     let obs = a.walker.observation().expect("observation");
-                    let (observation, _) =
-                        validate::observation(Some(obs), dim, None).expect("valid");
+                    let observation = std::sync::Arc::new(
+                        validate::observation(Some(obs), dim, None).expect("valid"),
+                    );
                     StepJob {
                         episode_id: format!("e{i}"),
                         instruction: a.job_instruction.clone(),
