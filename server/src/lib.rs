@@ -19,6 +19,7 @@ pub mod config;
 pub mod error;
 pub mod failover;
 pub mod features;
+pub mod fuzzing;
 pub mod health;
 pub mod memory;
 pub mod metrics;

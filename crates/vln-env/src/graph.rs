@@ -54,6 +54,12 @@ struct RawNode {
 
 const NO_PARENT: u32 = u32::MAX;
 
+/// The largest coordinate a viewpoint may have, in metres. Real scans span tens of metres;
+/// the bound keeps every edge length and every sum of edge lengths finite (a connectivity
+/// file with coordinates near `f64::MAX` made edges of infinite length, so viewpoints joined
+/// by an edge were "unreachable"; found by the `loaders` fuzz target).
+pub const MAX_COORDINATE: f64 = 1e9;
+
 /// Shortest-path tree rooted at one source viewpoint.
 #[derive(Debug)]
 struct SourceRow {
@@ -111,6 +117,14 @@ impl ScanGraph {
             if !node.included {
                 continue;
             }
+            let position = [node.pose[3], node.pose[7], node.pose[11]];
+            if position.iter().any(|c| c.abs() > MAX_COORDINATE) {
+                return Err(graph_err(format!(
+                    "viewpoint '{}': position {position:?} is more than {MAX_COORDINATE:e} m from \
+                     the origin (the edge lengths and path sums would overflow)",
+                    node.image_id
+                )));
+            }
             let i = viewpoints.len();
             if index.insert(node.image_id.clone(), i).is_some() {
                 return Err(graph_err(format!(
@@ -121,7 +135,7 @@ impl ScanGraph {
             raw_to_idx[r] = i;
             viewpoints.push(Viewpoint {
                 id: node.image_id.clone(),
-                position: [node.pose[3], node.pose[7], node.pose[11]],
+                position,
                 height: node.height.unwrap_or(0.0),
             });
         }
@@ -558,6 +572,34 @@ mod tests {
             err.to_string().contains("'a'") && err.to_string().contains("pose"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn positions_whose_distances_would_overflow_are_refused() {
+        // Found by the loaders fuzz target: an edge of infinite length between two far points.
+        let json = connectivity_json(
+            &["a", "b"],
+            &[[1e300, 0.0, 0.0], [-1e300, 0.0, 0.0]],
+            &[(0, 1)],
+        );
+        let err = ScanGraph::from_connectivity_json("far", json.as_str()).unwrap_err();
+        assert!(
+            err.to_string().contains("'a'") && err.to_string().contains("position"),
+            "{err}"
+        );
+        // At the bound, edges and paths stay finite.
+        let json = connectivity_json(
+            &["a", "b", "c"],
+            &[
+                [MAX_COORDINATE, 0.0, 0.0],
+                [-MAX_COORDINATE, 0.0, 0.0],
+                [0.0, -MAX_COORDINATE, 0.0],
+            ],
+            &[(0, 1), (1, 2)],
+        );
+        let g = ScanGraph::from_connectivity_json("edge", &json).unwrap();
+        assert!(g.distance(0, 2).is_finite());
+        assert_eq!(g.shortest_path(0, 2), Some(vec![0, 1, 2]));
     }
 
     #[test]

@@ -7,6 +7,7 @@ pub mod data;
 pub mod episodes;
 pub mod error;
 pub mod features;
+pub mod fuzzing;
 pub mod graph;
 pub mod metrics;
 pub mod panorama;

@@ -20,6 +20,7 @@ pub mod checkpoint_file;
 pub mod config;
 pub mod cpu_features;
 pub mod error;
+pub mod fuzzing;
 pub mod hf;
 pub mod import;
 pub mod kernels;

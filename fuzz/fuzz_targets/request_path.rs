@@ -1,0 +1,5 @@
+//! Fuzz target `request_path`: the body is `vln_server::fuzzing::request_path` (also replayed on stable by the crate's
+//! `tests/fuzz_corpus.rs`).
+#![no_main]
+
+libfuzzer_sys::fuzz_target!(|data: &[u8]| vln_server::fuzzing::request_path(data));
