@@ -461,8 +461,7 @@ impl GrvlnBert {
         match (&self.backbone, language) {
             (Backbone::Single { layers, .. }, LanguageKv::Batch(kv)) => {
                 let layer = layers.get(l).ok_or_else(missing)?;
-                if state_only && !mode.differentiable && !mode.dropout && hidden.device().is_cpu()
-                {
+                if state_only && !mode.differentiable && !mode.dropout && hidden.device().is_cpu() {
                     layer.forward_cross_rows(hidden, own_mask, &[kv], language_mask, true)
                 } else {
                     layer.forward_cross(hidden, own_mask, kv, language_mask, mode)
@@ -517,15 +516,8 @@ impl GrvlnBert {
             };
             // Past the last layer only the state row is read (pooler, scores).
             let state_only = l + 1 == layers;
-            let out = self.step_layer(
-                l,
-                &hidden,
-                own_mask,
-                language,
-                &lang.mask,
-                mode,
-                state_only,
-            )?;
+            let out =
+                self.step_layer(l, &hidden, own_mask, language, &lang.mask, mode, state_only)?;
             hidden = out.hidden.clone();
             last = Some(out);
         }
