@@ -10,8 +10,10 @@ use std::sync::Arc;
 
 use candle_core::{CpuStorage, Storage, Tensor};
 
+use vln_model::cpu_features::CpuFeatures;
+use vln_model::kernels::PackedPrecision;
 use vln_model::{
-    CandidateInput, InferenceOptions, InstructionCache, Navigator, Precision, StepInput,
+    Bf16Kernel, CandidateInput, InferenceOptions, InstructionCache, Navigator, Precision, StepInput,
 };
 
 use crate::batcher::StepBackend;
@@ -146,6 +148,76 @@ fn storage_bytes(storage: &Storage, t: &Tensor) -> usize {
     }
 }
 
+/// How the model runs its dense layers: the server's model flags (`--precision`,
+/// `--plain-matmul`, `--f16-weights`, `--bf16-kernel`, `--disable-cpu-features`), passed to the
+/// model crate explicitly.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct ModelOptions {
+    /// `f32`, `bf16` or `auto`.
+    pub precision: String,
+    /// The model crate's plain candle matmuls instead of its packed AVX-512 kernels.
+    pub plain_matmul: bool,
+    /// f16 weights in the packed f32 kernel (f32 arithmetic).
+    pub f16_weights: bool,
+    /// Forces one bf16 kernel, `amx` or `avx512` (falling back where it is missing).
+    pub bf16_kernel: Option<String>,
+    /// CPU features to hide from the kernels (`amx`, `avx512bf16`, `avx512f`); empty: hide none
+    /// (or what the model crate's environment says, when nothing was detected yet).
+    pub disable_cpu_features: Vec<String>,
+}
+
+impl Default for ModelOptions {
+    fn default() -> Self {
+        Self {
+            precision: "auto".into(),
+            plain_matmul: false,
+            f16_weights: false,
+            bf16_kernel: None,
+            disable_cpu_features: Vec::new(),
+        }
+    }
+}
+
+impl ModelOptions {
+    /// The model crate's options; hides the CPU features first (process-wide, before the
+    /// first model is built).
+    fn inference(&self) -> std::result::Result<InferenceOptions, String> {
+        if !self.disable_cpu_features.is_empty() {
+            let list = self.disable_cpu_features.join(",");
+            CpuFeatures::init_hiding(&list).map_err(|in_use| {
+                format!(
+                    "--disable-cpu-features {list}: this process already chose its CPU features \
+                     ({in_use:?}); hide them before the first model is loaded"
+                )
+            })?;
+        }
+        let precision: Precision = self
+            .precision
+            .parse()
+            .map_err(|e| format!("precision: expected f32, bf16 or auto: {e}"))?;
+        let bf16_kernel = match self.bf16_kernel.as_deref() {
+            None => None,
+            Some("amx") => Some(Bf16Kernel::Amx),
+            Some("avx512") => Some(Bf16Kernel::Avx512),
+            Some(other) => {
+                return Err(format!(
+                    "--bf16-kernel: expected amx or avx512, got {other:?}"
+                ))
+            }
+        };
+        Ok(InferenceOptions {
+            packed: !self.plain_matmul,
+            weights: if self.f16_weights {
+                PackedPrecision::F16
+            } else {
+                PackedPrecision::F32
+            },
+            precision,
+            bf16_kernel,
+        })
+    }
+}
+
 /// A tokenized instruction.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Tokens {
@@ -180,7 +252,8 @@ impl Backend {
         Self::load_with_precision(dir, InferenceOptions::from_env().precision.as_str())
     }
 
-    /// Loads the model in `dir`; `precision` is "f32", "bf16" or "auto".
+    /// Loads the model in `dir`; `precision` is "f32", "bf16" or "auto"; the other knobs come
+    /// from the model crate's environment (for tests and benchmarks).
     pub fn load_with_precision(dir: &Path, precision: &str) -> std::result::Result<Self, String> {
         let precision: Precision = precision
             .parse()
@@ -189,6 +262,19 @@ impl Backend {
             precision,
             ..InferenceOptions::from_env()
         };
+        Self::load_inference(dir, options)
+    }
+
+    /// Loads the model in `dir` with the server's model options.
+    pub fn load_with_options(
+        dir: &Path,
+        options: &ModelOptions,
+    ) -> std::result::Result<Self, String> {
+        Self::load_inference(dir, options.inference()?)
+    }
+
+    fn load_inference(dir: &Path, options: InferenceOptions) -> std::result::Result<Self, String> {
+        let precision = options.precision;
         let navigator = Navigator::load_with_options(dir, options)
             .map_err(|e| format!("loading the model in {}: {e}", dir.display()))?;
         let cfg = navigator.config();

@@ -27,6 +27,62 @@ pub enum LogFormat {
     Json,
 }
 
+/// Arithmetic of the model's dense layers (`--precision`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum PrecisionArg {
+    /// f32 everywhere.
+    F32,
+    /// bf16 products with f32 accumulation (f32 where the CPU has no bf16 unit).
+    Bf16,
+    /// bf16 where the CPU has a bf16 unit, f32 elsewhere.
+    Auto,
+}
+
+impl PrecisionArg {
+    /// The flag's value, as the model crate names it.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::F32 => "f32",
+            Self::Bf16 => "bf16",
+            Self::Auto => "auto",
+        }
+    }
+}
+
+/// A bf16 kernel to force (`--bf16-kernel`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum Bf16KernelArg {
+    /// AMX tiles.
+    Amx,
+    /// AVX512-BF16 dot products.
+    Avx512,
+}
+
+/// A CPU feature the kernels can be kept from using (`--disable-cpu-features`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, ValueEnum)]
+pub enum CpuFeatureArg {
+    /// AMX-BF16 tiles.
+    #[value(name = "amx", alias = "amx_bf16", alias = "amx-bf16")]
+    Amx,
+    /// AVX512-BF16 (hides AMX too).
+    #[value(name = "avx512bf16")]
+    Avx512bf16,
+    /// AVX-512 Foundation (hides all three: the plain candle kernels run).
+    #[value(name = "avx512f")]
+    Avx512f,
+}
+
+impl CpuFeatureArg {
+    /// The name the model crate knows it by.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Self::Amx => "amx",
+            Self::Avx512bf16 => "avx512bf16",
+            Self::Avx512f => "avx512f",
+        }
+    }
+}
+
 /// `vln-server`: serves a GRVLN-BERT navigation model over gRPC (package `vln.v1`).
 #[derive(Debug, Clone, Parser)]
 #[command(name = "vln-server", version, about, long_about = None)]
@@ -54,9 +110,33 @@ pub struct ServerConfig {
     /// Arithmetic of the model's dense layers: `f32`; `bf16` (AMX tiles or AVX512-BF16 dot
     /// products, f32 accumulation; f32 where the CPU has neither); `auto` = bf16 where the CPU
     /// has a bf16 unit, f32 elsewhere. The chosen kernel is logged and shown by GetModelInfo.
-    #[arg(long, env = "VLN_PRECISION", default_value = "auto",
-          value_parser = ["f32", "bf16", "auto"])]
-    pub precision: String,
+    #[arg(long, env = "VLN_PRECISION", value_enum, default_value_t = PrecisionArg::Auto)]
+    pub precision: PrecisionArg,
+
+    /// Run the dense layers with plain candle matmuls instead of the packed AVX-512 kernels
+    /// (to compare or to work around a kernel). `0`, `false`, `no`, `off` or empty turn it off.
+    #[arg(long, env = "VLN_MODEL_PLAIN_MATMUL",
+          value_parser = clap::builder::FalseyValueParser::new(), default_value_t = false,
+          num_args = 0..=1, default_missing_value = "true")]
+    pub plain_matmul: bool,
+
+    /// Keep the packed f32 kernel's weights in f16 (half the weight bytes streamed per step;
+    /// arithmetic stays f32). Used where the precision resolves to f32.
+    #[arg(long, env = "VLN_MODEL_F16_WEIGHTS",
+          value_parser = clap::builder::FalseyValueParser::new(), default_value_t = false,
+          num_args = 0..=1, default_missing_value = "true")]
+    pub f16_weights: bool,
+
+    /// Force one bf16 kernel, `amx` or `avx512` (falling back where this CPU lacks it); default
+    /// or empty: the best one.
+    #[arg(long, env = "VLN_BF16_KERNEL", value_parser = Bf16KernelChoice::parse)]
+    pub bf16_kernel: Option<Bf16KernelChoice>,
+
+    /// Hide CPU features from the kernels, comma-separated `amx`, `avx512bf16`, `avx512f` (to
+    /// run a smaller machine's fallback paths on this one): `avx512f` hides all three,
+    /// `avx512bf16` hides AMX too. Empty: hide none.
+    #[arg(long, env = "VLN_MODEL_DISABLE_CPU_FEATURES", value_parser = CpuFeatureList::parse)]
+    pub disable_cpu_features: Option<CpuFeatureList>,
 
     /// Most concurrent episode sessions; more StartEpisode calls get RESOURCE_EXHAUSTED.
     #[arg(long, env = "VLN_MAX_SESSIONS", default_value_t = 4096)]
@@ -189,7 +269,11 @@ impl Default for ServerConfig {
             metrics_listen: DEFAULT_METRICS_LISTEN.into(),
             model: None,
             features: None,
-            precision: "auto".into(),
+            precision: PrecisionArg::Auto,
+            plain_matmul: false,
+            f16_weights: false,
+            bf16_kernel: None,
+            disable_cpu_features: None,
             max_sessions: 4096,
             max_session_memory: MemoryBudget::default(),
             idle_ttl: 300.0,
@@ -228,6 +312,45 @@ pub struct ConfigError {
     pub message: String,
 }
 
+/// One value of a [`ValueEnum`] (any case); empty means unset, as the model crate's
+/// environment variables always had it.
+fn optional_enum<E: ValueEnum>(v: &str) -> Result<Option<E>, String> {
+    let v = v.trim();
+    if v.is_empty() {
+        return Ok(None);
+    }
+    E::from_str(v, true).map(Some).map_err(|_| {
+        let names: Vec<String> = E::value_variants()
+            .iter()
+            .filter_map(|e| e.to_possible_value().map(|p| p.get_name().to_string()))
+            .collect();
+        format!("expected one of {}, got {v:?}", names.join(", "))
+    })
+}
+
+/// `--bf16-kernel`: a kernel, or none (an empty value).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Bf16KernelChoice(pub Option<Bf16KernelArg>);
+
+impl Bf16KernelChoice {
+    fn parse(v: &str) -> Result<Self, String> {
+        optional_enum(v).map(Self)
+    }
+}
+
+/// `--disable-cpu-features`: comma-separated features (any case); empty hides none.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct CpuFeatureList(pub Vec<CpuFeatureArg>);
+
+impl CpuFeatureList {
+    fn parse(v: &str) -> Result<Self, String> {
+        v.split(',')
+            .filter_map(|name| optional_enum(name).transpose())
+            .collect::<Result<_, _>>()
+            .map(Self)
+    }
+}
+
 fn seconds(flag: &'static str, v: f64) -> Result<Duration, ConfigError> {
     Duration::try_from_secs_f64(v).map_err(|_| ConfigError {
         flag,
@@ -236,6 +359,25 @@ fn seconds(flag: &'static str, v: f64) -> Result<Duration, ConfigError> {
 }
 
 impl ServerConfig {
+    /// The options the model is loaded with.
+    pub fn model_options(&self) -> crate::backend::ModelOptions {
+        crate::backend::ModelOptions {
+            precision: self.precision.as_str().to_string(),
+            plain_matmul: self.plain_matmul,
+            f16_weights: self.f16_weights,
+            bf16_kernel: self.bf16_kernel.and_then(|c| c.0).map(|k| match k {
+                Bf16KernelArg::Amx => "amx".to_string(),
+                Bf16KernelArg::Avx512 => "avx512".to_string(),
+            }),
+            disable_cpu_features: self
+                .disable_cpu_features
+                .iter()
+                .flat_map(|l| &l.0)
+                .map(|f| f.as_str().to_string())
+                .collect(),
+        }
+    }
+
     /// The metrics address, `None` when disabled (`off`, `none` or empty).
     pub fn metrics_addr(&self) -> Result<Option<SocketAddr>, ConfigError> {
         let v = self.metrics_listen.trim();
@@ -464,6 +606,45 @@ mod tests {
             "{err}"
         );
         assert!(ServerConfig::default().tls().unwrap().is_none());
+    }
+
+    #[test]
+    fn the_model_knobs_are_flags_shown_in_help() {
+        let help = <ServerConfig as clap::CommandFactory>::command()
+            .render_long_help()
+            .to_string();
+        for flag in [
+            "--precision",
+            "--plain-matmul",
+            "--f16-weights",
+            "--bf16-kernel",
+            "--disable-cpu-features",
+        ] {
+            assert!(help.contains(flag), "{flag} missing from\n{help}");
+        }
+        let parsed = ServerConfig::try_parse_from([
+            "vln-server",
+            "--precision",
+            "bf16",
+            "--plain-matmul",
+            "--bf16-kernel",
+            "AVX512",
+            "--disable-cpu-features",
+            "amx,avx512bf16",
+        ])
+        .unwrap();
+        let o = parsed.model_options();
+        assert_eq!(o.precision, "bf16");
+        assert!(o.plain_matmul && !o.f16_weights);
+        assert_eq!(o.bf16_kernel.as_deref(), Some("avx512"));
+        assert_eq!(o.disable_cpu_features, ["amx", "avx512bf16"]);
+        let parsed = ServerConfig::try_parse_from(["vln-server", "--plain-matmul", "0"]).unwrap();
+        assert!(!parsed.plain_matmul);
+        assert!(ServerConfig::try_parse_from(["vln-server", "--precision", "f16"]).is_err());
+        assert_eq!(
+            ServerConfig::default().model_options(),
+            crate::backend::ModelOptions::default()
+        );
     }
 
     #[test]

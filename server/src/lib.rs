@@ -136,7 +136,7 @@ pub fn load_backend(config: &ServerConfig) -> Result<Arc<Backend>, ServerError> 
         .model
         .clone()
         .unwrap_or_else(backend::bundled_model_dir);
-    Backend::load_with_precision(&dir, &config.precision)
+    Backend::load_with_options(&dir, &config.model_options())
         .map(Arc::new)
         .map_err(ServerError::Model)
 }

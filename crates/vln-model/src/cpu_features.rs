@@ -2,10 +2,12 @@
 //! (the AMX tile state also needs the operating system's permission, requested once per
 //! process with `arch_prctl(ARCH_REQ_XCOMP_PERM, XFEATURE_XTILEDATA)` on Linux).
 //!
-//! Detection runs once ([`CpuFeatures::get`]) and is cached for the process.
-//! `VLN_MODEL_DISABLE_CPU_FEATURES=amx,avx512bf16,avx512f` (any subset) hides features, so the
-//! fallback paths of a machine without them can be run and tested on one that has them
-//! (hiding `avx512f` hides all three, hiding `avx512bf16` hides AMX too).
+//! Detection runs once ([`CpuFeatures::get`]) and is cached for the process. Features can be
+//! hidden, so the fallback paths of a machine without them can be run and tested on one that
+//! has them (hiding `avx512f` hides all three, hiding `avx512bf16` hides AMX too): explicitly,
+//! before the first use, with [`CpuFeatures::init_hiding`] (the server's
+//! `--disable-cpu-features`), or else from `VLN_MODEL_DISABLE_CPU_FEATURES=amx,avx512bf16,avx512f`
+//! (any subset; what tests and benchmarks use).
 
 use std::sync::OnceLock;
 
@@ -46,7 +48,8 @@ impl CpuFeatures {
         f
     }
 
-    /// The features of this machine (detected on first use, then cached).
+    /// The features of this machine (detected on first use, then cached); without an earlier
+    /// [`CpuFeatures::init_hiding`], those `VLN_MODEL_DISABLE_CPU_FEATURES` names are hidden.
     pub fn get() -> CpuFeatures {
         *FEATURES.get_or_init(|| {
             let f = detect();
@@ -54,15 +57,33 @@ impl CpuFeatures {
                 Ok(list) => f.without(&list),
                 Err(_) => f,
             };
-            tracing::debug!(
-                avx512f = f.avx512f,
-                avx512bf16 = f.avx512bf16,
-                amx_bf16 = f.amx_bf16,
-                "CPU features for the dense kernels"
-            );
-            f
+            log(f)
         })
     }
+
+    /// Makes this machine's features with those of `list` hidden (see
+    /// [`CpuFeatures::without`]) the process's answer of [`CpuFeatures::get`], ignoring the
+    /// environment. Call it before the first model is built: once detection has run, it only
+    /// succeeds if it gives the same features, and otherwise returns those in use as the error.
+    pub fn init_hiding(list: &str) -> Result<CpuFeatures, CpuFeatures> {
+        let wanted = detect().without(list);
+        let got = *FEATURES.get_or_init(|| log(wanted));
+        if got == wanted {
+            Ok(got)
+        } else {
+            Err(got)
+        }
+    }
+}
+
+fn log(f: CpuFeatures) -> CpuFeatures {
+    tracing::debug!(
+        avx512f = f.avx512f,
+        avx512bf16 = f.avx512bf16,
+        amx_bf16 = f.amx_bf16,
+        "CPU features for the dense kernels"
+    );
+    f
 }
 
 #[cfg(target_arch = "x86_64")]
