@@ -133,7 +133,10 @@ async fn run(
         listen: "127.0.0.1:0".parse().expect("address"),
         metrics_listen: "off".into(),
         model: Some(model.clone()),
-        precision: precision.clone(),
+        precision: <vln_server::config::PrecisionArg as clap::ValueEnum>::from_str(
+            &precision, false,
+        )
+        .unwrap_or_else(|e| panic!("precision: {e}")),
         max_sessions: sessions + 16,
         // Far above what N sessions hold: this measures, it does not refuse.
         max_session_memory: MemoryBudget::Bytes(1 << 50),

@@ -4,10 +4,11 @@ mod common;
 
 use std::time::Duration;
 
-use common::{max_abs_diff, world_and_episodes, TestServer};
+use common::{world_and_episodes, TestServer};
 use tonic::Code;
 use vln_api::{EndEpisodeRequest, Observation, StartEpisodeRequest, StepRequest};
 use vln_client::rpc::{self, with_episode_header, Client, Transport};
+use vln_test_support::max_abs_diff;
 
 async fn start(client: &mut Client, id: &str, text: &str) -> Result<String, tonic::Status> {
     let req = StartEpisodeRequest {

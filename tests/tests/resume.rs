@@ -4,7 +4,7 @@
 
 mod common;
 
-use common::{max_abs_diff, world_and_episodes, TestServer};
+use common::{world_and_episodes, TestServer};
 use tonic::Code;
 use vln_api::episode_request::Message as In;
 use vln_api::episode_response::Message as Out;
@@ -14,6 +14,7 @@ use vln_server::record::SessionRecord;
 use vln_server::resume::ResumeSigner;
 use vln_server::ServerConfig;
 use vln_test_support::first_candidate_walk;
+use vln_test_support::max_abs_diff;
 use vln_test_support::rpc::{step, text_request};
 
 const SECRET: &str = "test-secret-0123456789abcdef";

@@ -5,7 +5,7 @@
 
 mod common;
 
-use common::{max_abs_diff, world_and_episodes, TestServer};
+use common::{world_and_episodes, TestServer};
 use tonic::Code;
 use vln_api::episode_request::Message as In;
 use vln_api::episode_response::Message as Out;
@@ -13,6 +13,7 @@ use vln_api::{EpisodeRequest, Observation, StartEpisodeRequest, StepRequest, Ste
 use vln_client::rpc::Client;
 use vln_server::ServerConfig;
 use vln_test_support::first_candidate_walk;
+use vln_test_support::max_abs_diff;
 use vln_test_support::rpc::{send_step, step_request, text_request};
 
 const SECRET: &str = "retry-secret-0123456789abcdef";

@@ -89,8 +89,6 @@ impl TestServer {
     }
 }
 
-pub use vln_test_support::max_abs_diff;
-
 /// Connectivity for tests that need the graphs directly.
 pub fn connectivity() -> Arc<Connectivity> {
     world_and_episodes().0.connectivity
