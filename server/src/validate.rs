@@ -174,17 +174,8 @@ fn panorama(
                         .into(),
                 })?
                 .read(&viewpoint)?;
-            // The model is not asked to check again: a damaged store is the server's fault.
-            if let Some(i) = features.iter().position(|v| !v.is_finite()) {
-                return Err(ServiceError::Internal(format!(
-                    "the feature store holds a non-finite value for viewpoint {:?} of scan {:?} \
-                     (view {}, element {})",
-                    viewpoint.viewpoint_id,
-                    viewpoint.scan,
-                    i / dim.max(1),
-                    i % dim.max(1)
-                )));
-            }
+            // Checked for non-finite values by the store on the row's first read (INTERNAL:
+            // a damaged store is the server's fault); the model is not asked to check again.
             Ok(features)
         }
     }
