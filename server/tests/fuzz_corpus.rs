@@ -76,7 +76,11 @@ fn write_seed_inputs() {
         last_reply: vec![8, 3],
     };
     write("record_codec", "v3", &record.encode());
-    write("record_codec", "v3-empty", &SessionRecord::default().encode());
+    write(
+        "record_codec",
+        "v3-empty",
+        &SessionRecord::default().encode(),
+    );
     let mut v2 = b"VLNS\x02".to_vec();
     v2.extend_from_slice(&[4, 0, b'a', b'b', b'1', b'2', 1, 0, b'e']);
     v2.extend_from_slice(&[3, 0, 0, 0]);

@@ -155,7 +155,6 @@ impl Worker {
                     heading: k as f32 * 0.6,
                     elevation: 0.0,
                     viewpoint_id: format!("vp{k}"),
-                    ..Default::default()
                 })
                 .collect(),
             ..Default::default()

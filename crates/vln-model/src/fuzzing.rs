@@ -54,16 +54,32 @@ pub fn tokenizer(data: &[u8]) {
     assert_eq!(got.ids.first().copied(), cls, "[CLS] first");
     assert_eq!(got.ids.last().copied(), sep, "[SEP] last");
     let vocab = short.vocab_size() as u32;
-    assert!(got.ids.iter().all(|&id| id < vocab), "an id outside the vocabulary");
-    assert_eq!(short.encode(&text).ok(), Some(got.clone()), "not deterministic");
+    assert!(
+        got.ids.iter().all(|&id| id < vocab),
+        "an id outside the vocabulary"
+    );
+    assert_eq!(
+        short.encode(&text).ok(),
+        Some(got.clone()),
+        "not deterministic"
+    );
     let whole = match long.encode(&text) {
         Ok(t) => t,
         Err(e) => panic!("{text:?} tokenizes at {SHORT_MAX_TOKENS} tokens but not at more: {e}"),
     };
-    assert!(!whole.truncated, "{} tokens for {} bytes", whole.ids.len(), data.len());
+    assert!(
+        !whole.truncated,
+        "{} tokens for {} bytes",
+        whole.ids.len(),
+        data.len()
+    );
     assert_eq!(got.truncated, whole.ids.len() > SHORT_MAX_TOKENS);
     let kept = got.ids.len() - 1;
-    assert_eq!(got.ids[..kept], whole.ids[..kept], "truncation keeps the head");
+    assert_eq!(
+        got.ids[..kept],
+        whole.ids[..kept],
+        "truncation keeps the head"
+    );
     if !got.truncated {
         assert_eq!(got, whole);
     }

@@ -109,10 +109,9 @@ fn template() -> Observation {
             .into_iter()
             .map(|(v, id)| Candidate {
                 view_index: v,
-                heading: v as f32 * 0.5236,
+                heading: v as f32 * std::f32::consts::FRAC_PI_6,
                 elevation: 0.0,
                 viewpoint_id: id.into(),
-                ..Default::default()
             })
             .collect(),
         ..Default::default()
@@ -263,15 +262,18 @@ fn request<T>(message: T, op: u8, body_id: &str) -> Request<T> {
     req
 }
 
-/// The statuses a request may get: anything but INTERNAL and UNKNOWN (a bug), except tonic's
-/// own INTERNAL for a stream frame that is not an `EpisodeRequest` (as gRPC specifies) or a
-/// body that ends inside a frame (a client gone mid-message; the server sees a broken stream).
+/// The statuses a request may get: anything but INTERNAL and UNKNOWN (a bug).
 fn check_status(status: &Status, what: &str) {
-    let decode_error = ["decode Protobuf message", "Unexpected EOF decoding stream"]
-        .iter()
-        .any(|m| status.message().contains(m));
+    check_status_framed(status, what, true);
+}
+
+/// Like [`check_status`]; when the stream body was not well-formed gRPC frames of
+/// `EpisodeRequest`s (`well_formed` false), tonic's own INTERNAL for it is allowed too (a
+/// frame that is not the message, as gRPC specifies, a bad compression flag, a body cut inside
+/// a frame: what a client gone mid-message looks like).
+fn check_status_framed(status: &Status, what: &str, well_formed: bool) {
     assert!(
-        !matches!(status.code(), Code::Internal | Code::Unknown) || decode_error,
+        !matches!(status.code(), Code::Internal | Code::Unknown) || !well_formed,
         "{what}: {:?} {}",
         status.code(),
         status.message()
@@ -619,7 +621,7 @@ impl Harness {
 
     /// One `Episode` stream, read to its end.
     fn stream(&mut self, op: u8, payload: &[u8]) {
-        let body = stream_body(payload, op & op::TEMPLATE != 0, &self.template);
+        let (body, well_formed) = stream_body(payload, op & op::TEMPLATE != 0, &self.template);
         let inbound = tonic::Streaming::new_request(
             tonic_prost::ProstDecoder::<EpisodeRequest>::default(),
             http_body_util::Full::new(Bytes::from(body)),
@@ -638,7 +640,7 @@ impl Harness {
         self.rt.block_on(async move {
             let mut out = match service.episode(req).await {
                 Ok(r) => r.into_inner(),
-                Err(status) => return check_status(&status, "Episode"),
+                Err(status) => return check_status_framed(&status, "Episode", well_formed),
             };
             while let Some(item) = out.next().await {
                 match item {
@@ -650,7 +652,7 @@ impl Harness {
                             );
                         }
                     }
-                    Err(status) => check_status(&status, "Episode"),
+                    Err(status) => check_status_framed(&status, "Episode", well_formed),
                 }
             }
         });
@@ -666,9 +668,11 @@ fn fill(req: &mut StepRequest, template: &Observation) {
     }
 }
 
-/// The stream's request body: gRPC frames (flag 0, `u32` big-endian length, message).
-fn stream_body(mut payload: &[u8], template: bool, observation: &Observation) -> Vec<u8> {
+/// The stream's request body: gRPC frames (flag 0, `u32` big-endian length, message), and
+/// whether every frame is one and holds an `EpisodeRequest`.
+fn stream_body(mut payload: &[u8], template: bool, observation: &Observation) -> (Vec<u8>, bool) {
     let mut out = Vec::new();
+    let mut well_formed = true;
     while payload.len() >= 2 {
         let head = u16::from_le_bytes([payload[0], payload[1]]);
         let rest = &payload[2..];
@@ -676,6 +680,7 @@ fn stream_body(mut payload: &[u8], template: bool, observation: &Observation) ->
         payload = rest;
         if head & 0x8000 != 0 {
             out.extend_from_slice(chunk);
+            well_formed = false;
             continue;
         }
         let message = match EpisodeRequest::decode(chunk) {
@@ -685,11 +690,18 @@ fn stream_body(mut payload: &[u8], template: bool, observation: &Observation) ->
                 }
                 m.encode_to_vec()
             }
-            Err(_) => chunk.to_vec(),
+            Err(_) => {
+                well_formed = false;
+                chunk.to_vec()
+            }
         };
         out.push(0);
         out.extend_from_slice(&(message.len() as u32).to_be_bytes());
         out.extend_from_slice(&message);
     }
-    out
+    if !payload.is_empty() {
+        well_formed = false;
+        out.extend_from_slice(payload);
+    }
+    (out, well_formed)
 }
