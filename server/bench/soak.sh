@@ -20,9 +20,13 @@ if [[ $# -gt 0 && "$1" =~ ^[0-9.]+$ ]]; then
 fi
 CONCURRENCY="${SOAK_CONCURRENCY:-64}"
 
-cargo build --release -p vln-server -p vln-client --bins
-SERVER=target/release/vln-server
-CLIENT=target/release/vln-client
+# The whole workspace's binaries: the same feature set as `cargo test --workspace --release`,
+# so after the tests this rebuilds nothing (a build of two packages alone would recompile the
+# dependencies with fewer features).
+cargo build --release --workspace --bins
+TARGET_DIR="${CARGO_TARGET_DIR:-target}"
+SERVER="$TARGET_DIR/release/vln-server"
+CLIENT="$TARGET_DIR/release/vln-client"
 
 LOG="$(mktemp -t vln-soak-server.XXXXXX.log)"
 # shellcheck disable=SC2086
