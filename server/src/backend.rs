@@ -492,13 +492,28 @@ impl StepBackend for Backend {
             .navigator
             .encode_instruction_prevalidated(ids)
             .map_err(|e| ServiceError::invalid("token_ids", e.to_string()))?;
-        let initial_state = cache.initial_state();
-        let memory_bytes = instruction_bytes(&cache);
-        Ok(Encoded {
-            instruction: Arc::new(cache),
-            initial_state,
-            memory_bytes,
-        })
+        Ok(encoded(cache))
+    }
+
+    /// Several language passes as one padded call (each cache equals its single pass to
+    /// rounding: the model's `encode_instructions`).
+    fn encode_batch(&self, batch: &[&[u32]]) -> Result<Vec<Encoded>> {
+        let caches = self
+            .navigator
+            .encode_instructions(batch)
+            .map_err(|e| ServiceError::invalid("token_ids", e.to_string()))?;
+        Ok(caches.into_iter().map(encoded).collect())
+    }
+}
+
+/// What a session keeps of one language pass.
+fn encoded(cache: InstructionCache) -> Encoded {
+    let initial_state = cache.initial_state();
+    let memory_bytes = instruction_bytes(&cache);
+    Encoded {
+        instruction: Arc::new(cache),
+        initial_state,
+        memory_bytes,
     }
 }
 
@@ -579,6 +594,52 @@ mod tests {
                  server/README.md (sizing)"
             );
             assert!(headers < 300 * (2 * l + 4), "{headers} bytes of headers");
+        }
+    }
+
+    #[test]
+    fn a_batched_language_pass_equals_the_single_passes() {
+        let backend = Backend::load_with_precision(&bundled_model_dir(), "f32").unwrap();
+        let max = backend.description().max_tokens;
+        // [CLS] words [SEP] of three lengths, the longest the model's maximum.
+        let instr = |n: usize, salt: u32| -> Vec<u32> {
+            let mut ids = vec![101];
+            ids.extend((0..n - 2).map(|i| 1000 + (i as u32 * 37 + salt) % 5000));
+            ids.push(102);
+            ids
+        };
+        let batch = [instr(7, 1), instr(max, 2), instr(20, 3)];
+        let refs: Vec<&[u32]> = batch.iter().map(Vec::as_slice).collect();
+        let batched = backend.encode_batch(&refs).unwrap();
+        assert_eq!(batched.len(), 3);
+        let flat = |t: &Tensor| -> Vec<f32> { t.flatten_all().unwrap().to_vec1().unwrap() };
+        for (ids, b) in batch.iter().zip(&batched) {
+            let one = backend.encode(ids).unwrap();
+            let n = ids.len();
+            let close = |x: &[f32], y: &[f32], what: &str| {
+                assert_eq!(x.len(), y.len(), "{n} tokens: {what}");
+                let worst = x
+                    .iter()
+                    .zip(y)
+                    .map(|(a, b)| (a - b).abs())
+                    .fold(0f32, f32::max);
+                assert!(worst < 1e-4, "{n} tokens: {what} differs by {worst}");
+            };
+            close(&b.initial_state, &one.initial_state, "s_0");
+            let (lb, lo) = (b.instruction.language(), one.instruction.language());
+            close(&flat(&lb.rows), &flat(&lo.rows), "X's rows");
+            for (kb, ko) in lb.kv.iter().zip(&lo.kv) {
+                close(&flat(&kb.keys_t), &flat(&ko.keys_t), "keys");
+                close(&flat(&kb.values), &flat(&ko.values), "values");
+            }
+            // The sessions' reservations are sized by the single pass's layout: a batched
+            // cache holds the same bytes (its own rows only, not the batch's storage).
+            assert!(
+                b.memory_bytes == one.memory_bytes,
+                "{n} tokens: batched {} bytes, single {}",
+                b.memory_bytes,
+                one.memory_bytes
+            );
         }
     }
 

@@ -14,8 +14,11 @@
 //! of one episode never share a batch (the later one waits for the next batch). If a batched
 //! call fails, its steps are retried one by one so only the faulty step gets the error.
 //!
-//! A language pass runs on its own between batches; when both wait, the threads take a step
-//! batch and a language pass in turn, so neither starves the other.
+//! Language passes run between step batches; when both wait, the threads take a step batch
+//! and the language passes in turn, so neither starves the other. The language passes waiting
+//! at that moment (episodes that started together) go in ONE padded call, up to
+//! `max_batch_size` of them; if that call fails, they are retried one by one so only the faulty
+//! instruction gets the error.
 //!
 //! The compute threads are watched ([`Batcher::health`]): a model call that panics fails its
 //! steps (INTERNAL) and the thread goes on; a thread that dies anyway is counted and can be
@@ -44,6 +47,12 @@ pub trait StepBackend: Send + Sync + 'static {
     fn step_batch(&self, jobs: &[&StepJob<Self::Instruction>]) -> Result<Vec<StepResult>>;
     /// The language pass over checked token ids (`[CLS] .. [SEP]`).
     fn encode(&self, token_ids: &[u32]) -> Result<Encoded<Self::Instruction>>;
+    /// The language passes of several instructions in ONE call; one result per instruction,
+    /// in order. The default runs them one by one; a backend that can pad them into one
+    /// batched pass overrides it.
+    fn encode_batch(&self, batch: &[&[u32]]) -> Result<Vec<Encoded<Self::Instruction>>> {
+        batch.iter().map(|ids| self.encode(ids)).collect()
+    }
 }
 
 /// Batching settings.
@@ -84,7 +93,7 @@ enum Work<I> {
 /// What a compute thread takes off the queue at once.
 enum Unit<I> {
     Steps(Vec<Pending<I>>),
-    Encode(PendingEncode<I>),
+    Encodes(Vec<PendingEncode<I>>),
 }
 
 struct Queue<I> {
@@ -369,13 +378,18 @@ fn compute_loop<B: StepBackend>(
             panic!("compute thread {slot}: injected crash (test hook)");
         }
         let batch = match unit {
-            Unit::Encode(pending) => {
-                if pending.reply.is_closed() {
+            Unit::Encodes(passes) => {
+                // Skip the passes whose caller has gone.
+                let passes: Vec<_> = passes
+                    .into_iter()
+                    .filter(|p| !p.reply.is_closed())
+                    .collect();
+                if passes.is_empty() {
                     continue;
                 }
                 counters.busy_since[slot].store(counters.now_ms(), Ordering::SeqCst);
                 stall(faults);
-                run_encode(backend, pending);
+                run_encodes(backend, passes);
                 counters.busy_since[slot].store(0, Ordering::SeqCst);
                 continue;
             }
@@ -418,18 +432,68 @@ fn guarded<R>(what: &str, call: impl FnOnce() -> Result<R>) -> Result<R> {
     })
 }
 
-/// One language pass, in the span of the request that asked for it.
-fn run_encode<B: StepBackend>(backend: &B, pending: PendingEncode<B::Instruction>) {
-    let _entered = pending.span.enter();
+/// The waiting language passes in one batched call (one alone: the single pass); each
+/// answer is sent in the span of the request that asked for it.
+fn run_encodes<B: StepBackend>(backend: &B, passes: Vec<PendingEncode<B::Instruction>>) {
     let started = Instant::now();
-    let encoded = guarded("a language pass", || backend.encode(&pending.token_ids));
-    tracing::debug!(
-        tokens = pending.token_ids.len(),
-        compute_us = started.elapsed().as_micros() as u64,
-        "language pass"
-    );
-    // The caller may have gone meanwhile; nothing to do then.
-    let _ = pending.reply.send(encoded);
+    let span = tracing::debug_span!("language batch", passes = passes.len());
+    for p in &passes {
+        span.follows_from(&p.span);
+    }
+    let entered = span.enter();
+    metrics::language_batch_size(passes.len());
+    let single = |p: &PendingEncode<B::Instruction>| {
+        guarded("a language pass", || backend.encode(&p.token_ids))
+    };
+    let results: Vec<Result<Encoded<B::Instruction>>> = match passes.as_slice() {
+        [one] => vec![single(one)],
+        _ => {
+            let ids: Vec<&[u32]> = passes.iter().map(|p| p.token_ids.as_slice()).collect();
+            match guarded("a batched language pass", || backend.encode_batch(&ids)) {
+                Ok(all) if all.len() == passes.len() => all.into_iter().map(Ok).collect(),
+                // A failed (or malformed) batched pass: one by one, so only the faulty
+                // instruction gets its error.
+                _ => passes.iter().map(single).collect(),
+            }
+        }
+    };
+    let compute = started.elapsed();
+    drop(entered);
+    let size = passes.len();
+    for (p, encoded) in passes.into_iter().zip(results) {
+        p.span.in_scope(|| {
+            tracing::debug!(
+                tokens = p.token_ids.len(),
+                batch = size,
+                compute_us = compute.as_micros() as u64,
+                ok = encoded.is_ok(),
+                "language pass"
+            );
+        });
+        // The caller may have gone meanwhile; nothing to do then.
+        let _ = p.reply.send(encoded);
+    }
+}
+
+/// Takes the language passes waiting now (at most `max`): those set aside while a batch was
+/// collected, then any already in the channel. A step met in the channel keeps its place at
+/// the head of the next batch (with the deferred steps, which go first).
+fn take_encodes<I>(q: &mut Queue<I>, max: usize) -> Vec<PendingEncode<I>> {
+    let mut passes: Vec<PendingEncode<I>> = Vec::new();
+    while passes.len() < max {
+        match q.encodes.pop_front() {
+            Some(e) => passes.push(e),
+            None => break,
+        }
+    }
+    while passes.len() < max {
+        match q.rx.try_recv() {
+            Ok(Work::Encode(e)) => passes.push(e),
+            Ok(Work::Step(p)) => q.deferred.push_back(p),
+            Err(_) => break,
+        }
+    }
+    passes
 }
 
 /// One batched model call; a panic in the model fails the call (INTERNAL) instead of the
@@ -449,15 +513,13 @@ fn collect<I>(
     counters: &Counters,
     active: &AtomicUsize,
 ) -> Option<Unit<I>> {
-    // A language pass that waited goes first, unless one just ran.
-    if !q.steps_turn {
-        if let Some(e) = q.encodes.pop_front() {
-            q.steps_turn = true;
-            return Some(Unit::Encode(e));
-        }
+    let max = config.max_batch_size.max(1);
+    // Language passes that waited go first, unless some just ran.
+    if !q.steps_turn && !q.encodes.is_empty() {
+        q.steps_turn = true;
+        return Some(Unit::Encodes(take_encodes(q, max)));
     }
     q.steps_turn = false;
-    let max = config.max_batch_size.max(1);
     let mut batch: Vec<Pending<I>> = Vec::with_capacity(max);
     let mut episodes: HashSet<String> = HashSet::new();
 
@@ -488,8 +550,12 @@ fn collect<I>(
             None => {}
         }
         if batch.is_empty() {
+            if q.encodes.is_empty() {
+                // The channel is closed and drained: every sender has gone.
+                return None;
+            }
             q.steps_turn = true;
-            return q.encodes.pop_front().map(Unit::Encode);
+            return Some(Unit::Encodes(take_encodes(q, max)));
         }
     }
     let deadline = Instant::now() + config.max_queue_delay;
@@ -631,11 +697,28 @@ mod tests {
             if token_ids.is_empty() {
                 panic!("the fake model panics on no tokens");
             }
-            Ok(Encoded {
-                instruction: Arc::new(()),
-                initial_state: token_ids.iter().map(|&t| t as f32).collect(),
-                memory_bytes: token_ids.len(),
-            })
+            Ok(fake_encoded(token_ids))
+        }
+
+        /// Records one entry per call, with one "encode" per instruction; panics on an empty
+        /// instruction like the single pass.
+        fn encode_batch(&self, batch: &[&[u32]]) -> Result<Vec<Encoded<()>>> {
+            self.batches
+                .lock()
+                .unwrap()
+                .push(batch.iter().map(|_| "encode".to_string()).collect());
+            if batch.iter().any(|ids| ids.is_empty()) {
+                panic!("the fake model panics on no tokens");
+            }
+            Ok(batch.iter().map(|ids| fake_encoded(ids)).collect())
+        }
+    }
+
+    fn fake_encoded(token_ids: &[u32]) -> Encoded<()> {
+        Encoded {
+            instruction: Arc::new(()),
+            initial_state: token_ids.iter().map(|&t| t as f32).collect(),
+            memory_bytes: token_ids.len(),
         }
     }
 
@@ -862,6 +945,74 @@ mod tests {
             "{err:?}"
         );
         assert_eq!(b.run(job("after", 1.0)).await.unwrap().state, vec![2.0]);
+    }
+
+    #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+    async fn language_passes_that_wait_together_share_one_call() {
+        let (fake, b) = setup(1, 0);
+        fake.gate.store(true, Ordering::SeqCst); // hold a batch so the others queue up
+        let hold = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        // Six passes wait (more than max_batch_size 4), the second one faulty, then a step.
+        let mut passes = Vec::new();
+        for i in 0..6u32 {
+            let b = b.clone();
+            let ids = if i == 1 { vec![] } else { vec![i, i + 10] };
+            passes.push(tokio::spawn(async move { b.encode(ids).await }));
+            // in this order in the queue
+            tokio::time::sleep(Duration::from_millis(5)).await;
+        }
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        let step = {
+            let b = b.clone();
+            tokio::spawn(async move { b.run(job("next", 1.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        fake.gate.store(false, Ordering::SeqCst);
+        hold.await.unwrap().unwrap();
+        let mut results = Vec::new();
+        for p in passes {
+            results.push(p.await.unwrap());
+        }
+        for (i, r) in results.iter().enumerate() {
+            let i = i as u32;
+            if i == 1 {
+                assert!(
+                    matches!(r, Err(ServiceError::Internal(m)) if m.contains("panicked")),
+                    "{:?}",
+                    r.as_ref().err()
+                );
+            } else {
+                let state = &r
+                    .as_ref()
+                    .expect("a good instruction is encoded")
+                    .initial_state;
+                assert_eq!(state, &vec![i as f32, (i + 10) as f32], "pass {i}");
+            }
+        }
+        assert_eq!(step.await.unwrap().unwrap().state, vec![2.0]);
+        let calls: Vec<Vec<String>> = fake.batches.lock().unwrap().clone();
+        let sizes: Vec<(String, usize)> = calls.iter().map(|c| (c[0].clone(), c.len())).collect();
+        let e = |n| ("encode".to_string(), n);
+        assert_eq!(
+            sizes,
+            [
+                ("hold".to_string(), 1),
+                // the first four in one call, which panics on the faulty one: retried one by one
+                e(4),
+                e(1),
+                e(1),
+                e(1),
+                e(1),
+                // the other two, then the step queued behind them
+                e(2),
+                ("next".to_string(), 1),
+            ],
+            "{calls:?}"
+        );
     }
 
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]

@@ -218,6 +218,11 @@ pub fn batch_size(n: usize) {
     histogram!("vln_batch_size").record(n as f64);
 }
 
+/// One language call over this many instructions (episodes that started together).
+pub fn language_batch_size(n: usize) {
+    histogram!("vln_language_batch_size").record(n as f64);
+}
+
 /// How long a step waited in the queue.
 pub fn queue_wait(d: Duration) {
     histogram!("vln_queue_wait_seconds").record(d.as_secs_f64());

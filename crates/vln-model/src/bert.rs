@@ -6,6 +6,7 @@ use candle_core::{DType, Result, Tensor, D};
 use candle_nn::{Embedding, VarBuilder};
 
 use crate::config::ModelConfig;
+use crate::heads::{head_block, HeadLayout};
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode, BERT_INIT};
 
 /// Value added to the attention scores of masked positions (as in BERT).
@@ -516,6 +517,12 @@ pub(crate) fn project_kv(
         Some(f) => {
             let h = heads * head_size;
             let y = f.forward(x)?;
+            // Inference: both blocks straight from the fused output into the cache's layout.
+            let keys_t = head_block(&y, 0, heads, head_size, HeadLayout::Transposed)?;
+            let values = head_block(&y, h, heads, head_size, HeadLayout::Rows)?;
+            if let (Some(keys_t), Some(values)) = (keys_t, values) {
+                return Ok(LayerKv { keys_t, values });
+            }
             (
                 y.narrow(2, 0, h)?.contiguous()?,
                 y.narrow(2, h, h)?.contiguous()?,
@@ -581,16 +588,22 @@ pub(crate) fn fused_self_attention(
     let h_all = h3 / 3;
     let qkv = qkv.contiguous()?;
     // Keys transposed per head `[B, heads, hd, T]`, values `[B, heads, T, hd]`.
-    let keys_t = qkv
-        .narrow(2, h_all, h_all)?
-        .reshape((b, t, heads, head_size))?
-        .permute((0, 2, 3, 1))?
-        .contiguous()?;
-    let values = qkv
-        .narrow(2, 2 * h_all, h_all)?
-        .reshape((b, t, heads, head_size))?
-        .transpose(1, 2)?
-        .contiguous()?;
+    let keys_t = match head_block(&qkv, h_all, heads, head_size, HeadLayout::Transposed)? {
+        Some(k) => k,
+        None => qkv
+            .narrow(2, h_all, h_all)?
+            .reshape((b, t, heads, head_size))?
+            .permute((0, 2, 3, 1))?
+            .contiguous()?,
+    };
+    let values = match head_block(&qkv, 2 * h_all, heads, head_size, HeadLayout::Rows)? {
+        Some(v) => v,
+        None => qkv
+            .narrow(2, 2 * h_all, h_all)?
+            .reshape((b, t, heads, head_size))?
+            .transpose(1, 2)?
+            .contiguous()?,
+    };
     let mask = mask.contiguous()?;
     let shapes = CrossShapes {
         batch: b,

@@ -21,6 +21,7 @@ pub mod config;
 pub mod cpu_features;
 pub mod error;
 pub mod fuzzing;
+mod heads;
 pub mod hf;
 pub mod import;
 pub mod kernels;

@@ -5,7 +5,7 @@ use std::path::{Path, PathBuf};
 
 use candle_core::{DType, Device, Tensor};
 
-use crate::config::ModelConfig;
+use crate::config::{Architecture, ModelConfig};
 use crate::cpu_features::CpuFeatures;
 use crate::error::{ModelError, Result};
 use crate::kernels::{Bf16Kernel, PackedPrecision};
@@ -518,22 +518,50 @@ impl Navigator {
             .enumerate()
             .map(|(i, token_ids)| {
                 let rows = token_ids.len() - 1;
+                // Copies, not views: a view of one instruction would keep the whole batch's
+                // storage alive for as long as its session lives.
                 let kv = all
                     .kv
                     .iter()
                     .map(|l| {
                         Ok(crate::bert::LayerKv {
-                            keys_t: l.keys_t.narrow(0, i, 1)?.narrow(3, 0, rows)?.contiguous()?,
-                            values: l.values.narrow(0, i, 1)?.narrow(2, 0, rows)?.contiguous()?,
+                            keys_t: l
+                                .keys_t
+                                .narrow(0, i, 1)?
+                                .narrow(3, 0, rows)?
+                                .force_contiguous()?,
+                            values: l
+                                .values
+                                .narrow(0, i, 1)?
+                                .narrow(2, 0, rows)?
+                                .force_contiguous()?,
                         })
                     })
                     .collect::<candle_core::Result<Vec<_>>>()?;
-                let valid_rows = Tensor::ones((1, rows), DType::F32, dev)?;
+                // The single pass's layout, so a session's bytes do not depend on whether its
+                // pass was batched: X's rows are a view into one (rows + 1) x H storage whose
+                // first row is s_0 (single-stream: X's [CLS] row; two-stream, whose s_0 is the
+                // pooler's own vector, the row only keeps the storage's size), and the
+                // validity mask a view into rows + 1 ones.
+                let s0 = all.initial_state.narrow(0, i, 1)?;
+                let x = Tensor::cat(
+                    &[
+                        &s0.unsqueeze(1)?,
+                        &all.rows.narrow(0, i, 1)?.narrow(1, 0, rows)?,
+                    ],
+                    1,
+                )?;
+                let initial_state = match self.config.architecture {
+                    Architecture::SingleStream => x.narrow(1, 0, 1)?.squeeze(1)?,
+                    Architecture::TwoStream => s0.force_contiguous()?,
+                };
+                let valid_rows =
+                    Tensor::ones((1, rows + 1), DType::F32, dev)?.narrow(1, 1, rows)?;
                 let language = LanguageBatch {
-                    rows: all.rows.narrow(0, i, 1)?.narrow(1, 0, rows)?.contiguous()?,
+                    rows: x.narrow(1, 1, rows)?,
                     mask: crate::bert::additive_mask(&valid_rows)?,
                     valid: valid_rows,
-                    initial_state: all.initial_state.narrow(0, i, 1)?.contiguous()?,
+                    initial_state,
                     kv,
                 };
                 self.cache(token_ids, language)

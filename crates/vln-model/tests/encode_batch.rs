@@ -11,6 +11,15 @@ fn flat(t: &candle_core::Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
 }
 
+/// The floats of the storage behind a tensor (all of it, also for a view).
+fn storage_len(t: &candle_core::Tensor) -> usize {
+    let (storage, _) = t.storage_and_layout();
+    match &*storage {
+        candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => v.len(),
+        _ => panic!("expected an f32 CPU tensor"),
+    }
+}
+
 fn diff(a: &[f32], b: &[f32]) -> f32 {
     assert_eq!(a.len(), b.len(), "sizes differ");
     a.iter()
@@ -53,6 +62,25 @@ fn check(cfg: ModelConfig) {
         let d = diff(&b.initial_state(), &one.initial_state());
         assert!(d <= 1e-6, "s_0 differs by {d}");
         assert!(diff(&flat(&lb.rows), &flat(&lo.rows)) <= 1e-6);
+        // A batched cache holds its own instruction's storage, laid out as the single pass's
+        // (not a view into the whole batch, which would live as long as the session).
+        for (tb, to, what) in [
+            (&lb.rows, &lo.rows, "rows"),
+            (&lb.initial_state, &lo.initial_state, "s_0"),
+            (&lb.valid, &lo.valid, "valid"),
+            (&lb.mask, &lo.mask, "mask"),
+        ] {
+            assert_eq!(
+                storage_len(tb),
+                storage_len(to),
+                "{} tokens: {what}",
+                ids.len()
+            );
+        }
+        for (kb, ko) in lb.kv.iter().zip(&lo.kv) {
+            assert_eq!(storage_len(&kb.keys_t), kb.keys_t.elem_count());
+            assert_eq!(storage_len(&kb.values), storage_len(&ko.values));
+        }
         assert_eq!(lb.kv.len(), cfg.cached_layers());
         for (kb, ko) in lb.kv.iter().zip(&lo.kv) {
             assert!(diff(&flat(&kb.keys_t), &flat(&ko.keys_t)) <= 1e-6);
