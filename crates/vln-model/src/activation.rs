@@ -4,7 +4,7 @@
 //! 3e-7 (1 + |x|)). candle's `gelu_erf` calls a
 //! scalar `erff` per element, which was 5% of a bert-base step at batch 32.
 
-use candle_core::{CpuStorage, CustomOp1, Layout, Result, Shape, Tensor};
+use candle_core::{CpuStorage, CustomOp1, InplaceOp1, Layout, Result, Shape, Tensor};
 use rayon::prelude::*;
 
 // The published coefficients, kept digit for digit.
@@ -56,6 +56,13 @@ fn gelu_chunk(src: &[f32], dst: &mut [f32]) {
     }
 }
 
+#[inline(always)]
+fn gelu_chunk_in_place(x: &mut [f32]) {
+    for v in x.iter_mut() {
+        *v = gelu(*v);
+    }
+}
+
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f")]
 unsafe fn gelu_chunk_avx512(src: &[f32], dst: &mut [f32]) {
@@ -66,6 +73,40 @@ unsafe fn gelu_chunk_avx512(src: &[f32], dst: &mut [f32]) {
 #[target_feature(enable = "avx2,fma")]
 unsafe fn gelu_chunk_avx2(src: &[f32], dst: &mut [f32]) {
     gelu_chunk(src, dst)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn gelu_chunk_in_place_avx512(x: &mut [f32]) {
+    gelu_chunk_in_place(x)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn gelu_chunk_in_place_avx2(x: &mut [f32]) {
+    gelu_chunk_in_place(x)
+}
+
+/// [`gelu_slice`] over `x` itself: no output buffer to allocate, zero and fill.
+pub fn gelu_slice_in_place(x: &mut [f32]) {
+    #[cfg(target_arch = "x86_64")]
+    let (wide, avx2) = (
+        crate::cpu_features::CpuFeatures::get().avx512f,
+        std::arch::is_x86_feature_detected!("avx2") && std::arch::is_x86_feature_detected!("fma"),
+    );
+    x.par_chunks_mut(16 * 1024).for_each(|c| {
+        #[cfg(target_arch = "x86_64")]
+        {
+            // SAFETY: each variant runs only where the CPU has its features.
+            if wide {
+                return unsafe { gelu_chunk_in_place_avx512(c) };
+            }
+            if avx2 {
+                return unsafe { gelu_chunk_in_place_avx2(c) };
+            }
+        }
+        gelu_chunk_in_place(c)
+    });
 }
 
 /// GELU of every element of `src` into `dst` (same length), in parallel chunks, with the
@@ -114,6 +155,49 @@ impl CustomOp1 for GeluErf {
     }
 }
 
+struct GeluErfInPlace;
+
+impl InplaceOp1 for GeluErfInPlace {
+    fn name(&self) -> &'static str {
+        "gelu-erf-vectorised-in-place"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> Result<()> {
+        let (a, b) = match layout.contiguous_offsets() {
+            Some(r) => r,
+            None => candle_core::bail!("gelu: expected a contiguous tensor"),
+        };
+        match storage {
+            CpuStorage::F32(v) => gelu_slice_in_place(&mut v[a..b]),
+            _ => candle_core::bail!("gelu: expected f32"),
+        }
+        Ok(())
+    }
+}
+
+/// [`gelu_erf`] that overwrites `x` in place, for a product's fresh output that nothing else
+/// holds (the caller's guarantee: candle cannot tell whether another handle shares the
+/// storage): no output buffer to allocate, zero and fill. Only a contiguous f32 CPU tensor
+/// that spans its whole storage and is outside any gradient graph is overwritten; anything
+/// else gets a new tensor as from [`gelu_erf`].
+pub fn gelu_erf_fresh(x: Tensor) -> Result<Tensor> {
+    let whole = {
+        let (storage, layout) = x.storage_and_layout();
+        match &*storage {
+            candle_core::Storage::Cpu(CpuStorage::F32(v)) => {
+                layout.contiguous_offsets() == Some((0, v.len()))
+            }
+            _ => false,
+        }
+    };
+    if whole && !x.track_op() {
+        x.inplace_op1(&GeluErfInPlace)?;
+        Ok(x)
+    } else {
+        gelu_erf(&x)
+    }
+}
+
 /// GELU (exact-erf form) for the no-grad inference path: vectorised on f32 CPU tensors,
 /// candle's `gelu_erf` otherwise.
 pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
@@ -127,6 +211,23 @@ pub fn gelu_erf(x: &Tensor) -> Result<Tensor> {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn in_place_gelu_equals_the_copying_one_and_leaves_views_alone() {
+        let data: Vec<f32> = (0..40_000).map(|i| (i as f32 - 20_000.0) * 3e-4).collect();
+        let dev = candle_core::Device::Cpu;
+        let fresh = Tensor::from_vec(data.clone(), (200, 200), &dev).unwrap();
+        let copied = gelu_erf(&fresh).unwrap();
+        let in_place = gelu_erf_fresh(fresh).unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        assert_eq!(flat(&in_place), flat(&copied));
+        // A view of part of a storage gets a new tensor; its source is left as it was.
+        let whole = Tensor::from_vec(data.clone(), (200, 200), &dev).unwrap();
+        let part = whole.narrow(0, 10, 5).unwrap();
+        let g = gelu_erf_fresh(part).unwrap();
+        assert_eq!(flat(&whole), data);
+        assert_eq!(flat(&g), flat(&copied.narrow(0, 10, 5).unwrap()));
+    }
 
     /// erf in f64 by its Maclaurin series (|x| <= 3) or the continued fraction of erfc.
     fn erf64(x: f64) -> f64 {

@@ -217,16 +217,17 @@ impl BertLayer {
     fn finish(&self, context: &Tensor, residual: &Tensor, mode: Mode) -> Result<Tensor> {
         let a = self.attention_output.forward(context)?;
         let a = dropout(&a, self.hidden_dropout, mode)?;
-        let a = self.attention_norm.forward(&(a + residual)?, mode)?;
+        let a = self.attention_norm.forward_residual(a, residual, mode)?;
         let i = self.intermediate.forward(&a)?;
         let i = if mode.differentiable {
             i.gelu_erf()?
         } else {
-            crate::activation::gelu_erf(&i)?
+            // `i` is this product's own output: overwritten in place.
+            crate::activation::gelu_erf_fresh(i)?
         };
         let o = self.output.forward(&i)?;
         let o = dropout(&o, self.hidden_dropout, mode)?;
-        self.output_norm.forward(&(o + a)?, mode)
+        self.output_norm.forward_residual(o, &a, mode)
     }
 
     /// Full self-attention layer (language pass). `x`: `[B, T, H]`; `mask`: additive

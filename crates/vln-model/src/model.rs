@@ -683,8 +683,10 @@ pub fn candidate_tensors(
     let b = episodes.len();
     let c_max = episodes.iter().map(|c| c.len()).max().unwrap_or(0) + 1;
     let width = visual_size + angle_size;
-    let mut cand = vec![0f32; b * c_max * width];
-    let mut valid = vec![0f32; b * c_max];
+    // Written row by row (no zero-fill of the whole 2176-float-wide matrix first): the
+    // candidates, then zero rows for STOP and the padding.
+    let mut cand = Vec::with_capacity(b * c_max * width);
+    let mut valid = Vec::with_capacity(b * c_max);
     for (i, list) in episodes.iter().enumerate() {
         for (j, c) in list.iter().enumerate() {
             if c.feature.len() != visual_size {
@@ -693,17 +695,15 @@ pub fn candidate_tensors(
                     c.feature.len()
                 );
             }
-            let row = &mut cand[(i * c_max + j) * width..(i * c_max + j + 1) * width];
-            row[..visual_size].copy_from_slice(c.feature);
-            row[visual_size..].copy_from_slice(&crate::nn::angle_feature(
+            cand.extend_from_slice(c.feature);
+            cand.extend_from_slice(&crate::nn::angle_feature(
                 c.heading,
                 c.elevation,
                 angle_size,
             ));
         }
-        for v in &mut valid[i * c_max..i * c_max + list.len() + 1] {
-            *v = 1.0;
-        }
+        cand.resize((i + 1) * c_max * width, 0.0);
+        valid.extend((0..c_max).map(|j| if j <= list.len() { 1f32 } else { 0.0 }));
     }
     Ok((
         Tensor::from_vec(cand, (b, c_max, width), device)?,

@@ -198,6 +198,111 @@ impl LayerNorm {
             candle_nn::ops::layer_norm(&x.contiguous()?, &self.weight, &self.bias, self.eps as f32)
         }
     }
+
+    /// `forward(x + residual)`. In no-grad inference, with `x` a product's fresh output that
+    /// nothing else holds (the caller's guarantee) and everything f32 on the CPU, the sum and
+    /// the normalisation are one pass over `x`'s own storage: no sum tensor, no output buffer.
+    pub fn forward_residual(&self, x: Tensor, residual: &Tensor, mode: Mode) -> Result<Tensor> {
+        if mode.differentiable || mode.dropout || x.track_op() || x.dims() != residual.dims() {
+            return self.forward(&(x + residual)?, mode);
+        }
+        let fused = {
+            let (storage, layout) = x.storage_and_layout();
+            matches!(&*storage, candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v))
+                if layout.contiguous_offsets() == Some((0, v.len())))
+        };
+        if !fused {
+            return self.forward(&(x + residual)?, mode);
+        }
+        let (residual, weight, bias) = (
+            residual.contiguous()?,
+            self.weight.contiguous()?,
+            self.bias.contiguous()?,
+        );
+        let op = ResidualLayerNorm {
+            weight: &weight,
+            bias: &bias,
+            eps: self.eps as f32,
+        };
+        x.inplace_op2(&residual, &op)?;
+        Ok(x)
+    }
+}
+
+/// `x <- LayerNorm(x + residual)` row by row over the last dimension, in place.
+struct ResidualLayerNorm<'a> {
+    weight: &'a Tensor,
+    bias: &'a Tensor,
+    eps: f32,
+}
+
+impl candle_core::InplaceOp2 for ResidualLayerNorm<'_> {
+    fn name(&self) -> &'static str {
+        "residual-layer-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &mut candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+    ) -> Result<()> {
+        use candle_core::CpuStorage;
+        use rayon::prelude::*;
+        let slice = |s: &'_ CpuStorage, l: &candle_core::Layout| -> Result<Vec<f32>> {
+            match (s, l.contiguous_offsets()) {
+                (CpuStorage::F32(v), Some((a, b))) => Ok(v[a..b].to_vec()),
+                _ => candle_core::bail!("residual layer norm: expected contiguous f32"),
+            }
+        };
+        let (x, (a, b)) = match (s1, l1.contiguous_offsets()) {
+            (CpuStorage::F32(v), Some(r)) => (v, r),
+            _ => candle_core::bail!("residual layer norm: expected contiguous f32"),
+        };
+        let r = match (s2, l2.contiguous_offsets()) {
+            (CpuStorage::F32(v), Some((c, d))) => &v[c..d],
+            _ => candle_core::bail!("residual layer norm: expected contiguous f32"),
+        };
+        let gamma = {
+            let (g, l) = self.weight.storage_and_layout();
+            match &*g {
+                candle_core::Storage::Cpu(c) => slice(c, l)?,
+                _ => candle_core::bail!("residual layer norm: expected CPU weights"),
+            }
+        };
+        let beta = {
+            let (g, l) = self.bias.storage_and_layout();
+            match &*g {
+                candle_core::Storage::Cpu(c) => slice(c, l)?,
+                _ => candle_core::bail!("residual layer norm: expected CPU weights"),
+            }
+        };
+        let h = l1.dims().last().copied().unwrap_or(0);
+        let x = &mut x[a..b];
+        if h == 0 || x.len() != r.len() || gamma.len() != h || beta.len() != h {
+            candle_core::bail!("residual layer norm: shapes do not match");
+        }
+        let eps = self.eps;
+        x.par_chunks_mut(h * 32)
+            .zip(r.par_chunks(h * 32))
+            .for_each(|(xs, rs)| {
+                for (row, res) in xs.chunks_mut(h).zip(rs.chunks(h)) {
+                    let mut sum = 0f32;
+                    for (v, &q) in row.iter_mut().zip(res) {
+                        *v += q;
+                        sum += *v;
+                    }
+                    let mean = sum / h as f32;
+                    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
+                    let inv = 1.0 / (var + eps).sqrt();
+                    for ((v, g), b) in row.iter_mut().zip(&gamma).zip(&beta) {
+                        *v = (*v - mean) * inv * g + b;
+                    }
+                }
+            });
+        Ok(())
+    }
 }
 
 /// Softmax over the last dimension.
@@ -229,4 +334,83 @@ pub fn angle_feature(heading: f32, elevation: f32, size: usize) -> Vec<f32> {
         e.cos() as f32,
     ];
     (0..size).map(|i| quad[i % 4]).collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::{DType, Device};
+
+    /// LayerNorm of `x + r` in f64, row by row: the reference.
+    fn naive(x: &[f32], r: &[f32], g: &[f32], b: &[f32], h: usize, eps: f64) -> Vec<f32> {
+        let mut out = Vec::new();
+        for (xs, rs) in x.chunks(h).zip(r.chunks(h)) {
+            let v: Vec<f64> = xs.iter().zip(rs).map(|(a, c)| f64::from(a + c)).collect();
+            let mean = v.iter().sum::<f64>() / h as f64;
+            let var = v.iter().map(|a| (a - mean).powi(2)).sum::<f64>() / h as f64;
+            for (j, a) in v.iter().enumerate() {
+                let y = (a - mean) / (var + eps).sqrt() * f64::from(g[j]) + f64::from(b[j]);
+                out.push(y as f32);
+            }
+        }
+        out
+    }
+
+    #[test]
+    fn the_fused_residual_layer_norm_matches_a_naive_one() {
+        let (rows, h) = (70, 48);
+        let dev = Device::Cpu;
+        let x: Vec<f32> = (0..rows * h)
+            .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.07)
+            .collect();
+        let r: Vec<f32> = (0..rows * h)
+            .map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.11)
+            .collect();
+        let g: Vec<f32> = (0..h).map(|j| 0.5 + j as f32 * 0.02).collect();
+        let b: Vec<f32> = (0..h).map(|j| j as f32 * 0.01 - 0.2).collect();
+        let ln = LayerNorm {
+            weight: Tensor::from_vec(g.clone(), h, &dev).unwrap(),
+            bias: Tensor::from_vec(b.clone(), h, &dev).unwrap(),
+            eps: 1e-12,
+        };
+        let want = naive(&x, &r, &g, &b, h, 1e-12);
+        let residual = Tensor::from_vec(r.clone(), (2, rows / 2, h), &dev).unwrap();
+        let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let worst = |got: &[f32]| {
+            got.iter()
+                .zip(&want)
+                .map(|(a, c)| (a - c).abs())
+                .fold(0f32, f32::max)
+        };
+        // fused, in place
+        let fresh = Tensor::from_vec(x.clone(), (2, rows / 2, h), &dev).unwrap();
+        let fused = ln
+            .forward_residual(fresh, &residual, Mode::INFERENCE)
+            .unwrap();
+        assert!(
+            worst(&flat(&fused)) < 2e-5,
+            "fused: {}",
+            worst(&flat(&fused))
+        );
+        // a view (not its whole storage) and the differentiable mode take the general path
+        let big =
+            Tensor::from_vec([x.clone(), x.clone()].concat(), (4, rows / 2, h), &dev).unwrap();
+        let view = big.narrow(0, 2, 2).unwrap();
+        let general = ln
+            .forward_residual(view, &residual, Mode::INFERENCE)
+            .unwrap();
+        assert!(worst(&flat(&general)) < 2e-5);
+        assert_eq!(
+            flat(&big.narrow(0, 0, 2).unwrap()),
+            x,
+            "the source is untouched"
+        );
+        let var = candle_core::Var::from_vec(x.clone(), (2, rows / 2, h), &dev).unwrap();
+        let train = ln
+            .forward_residual(var.as_tensor().clone(), &residual, Mode::TRAIN)
+            .unwrap();
+        assert!(worst(&flat(&train)) < 2e-5);
+        assert_eq!(flat(var.as_tensor()), x, "a variable is never overwritten");
+        assert_eq!(train.dtype(), DType::F32);
+    }
 }

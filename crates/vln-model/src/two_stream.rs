@@ -110,7 +110,7 @@ impl AttentionBlock {
     fn finish(&self, context: &Tensor, residual: &Tensor, mode: Mode) -> Result<Tensor> {
         let a = self.output.forward(context)?;
         let a = dropout(&a, self.hidden_dropout, mode)?;
-        self.norm.forward(&(a + residual)?, mode)
+        self.norm.forward_residual(a, residual, mode)
     }
 
     /// Key/value projections of the language rows `[B, T', H]`, cached per episode.
@@ -258,11 +258,12 @@ impl FeedForward {
         let i = if mode.differentiable {
             i.gelu_erf()?
         } else {
-            crate::activation::gelu_erf(&i)?
+            // `i` is this product's own output: overwritten in place.
+            crate::activation::gelu_erf_fresh(i)?
         };
         let o = self.output.forward(&i)?;
         let o = dropout(&o, self.dropout, mode)?;
-        self.norm.forward(&(o + x)?, mode)
+        self.norm.forward_residual(o, x, mode)
     }
 }
 

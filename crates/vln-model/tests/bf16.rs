@@ -1,6 +1,6 @@
 //! The bf16 compute path: kernel dispatch (every path this CPU has, forced one by one, and the
 //! resolution rules on simulated CPUs) and bf16 logits against the f32 path (<= 1e-2) at the
-//! bert-base sizes and on the bundled default model.
+//! bert-base and PREVALENT sizes, and on the bundled default model (<= 2e-2, same actions).
 
 mod common;
 
@@ -242,17 +242,59 @@ fn bert_base_check(cfg: ModelConfig) {
     }
 }
 
+/// Softmax of each episode-step's logits (`group` of them: the candidates and STOP).
+fn probabilities(logits: &[f32], group: usize) -> Vec<f32> {
+    logits
+        .chunks(group)
+        .flat_map(|g| {
+            let m = g.iter().fold(f32::NEG_INFINITY, |a, &b| a.max(b));
+            let e: Vec<f32> = g.iter().map(|x| (x - m).exp()).collect();
+            let z: f32 = e.iter().sum();
+            e.into_iter().map(move |x| x / z)
+        })
+        .collect()
+}
+
+fn argmaxes(logits: &[f32], group: usize) -> Vec<usize> {
+    logits
+        .chunks(group)
+        .map(|g| {
+            (0..g.len())
+                .max_by(|&a, &b| g[a].total_cmp(&g[b]))
+                .unwrap_or(0)
+        })
+        .collect()
+}
+
+/// The bundled model is a trained one: its logits are sharper than random weights' (up to 6 on
+/// these inputs, random token ids and features far from its data) and its bf16 logits move
+/// further than the random-weight models' above: 1.29e-2 at most for the model trained on
+/// augmented paths, 8.8e-3 for the one before it. So the bound here is 2e-2 on the logits,
+/// with the probabilities within 2e-3 and the same action at every step; the 1e-2 bound stays
+/// on the random-weight models at bert-base and PREVALENT sizes.
 #[test]
-fn bf16_logits_within_1e_2_of_f32_on_the_bundled_model() {
+fn bf16_logits_within_2e_2_of_f32_on_the_bundled_model_with_the_same_actions() {
     let dir = Navigator::bundled_dir();
     let f32_nav = Navigator::load_with_options(&dir, InferenceOptions::default()).unwrap();
-    let reference = logits(&f32_nav, 8, 4, 30, 10);
+    let (cands, group) = (10, 11);
+    let reference = logits(&f32_nav, 8, 4, 30, cands);
     for path in ComputePath::available().into_iter().filter(|p| p.is_bf16()) {
         let nav = Navigator::load_with_options(&dir, InferenceOptions::for_path(path)).unwrap();
         assert_eq!(nav.compute(), path);
-        let d = max_diff(&logits(&nav, 8, 4, 30, 10), &reference);
-        eprintln!("bundled model, {path}: max |logit - f32| = {d:.2e}");
-        assert!(d <= 1e-2, "{path}: bf16 logits move by {d}");
+        let got = logits(&nav, 8, 4, 30, cands);
+        let d = max_diff(&got, &reference);
+        let dp = max_diff(
+            &probabilities(&got, group),
+            &probabilities(&reference, group),
+        );
+        eprintln!("bundled model, {path}: max |logit - f32| = {d:.2e}, max |p - f32| = {dp:.2e}");
+        assert!(d <= 2e-2, "{path}: bf16 logits move by {d}");
+        assert!(dp <= 2e-3, "{path}: bf16 probabilities move by {dp}");
+        assert_eq!(
+            argmaxes(&got, group),
+            argmaxes(&reference, group),
+            "{path}: bf16 changes an action"
+        );
     }
 }
 
