@@ -747,6 +747,22 @@ mod tests {
         (fake, batcher)
     }
 
+    /// Holds the fake model in a batch of one step of `id` (its gate shut), so what is queued
+    /// next piles up; open the gate to let it go.
+    async fn hold_a_batch(
+        fake: &Fake,
+        b: &Batcher<()>,
+        id: &str,
+    ) -> tokio::task::JoinHandle<Result<StepResult>> {
+        fake.gate.store(true, Ordering::SeqCst);
+        let held = {
+            let (b, id) = (b.clone(), id.to_string());
+            tokio::spawn(async move { b.run(job(&id, 0.0)).await })
+        };
+        tokio::time::sleep(Duration::from_millis(20)).await;
+        held
+    }
+
     #[tokio::test]
     async fn answers_each_step_with_its_own_result() {
         let (_fake, b) = setup(1, 0);
@@ -781,12 +797,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn never_two_steps_of_one_episode_in_a_batch() {
         let (fake, b) = setup(8, 50);
-        fake.gate.store(true, Ordering::SeqCst); // hold the first batch so others pile up
-        let first = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("z", 0.0)).await })
-        };
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        let first = hold_a_batch(&fake, &b, "z").await;
         let handles: Vec<_> = ["a", "a", "b", "a"]
             .iter()
             .map(|id| {
@@ -810,12 +821,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn a_failing_step_does_not_fail_its_batch_mates() {
         let (fake, b) = setup(3, 200);
-        fake.gate.store(true, Ordering::SeqCst);
-        let hold = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
-        };
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        let hold = hold_a_batch(&fake, &b, "hold").await;
         let good = {
             let b = b.clone();
             tokio::spawn(async move { b.run(job("good", 1.0)).await })
@@ -910,12 +916,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn language_passes_run_on_the_compute_threads_between_batches() {
         let (fake, b) = setup(1, 0);
-        fake.gate.store(true, Ordering::SeqCst); // hold a batch so the others queue up
-        let hold = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
-        };
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        let hold = hold_a_batch(&fake, &b, "hold").await;
         let encode = {
             let b = b.clone();
             tokio::spawn(async move { b.encode(vec![1, 2, 3]).await })
@@ -950,12 +951,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn language_passes_that_wait_together_share_one_call() {
         let (fake, b) = setup(1, 0);
-        fake.gate.store(true, Ordering::SeqCst); // hold a batch so the others queue up
-        let hold = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
-        };
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        let hold = hold_a_batch(&fake, &b, "hold").await;
         // Six passes wait (more than max_batch_size 4), the second one faulty, then a step.
         let mut passes = Vec::new();
         for i in 0..6u32 {
@@ -1018,12 +1014,7 @@ mod tests {
     #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
     async fn skips_steps_whose_caller_has_gone() {
         let (fake, b) = setup(3, 0);
-        fake.gate.store(true, Ordering::SeqCst);
-        let hold = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("hold", 0.0)).await })
-        };
-        tokio::time::sleep(Duration::from_millis(20)).await;
+        let hold = hold_a_batch(&fake, &b, "hold").await;
         let gone = {
             let b = b.clone();
             tokio::spawn(async move { b.run(job("gone", 0.0)).await })
