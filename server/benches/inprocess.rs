@@ -76,7 +76,15 @@ fn main() {
             _ => {} // cargo passes --bench
         }
     }
-    let backend = Backend::load(&model).unwrap_or_else(|e| panic!("{e}"));
+    // The server's default precision (`--precision auto`: bf16 where the CPU has a bf16 unit),
+    // not the model crate's f32 default, so both halves of compare.sh / overhead.sh run the
+    // same arithmetic; VLN_PRECISION overrides it for both.
+    let precision = std::env::var("VLN_PRECISION")
+        .ok()
+        .filter(|p| !p.is_empty())
+        .unwrap_or_else(|| "auto".into());
+    let backend =
+        Backend::load_with_precision(&model, &precision).unwrap_or_else(|e| panic!("{e}"));
     let dim = backend.description().feature_size;
     let world = World::open(
         &vln_env::data::bundled_connectivity_dir(),
@@ -94,11 +102,12 @@ fn main() {
     if !json {
         let d = backend.description();
         println!(
-            "in-process Backend::step_batch, model {} (hidden {}, {} layers, {} heads), {} episodes, {seconds} s per batch size",
+            "in-process Backend::step_batch, model {} (hidden {}, {} layers, {} heads, {}), {} episodes, {seconds} s per batch size",
             d.name,
             d.hidden_size,
             d.num_layers,
             d.num_heads,
+            d.compute_path,
             episodes.len()
         );
         println!("| batch | steps | calls | per-call p50 (ms) | per-call p99 (ms) | steps/s | steps/s incl. language pass |");

@@ -2,7 +2,9 @@
 //! and the bert-base configuration (80 instruction tokens, 14 candidates + STOP) and the
 //! two-stream PREVALENT configuration (9 language + 4 cross-modal layers at hidden 768; 80
 //! tokens, 36 candidates + STOP as upstream pads), achieved GFLOP/s, next to the f32 matmul
-//! peak (2048^3) and the memory bandwidth measured with candle in the same run.
+//! peak (2048^3) and the memory bandwidth measured with candle in the same run. Every episode
+//! of a batch has its own 80-token instruction (its own key/value caches) and its own
+//! candidates' features, as the episodes of a server's batch do.
 //!
 //! `cargo bench -p vln-model --bench throughput [-- default|bert-base|prevalent] [--batches 1,8] [--seconds S]
 //! [--no-baseline] [--linear] [--kernels] [--steps-only] [--paths amx-bf16,avx512-f32]`
@@ -202,7 +204,10 @@ fn bench_path(
     let n_cands = candidates_for(cfg);
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
     let max_b = batches.iter().copied().max().unwrap_or(1);
-    let ids: Vec<Vec<u32>> = (0..max_b.min(16))
+    // Every episode of a batch its own instruction and its own candidates' features, as in a
+    // server's batch: the step reads each episode's key/value caches and features from memory,
+    // not the same few from cache.
+    let ids: Vec<Vec<u32>> = (0..max_b.max(8))
         .map(|_| {
             let mut v = vec![101u32];
             v.extend((0..TOKENS - 2).map(|_| rng.random_range(1000..29000)));
@@ -222,16 +227,25 @@ fn bench_path(
         .map(|i| nav.encode_instruction(i).unwrap())
         .collect();
     let d = cfg.visual_feature_size;
-    let feats: Vec<Vec<f32>> = (0..n_cands)
-        .map(|_| (0..d).map(|_| rng.random_range(0.0..1.0)).collect())
+    let feats: Vec<Vec<Vec<f32>>> = (0..max_b)
+        .map(|_| {
+            (0..n_cands)
+                .map(|_| (0..d).map(|_| rng.random_range(0.0..1.0)).collect())
+                .collect()
+        })
         .collect();
-    let cands: Vec<CandidateInput> = feats
+    let cands: Vec<Vec<CandidateInput>> = feats
         .iter()
-        .enumerate()
-        .map(|(j, f)| CandidateInput {
-            feature: f,
-            heading: j as f32 * 0.4 - 3.0,
-            elevation: 0.0,
+        .map(|episode| {
+            episode
+                .iter()
+                .enumerate()
+                .map(|(j, f)| CandidateInput {
+                    feature: f,
+                    heading: j as f32 * 0.4 - 3.0,
+                    elevation: 0.0,
+                })
+                .collect()
         })
         .collect();
     let states: Vec<Vec<f32>> = caches.iter().map(|c| c.initial_state()).collect();
@@ -260,7 +274,7 @@ fn bench_path(
                 state: &states[i % caches.len()],
                 heading: 0.1,
                 elevation: 0.0,
-                candidates: &cands,
+                candidates: &cands[i],
             })
             .collect();
         let t = time(budget, || {
