@@ -530,26 +530,38 @@ mod avx512 {
         }
         std::ptr::copy_nonoverlapping(p.as_ptr(), sc.add(bh * width), width);
         // Softmax per real row; the probabilities stay unnormalised, 1/sum is applied last.
+        // Over this episode's own language keys (0..T_b) and its own keys (from nt) only, each
+        // range's lanes aligned at its start, and the batch's padding (T_b..nt) left out as
+        // zeros: so a row's sums do not depend on the longest instruction in its batch, and an
+        // episode's step gives the same bits batched or alone.
+        let ranges = [(0usize, tb), (nt, nt + no)];
         for (r, inv_r) in inv.iter_mut().enumerate().take(nq) {
             let pr = p.as_mut_ptr().add(r * width);
             let mut mx = _mm512_set1_ps(f32::NEG_INFINITY);
-            let mut i = 0;
-            while i < width {
-                let m = lane_mask(width - i);
-                let v = _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), m, pr.add(i));
-                mx = _mm512_max_ps(mx, v);
-                i += 16;
+            for &(start, end) in &ranges {
+                let mut i = start;
+                while i < end {
+                    let m = lane_mask(end - i);
+                    let v = _mm512_mask_loadu_ps(_mm512_set1_ps(f32::NEG_INFINITY), m, pr.add(i));
+                    mx = _mm512_max_ps(mx, v);
+                    i += 16;
+                }
             }
             let mx = _mm512_set1_ps(_mm512_reduce_max_ps(mx));
             let mut sum = _mm512_setzero_ps();
-            let mut i = 0;
-            while i < width {
-                let m = lane_mask(width - i);
-                let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, pr.add(i)), mx));
-                let e = _mm512_maskz_mov_ps(m, e);
-                _mm512_mask_storeu_ps(pr.add(i), m, e);
-                sum = _mm512_add_ps(sum, e);
-                i += 16;
+            for &(start, end) in &ranges {
+                let mut i = start;
+                while i < end {
+                    let m = lane_mask(end - i);
+                    let e = exp16(_mm512_sub_ps(_mm512_maskz_loadu_ps(m, pr.add(i)), mx));
+                    let e = _mm512_maskz_mov_ps(m, e);
+                    _mm512_mask_storeu_ps(pr.add(i), m, e);
+                    sum = _mm512_add_ps(sum, e);
+                    i += 16;
+                }
+            }
+            for t in tb..nt {
+                *pr.add(t) = 0.0;
             }
             *inv_r = 1.0 / _mm512_reduce_add_ps(sum);
         }

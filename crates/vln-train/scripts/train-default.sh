@@ -1,13 +1,16 @@
 #!/usr/bin/env bash
 # Trains the default model (models/default) on the full benchmark world, in the phases it was
-# trained in: imitation learning only, one CPU thread, seed 0; about four hours on one core.
+# trained in: imitation learning only, seed 0; phases 1-5 on the 10 200 training episodes, one
+# CPU thread (about four hours on one core), phases 6-8 on train + the augmented paths, two
+# threads (about four more hours on a shared 2-core machine).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
 # Every phase resumes the previous one's last/ checkpoint. --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
-# (the checkpoints of the time did not keep them). The best checkpoint by val_unseen SPL over
-# all phases ends up in OUT (the trainer state carries the best score across resumes).
+# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL ends up
+# in OUT (the trainer state carries the best score across resumes; when phases 1-5 were first
+# run the trainer picked on val_unseen, which chose the same iteration 10000 checkpoint).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
 BIN=target/release/vln-train
@@ -39,5 +42,26 @@ phase 4 --resume "$RUNS/phase3/last" --fresh-optimizer --iterations 12500 --stop
 phase 5 --resume "$RUNS/phase4/last" --fresh-optimizer --iterations 10000 --batch-size 8 \
   --lr 5e-4 --warmup 20 --schedule cosine --eval-every 800 --feature-dropout 0.3 \
   --il-feedback mixed
+# 6: the best model so far (a model folder: the counter starts at 0), on the training episodes
+# and the benchmark's augmented paths (R2R_train_aug.json, 20000 paths, written with the world)
+# half and half, two threads, batch 16.
+phase 6 --resume "$OUT" --fresh-optimizer --train-files train,train_aug --aug-ratio 0.5 \
+  --threads 2 --iterations 5000 --batch-size 16 --lr 5e-4 --warmup 50 --schedule cosine \
+  --eval-every 500 --feature-dropout 0.3 --il-feedback mixed
+# 7-8: phase 6's last checkpoint on a four times larger augmented file (80000 paths in the
+# training houses: R2R_train_aug80k.json, laid by the generator with --aug-paths 80000 and
+# copied beside the standard splits), a second cosine at a lower peak; phase 7 stopped at 5500
+# of an 11000-iteration schedule, phase 8 shortened it to end at 8000.
+BENCH=${VLN_BENCHMARK_DIR:-.cache}/benchmark
+if [ ! -f "$BENCH/R2R_train_aug80k.json" ]; then
+  cargo build --release -p vln-client >/dev/null
+  target/release/vln-client benchmark generate --aug-paths 80000 --out "$RUNS/aug80k-world" >&2
+  cp "$RUNS/aug80k-world/R2R_train_aug.json" "$BENCH/R2R_train_aug80k.json"
+  rm -rf "$RUNS/aug80k-world"
+fi
+AUG80K=(--train-files train,train_aug80k --aug-ratio 0.5 --threads 2 --batch-size 16 --lr 4e-4
+  --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.3 --il-feedback mixed)
+phase 7 --resume "$RUNS/phase6/last" --iterations 11000 --stop-after 5500 "${AUG80K[@]}"
+phase 8 --resume "$RUNS/phase7/last" --iterations 8000 "${AUG80K[@]}"
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_unseen
