@@ -463,7 +463,7 @@ impl Navigator {
     /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
     /// step layer's keys/values of X's language rows.
     pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
-        on_compute_threads(|| {
+        on_compute_threads(self.work(token_ids.len()), || {
             self.check_token_ids(token_ids)?;
             self.encode_one(token_ids)
         })
@@ -474,7 +474,7 @@ impl Navigator {
     /// vocabulary size), so they are not checked a second time. Ids that would fail the check
     /// give an error from the tensor code, never undefined behaviour.
     pub fn encode_instruction_prevalidated(&self, token_ids: &[u32]) -> Result<InstructionCache> {
-        on_compute_threads(|| self.encode_one(token_ids))
+        on_compute_threads(self.work(token_ids.len()), || self.encode_one(token_ids))
     }
 
     fn encode_one(&self, token_ids: &[u32]) -> Result<InstructionCache> {
@@ -488,7 +488,8 @@ impl Navigator {
     /// cache equals the one-by-one result to rounding). Each returned cache holds its own
     /// instruction's rows only. Errors name the instruction (`batch[2].token_ids[5]`).
     pub fn encode_instructions(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
-        on_compute_threads(|| self.encode_batch(batch))
+        let rows = batch.iter().map(|ids| ids.len()).sum();
+        on_compute_threads(self.work(rows), || self.encode_batch(batch))
     }
 
     fn encode_batch(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
@@ -611,7 +612,7 @@ impl Navigator {
 
     /// One batched step over episodes with different instruction lengths and candidate counts.
     pub fn step(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
-        on_compute_threads(|| {
+        on_compute_threads(self.step_work(batch), || {
             for (i, input) in batch.iter().enumerate() {
                 self.validate_step_input(input)
                     .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
@@ -626,7 +627,7 @@ impl Navigator {
     /// time. An input that would fail validation gives an error from the tensor code or
     /// meaningless numbers, never undefined behaviour.
     pub fn step_prevalidated(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
-        on_compute_threads(|| self.step_batch(batch))
+        on_compute_threads(self.step_work(batch), || self.step_batch(batch))
     }
 
     fn step_batch(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
@@ -692,13 +693,58 @@ impl Navigator {
     }
 }
 
+/// Below this much work (rows x hidden^2 of a call's dense layers) a call runs on one thread:
+/// its products are too small for the other worker's wake-up at each parallel loop to pay. On
+/// the 2-core development machine, quiet, the default model (hidden 192): a batch-1 step took
+/// 0.74-0.80 ms on one thread against 0.86 ms on two, an 80-token language pass 2.07 against
+/// 2.66-2.79 ms; from batch 8 (4.4 M) two threads were ahead (3% at 8, 32% at 32). bert-base
+/// (hidden 768) is above it even at batch 1.
+pub const SERIAL_WORK: usize = 4 << 20;
+
+impl Navigator {
+    /// The work measure of [`SERIAL_WORK`] for `rows` rows through the dense layers.
+    fn work(&self, rows: usize) -> usize {
+        rows.saturating_mul(self.config.hidden_size.pow(2))
+    }
+
+    /// The work of one batched step: every episode padded to the batch's candidates + STOP
+    /// and the state row.
+    fn step_work(&self, batch: &[StepInput<'_>]) -> usize {
+        let cands = batch.iter().map(|i| i.candidates.len()).max().unwrap_or(0);
+        self.work(batch.len() * (cands + 2))
+    }
+}
+
 /// Runs `f` on one of rayon's compute threads (inline when the caller already is one). The
 /// kernels' parallel loops then start from a worker, which shares its work with the other
 /// workers as they steal it; called from any other thread, every loop of a pass would be
-/// handed to the pool and waited for on its own, a sleep and a wake-up per product.
-fn on_compute_threads<R: Send>(f: impl FnOnce() -> R + Send) -> R {
+/// handed to the pool and waited for on its own, a sleep and a wake-up per product. A call
+/// below [`SERIAL_WORK`] runs on a one-thread pool of the calling thread's own instead, so
+/// its loops run in order on that one worker and wake no other.
+fn on_compute_threads<R: Send>(work: usize, f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
     }
+    let mut f = Some(f);
+    if work < SERIAL_WORK && rayon::current_num_threads() > 1 {
+        thread_local! {
+            // One per calling thread (a server's compute threads each get their own), built on
+            // first use; `None` if the OS refused the thread, and the shared pool is used.
+            static SERIAL: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
+                .num_threads(1)
+                .thread_name(|_| "vln-serial".into())
+                .build()
+                .ok();
+        }
+        let done = SERIAL.with(|pool| {
+            pool.as_ref()
+                .and_then(|pool| pool.install(|| f.take().map(|f| f())))
+        });
+        if let Some(out) = done {
+            return out;
+        }
+    }
+    // Not taken above: the serial pool returns whenever it runs `f`.
+    let f = f.expect("the call is still to run");
     rayon::scope(|_| f())
 }
