@@ -374,20 +374,32 @@ async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrup
         },
     };
     let hidden = indicatif::ProgressBar::hidden();
+    // Eight episodes at once, so that when the replica dies some call is almost surely in
+    // flight on it (with four, a fast server could leave the moment between calls, and a unary
+    // client then reconnects through the balancer without an error to retry).
+    let concurrency = 8;
     for transport in [rpc::Transport::Unary, rpc::Transport::Stream] {
         let opts = options(transport);
-        let reference =
-            vln_client::replay::replay_with(&client, &world, &episodes, 4, &opts, &hidden)
-                .await
-                .expect("uninterrupted replay");
+        let reference = vln_client::replay::replay_with(
+            &client,
+            &world,
+            &episodes,
+            concurrency,
+            &opts,
+            &hidden,
+        )
+        .await
+        .expect("uninterrupted replay");
         assert_eq!(reference.retries, 0, "{transport:?}: nothing to retry");
         let victim = if transport == rpc::Transport::Unary {
             &mut a
         } else {
             &mut b
         };
-        let outcome =
-            replay_killing(&client, &world, &episodes, 4, &opts, &mut || victim.kill()).await;
+        let outcome = replay_killing(&client, &world, &episodes, concurrency, &opts, &mut || {
+            victim.kill()
+        })
+        .await;
         assert!(outcome.retries > 0, "{transport:?}: the kill broke calls");
         assert_eq!(outcome.summary, reference.summary, "{transport:?}: metrics");
         assert_eq!(
