@@ -747,6 +747,16 @@ mod tests {
         (fake, batcher)
     }
 
+    /// Queues one step of episode `id` (state `x`) from its own task.
+    fn spawn_step(
+        b: &Batcher<()>,
+        id: &str,
+        x: f32,
+    ) -> tokio::task::JoinHandle<Result<StepResult>> {
+        let (b, id) = (b.clone(), id.to_string());
+        tokio::spawn(async move { b.run(job(&id, x)).await })
+    }
+
     /// Holds the fake model in a batch of one step of `id` (its gate shut), so what is queued
     /// next piles up; open the gate to let it go.
     async fn hold_a_batch(
@@ -755,10 +765,7 @@ mod tests {
         id: &str,
     ) -> tokio::task::JoinHandle<Result<StepResult>> {
         fake.gate.store(true, Ordering::SeqCst);
-        let held = {
-            let (b, id) = (b.clone(), id.to_string());
-            tokio::spawn(async move { b.run(job(&id, 0.0)).await })
-        };
+        let held = spawn_step(b, id, 0.0);
         tokio::time::sleep(Duration::from_millis(20)).await;
         held
     }
@@ -822,14 +829,8 @@ mod tests {
     async fn a_failing_step_does_not_fail_its_batch_mates() {
         let (fake, b) = setup(3, 200);
         let hold = hold_a_batch(&fake, &b, "hold").await;
-        let good = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("good", 1.0)).await })
-        };
-        let bad = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("bad", 1.0)).await })
-        };
+        let good = spawn_step(&b, "good", 1.0);
+        let bad = spawn_step(&b, "bad", 1.0);
         tokio::time::sleep(Duration::from_millis(20)).await;
         fake.gate.store(false, Ordering::SeqCst);
         hold.await.unwrap().unwrap();
@@ -880,10 +881,7 @@ mod tests {
     async fn a_thread_stuck_in_a_call_counts_as_stalled_until_it_returns() {
         let (_fake, b) = setup(1, 0);
         b.faults().stall.store(true, Ordering::SeqCst);
-        let stuck = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("a", 0.0)).await })
-        };
+        let stuck = spawn_step(&b, "a", 0.0);
         let mut health = b.health(Duration::ZERO);
         for _ in 0..1000 {
             if health.stalled == 1 {
@@ -922,10 +920,7 @@ mod tests {
             tokio::spawn(async move { b.encode(vec![1, 2, 3]).await })
         };
         tokio::time::sleep(Duration::from_millis(10)).await;
-        let step = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("next", 1.0)).await })
-        };
+        let step = spawn_step(&b, "next", 1.0);
         tokio::time::sleep(Duration::from_millis(20)).await;
         fake.gate.store(false, Ordering::SeqCst);
         hold.await.unwrap().unwrap();
@@ -962,10 +957,7 @@ mod tests {
             tokio::time::sleep(Duration::from_millis(5)).await;
         }
         tokio::time::sleep(Duration::from_millis(20)).await;
-        let step = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("next", 1.0)).await })
-        };
+        let step = spawn_step(&b, "next", 1.0);
         tokio::time::sleep(Duration::from_millis(20)).await;
         fake.gate.store(false, Ordering::SeqCst);
         hold.await.unwrap().unwrap();
@@ -1015,10 +1007,7 @@ mod tests {
     async fn skips_steps_whose_caller_has_gone() {
         let (fake, b) = setup(3, 0);
         let hold = hold_a_batch(&fake, &b, "hold").await;
-        let gone = {
-            let b = b.clone();
-            tokio::spawn(async move { b.run(job("gone", 0.0)).await })
-        };
+        let gone = spawn_step(&b, "gone", 0.0);
         tokio::time::sleep(Duration::from_millis(20)).await;
         gone.abort();
         let _ = gone.await;

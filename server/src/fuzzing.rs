@@ -11,6 +11,20 @@ pub use requests::{op, request_path, seed_inputs};
 
 use crate::record::SessionRecord;
 
+/// A small record with every field set (tiny state values included): the codec tests' and
+/// the fuzz corpus's example.
+pub fn sample_record() -> SessionRecord {
+    SessionRecord {
+        model_checksum: "ab12".into(),
+        episode_id: "ep-1".into(),
+        steps: 3,
+        created_unix_ms: 1_700_000_000_123,
+        token_ids: vec![101, 2000, 102],
+        state: vec![0.5, -1.25, f32::MIN_POSITIVE],
+        last_reply: vec![8, 3],
+    }
+}
+
 /// The session-record codec on arbitrary bytes: decoding never panics, and whatever decodes
 /// encodes to bytes that decode to the same record (bit for bit), whose encoding is stable.
 pub fn record_codec(data: &[u8]) {

@@ -162,15 +162,7 @@ mod tests {
     use super::*;
 
     fn record() -> SessionRecord {
-        SessionRecord {
-            model_checksum: "ab12".into(),
-            episode_id: "ep-1".into(),
-            steps: 3,
-            created_unix_ms: 1_700_000_000_123,
-            token_ids: vec![101, 2000, 102],
-            state: vec![0.5, -1.25, f32::MIN_POSITIVE],
-            last_reply: vec![8, 3],
-        }
+        crate::fuzzing::sample_record()
     }
 
     /// `record()` in the version-2 layout, as a version-2 writer wrote it.

@@ -66,15 +66,7 @@ fn write_seed_inputs() {
     for (name, data) in fuzzing::seed_inputs() {
         write("request_path", &name, &data);
     }
-    let record = SessionRecord {
-        model_checksum: "ab12".into(),
-        episode_id: "ep-1".into(),
-        steps: 3,
-        created_unix_ms: 1_700_000_000_123,
-        token_ids: vec![101, 2000, 102],
-        state: vec![0.5, -1.25, f32::MIN_POSITIVE],
-        last_reply: vec![8, 3],
-    };
+    let record = fuzzing::sample_record();
     write("record_codec", "v3", &record.encode());
     write(
         "record_codec",

@@ -181,16 +181,7 @@ impl InplaceOp1 for GeluErfInPlace {
 /// that spans its whole storage and is outside any gradient graph is overwritten; anything
 /// else gets a new tensor as from [`gelu_erf`].
 pub fn gelu_erf_fresh(x: Tensor) -> Result<Tensor> {
-    let whole = {
-        let (storage, layout) = x.storage_and_layout();
-        match &*storage {
-            candle_core::Storage::Cpu(CpuStorage::F32(v)) => {
-                layout.contiguous_offsets() == Some((0, v.len()))
-            }
-            _ => false,
-        }
-    };
-    if whole && !x.track_op() {
+    if crate::attention::owns_whole_f32_storage(&x) {
         x.inplace_op1(&GeluErfInPlace)?;
         Ok(x)
     } else {

@@ -47,6 +47,20 @@ impl CrossShapes {
     }
 }
 
+/// True when `t` is a contiguous f32 CPU tensor over the whole of its storage and outside any
+/// gradient graph (a product's own output, not a view into a larger tensor): what the in-place
+/// inference ops (`activation::gelu_erf_fresh`, `nn::LayerNorm::forward_residual`) overwrite.
+pub fn owns_whole_f32_storage(t: &candle_core::Tensor) -> bool {
+    if t.track_op() {
+        return false;
+    }
+    let (storage, layout) = t.storage_and_layout();
+    match &*storage {
+        Storage::Cpu(CpuStorage::F32(v)) => layout.contiguous_offsets() == Some((0, v.len())),
+        _ => false,
+    }
+}
+
 /// The contiguous f32 data of a CPU tensor's storage (from `Tensor::storage_and_layout`).
 pub fn f32_slice<'a>(storage: &'a Storage, layout: &Layout) -> Result<&'a [f32]> {
     let data = match storage {

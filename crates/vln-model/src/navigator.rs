@@ -725,7 +725,6 @@ fn on_compute_threads<R: Send>(work: usize, f: impl FnOnce() -> R + Send) -> R {
     if rayon::current_thread_index().is_some() {
         return f();
     }
-    let mut f = Some(f);
     if work < SERIAL_WORK && rayon::current_num_threads() > 1 {
         thread_local! {
             // One per calling thread (a server's compute threads each get their own), built on
@@ -736,15 +735,10 @@ fn on_compute_threads<R: Send>(work: usize, f: impl FnOnce() -> R + Send) -> R {
                 .build()
                 .ok();
         }
-        let done = SERIAL.with(|pool| {
-            pool.as_ref()
-                .and_then(|pool| pool.install(|| f.take().map(|f| f())))
+        return SERIAL.with(|pool| match pool {
+            Some(pool) => pool.install(f),
+            None => rayon::scope(|_| f()),
         });
-        if let Some(out) = done {
-            return out;
-        }
     }
-    // Not taken above: the serial pool returns whenever it runs `f`.
-    let f = f.expect("the call is still to run");
     rayon::scope(|_| f())
 }

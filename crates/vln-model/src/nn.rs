@@ -203,14 +203,10 @@ impl LayerNorm {
     /// nothing else holds (the caller's guarantee) and everything f32 on the CPU, the sum and
     /// the normalisation are one pass over `x`'s own storage: no sum tensor, no output buffer.
     pub fn forward_residual(&self, x: Tensor, residual: &Tensor, mode: Mode) -> Result<Tensor> {
-        if mode.differentiable || mode.dropout || x.track_op() || x.dims() != residual.dims() {
-            return self.forward(&(x + residual)?, mode);
-        }
-        let fused = {
-            let (storage, layout) = x.storage_and_layout();
-            matches!(&*storage, candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v))
-                if layout.contiguous_offsets() == Some((0, v.len())))
-        };
+        let fused = !mode.differentiable
+            && !mode.dropout
+            && x.dims() == residual.dims()
+            && crate::attention::owns_whole_f32_storage(&x);
         if !fused {
             return self.forward(&(x + residual)?, mode);
         }
@@ -248,14 +244,9 @@ impl candle_core::InplaceOp2 for ResidualLayerNorm<'_> {
         s2: &candle_core::CpuStorage,
         l2: &candle_core::Layout,
     ) -> Result<()> {
+        use crate::attention::f32_slice;
         use candle_core::CpuStorage;
         use rayon::prelude::*;
-        let slice = |s: &'_ CpuStorage, l: &candle_core::Layout| -> Result<Vec<f32>> {
-            match (s, l.contiguous_offsets()) {
-                (CpuStorage::F32(v), Some((a, b))) => Ok(v[a..b].to_vec()),
-                _ => candle_core::bail!("residual layer norm: expected contiguous f32"),
-            }
-        };
         let (x, (a, b)) = match (s1, l1.contiguous_offsets()) {
             (CpuStorage::F32(v), Some(r)) => (v, r),
             _ => candle_core::bail!("residual layer norm: expected contiguous f32"),
@@ -264,20 +255,11 @@ impl candle_core::InplaceOp2 for ResidualLayerNorm<'_> {
             (CpuStorage::F32(v), Some((c, d))) => &v[c..d],
             _ => candle_core::bail!("residual layer norm: expected contiguous f32"),
         };
-        let gamma = {
-            let (g, l) = self.weight.storage_and_layout();
-            match &*g {
-                candle_core::Storage::Cpu(c) => slice(c, l)?,
-                _ => candle_core::bail!("residual layer norm: expected CPU weights"),
-            }
-        };
-        let beta = {
-            let (g, l) = self.bias.storage_and_layout();
-            match &*g {
-                candle_core::Storage::Cpu(c) => slice(c, l)?,
-                _ => candle_core::bail!("residual layer norm: expected CPU weights"),
-            }
-        };
+        // The weights are read in place (no copy per call).
+        let (gamma_guard, gamma_layout) = self.weight.storage_and_layout();
+        let (beta_guard, beta_layout) = self.bias.storage_and_layout();
+        let gamma = f32_slice(&gamma_guard, gamma_layout)?;
+        let beta = f32_slice(&beta_guard, beta_layout)?;
         let h = l1.dims().last().copied().unwrap_or(0);
         let x = &mut x[a..b];
         if h == 0 || x.len() != r.len() || gamma.len() != h || beta.len() != h {
@@ -296,7 +278,7 @@ impl candle_core::InplaceOp2 for ResidualLayerNorm<'_> {
                     let mean = sum / h as f32;
                     let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
                     let inv = 1.0 / (var + eps).sqrt();
-                    for ((v, g), b) in row.iter_mut().zip(&gamma).zip(&beta) {
+                    for ((v, g), b) in row.iter_mut().zip(gamma).zip(beta) {
                         *v = (*v - mean) * inv * g + b;
                     }
                 }

@@ -43,16 +43,14 @@ fn a_step_gives_the_same_bits_alone_and_batched() {
         let sa = a.initial_state();
         for ca in [1usize, 3, 6] {
             let xa = cands(ca, 0);
-            let alone = nav
-                .step(&[StepInput {
-                    instruction: &a,
-                    state: &sa,
-                    heading: 0.1,
-                    elevation: 0.0,
-                    candidates: &xa,
-                }])
-                .unwrap()
-                .remove(0);
+            let input_a = StepInput {
+                instruction: &a,
+                state: &sa,
+                heading: 0.1,
+                elevation: 0.0,
+                candidates: &xa,
+            };
+            let alone = nav.step(&[input_a]).unwrap().remove(0);
             // Others with shorter and longer instructions, fewer and more candidates.
             for (tb, cb) in [(12usize, 1usize), (50, 11), (80, 3)] {
                 let b = nav.encode_instruction(&instruction(tb, 2)).unwrap();
@@ -67,13 +65,7 @@ fn a_step_gives_the_same_bits_alone_and_batched() {
                             elevation: 0.0,
                             candidates: &xb,
                         },
-                        StepInput {
-                            instruction: &a,
-                            state: &sa,
-                            heading: 0.1,
-                            elevation: 0.0,
-                            candidates: &xa,
-                        },
+                        input_a,
                     ])
                     .unwrap()
                     .remove(1);
