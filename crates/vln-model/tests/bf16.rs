@@ -268,7 +268,8 @@ fn argmaxes(logits: &[f32], group: usize) -> Vec<usize> {
 
 /// The bundled model is a trained one: its logits are sharper than random weights' (up to 6 on
 /// these inputs, random token ids and features far from its data) and its bf16 logits move
-/// further than the random-weight models' above: 1.29e-2 at most for the model trained on
+/// further than the random-weight models' above: 1.18e-2 (AMX) / 1.37e-2 (AVX512-BF16), with its
+/// probabilities within 1.7e-3, for the model trained on
 /// augmented paths, 8.8e-3 for the one before it. So the bound here is 2e-2 on the logits,
 /// with the probabilities within 2e-3 and the same action at every step; the 1e-2 bound stays
 /// on the random-weight models at bert-base and PREVALENT sizes.
