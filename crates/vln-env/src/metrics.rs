@@ -168,6 +168,31 @@ impl Summary {
             episodes: n,
         }
     }
+
+    /// The standard error of each mean of [`Self::from_scores`]: the sample standard deviation
+    /// (n - 1 in the denominator) over the square root of n; zero for fewer than two episodes.
+    /// For a 0/1 metric such as SR this is `sqrt(p (1 - p) / (n - 1))`.
+    pub fn standard_errors(scores: &[EpisodeScore]) -> Self {
+        let n = scores.len();
+        let se = |f: fn(&EpisodeScore) -> f64| {
+            if n < 2 {
+                return 0.0;
+            }
+            let mean = scores.iter().map(f).sum::<f64>() / n as f64;
+            let var = scores.iter().map(|s| (f(s) - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
+            (var / n as f64).sqrt()
+        };
+        Summary {
+            tl: se(|s| s.tl),
+            ne: se(|s| s.ne),
+            osr: se(|s| s.osr),
+            sr: se(|s| s.sr),
+            spl: se(|s| s.spl),
+            ndtw: se(|s| s.ndtw),
+            sdtw: se(|s| s.sdtw),
+            episodes: n,
+        }
+    }
 }
 
 #[cfg(test)]
@@ -327,5 +352,35 @@ mod tests {
             ["episodes", "ndtw", "ne", "osr", "sdtw", "spl", "sr", "tl"]
         );
         assert_eq!(Summary::from_scores(&[]).episodes, 0);
+    }
+
+    #[test]
+    fn standard_errors_by_hand() {
+        let ep = |sr: f64, spl: f64, tl: f64| EpisodeScore {
+            tl,
+            ne: 0.0,
+            osr: sr,
+            sr,
+            spl,
+            ndtw: 0.0,
+            sdtw: 0.0,
+        };
+        // SR 1, 0, 1, 0: mean 0.5, squared deviations 4 x 0.25 = 1, variance 1/3, SE sqrt(1/12).
+        // SPL 0.8, 0, 0.4, 0: mean 0.3, squared deviations 0.25 + 0.09 + 0.01 + 0.09 = 0.44,
+        // variance 0.44/3, SE sqrt(0.44/12). TL all 5: SE 0.
+        let scores = [
+            ep(1.0, 0.8, 5.0),
+            ep(0.0, 0.0, 5.0),
+            ep(1.0, 0.4, 5.0),
+            ep(0.0, 0.0, 5.0),
+        ];
+        let se = Summary::standard_errors(&scores);
+        assert!(close(se.sr, (1.0f64 / 12.0).sqrt()), "{}", se.sr);
+        assert!(close(se.osr, se.sr));
+        assert!(close(se.spl, (0.44f64 / 12.0).sqrt()), "{}", se.spl);
+        assert_eq!(se.tl, 0.0);
+        assert_eq!(se.episodes, 4);
+        assert_eq!(Summary::standard_errors(&scores[..1]).sr, 0.0);
+        assert_eq!(Summary::standard_errors(&[]).sr, 0.0);
     }
 }

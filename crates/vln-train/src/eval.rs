@@ -18,8 +18,12 @@ pub struct Evaluation {
     pub split: String,
     /// Mean metrics over every episode.
     pub summary: Summary,
+    /// The standard error of each mean of `summary` (see [`Summary::standard_errors`]).
+    pub standard_error: Summary,
     /// Mean metrics over the history-dependent episodes, when the data marks them.
     pub memory: Option<Summary>,
+    /// The standard errors of `memory`.
+    pub memory_standard_error: Option<Summary>,
     /// Per-episode scores (instr_id, score), in episode order.
     #[serde(skip)]
     pub scores: Vec<(String, EpisodeScore)>,
@@ -100,18 +104,20 @@ pub fn evaluate_on(
         }
     }
     let all: Vec<EpisodeScore> = scores.iter().map(|(_, s)| *s).collect();
-    let memory = data.memory_ids.get(split).and_then(|ids| {
+    let memory: Option<Vec<EpisodeScore>> = data.memory_ids.get(split).and_then(|ids| {
         let sel: Vec<EpisodeScore> = scores
             .iter()
             .filter(|(id, _)| ids.contains(id))
             .map(|(_, s)| *s)
             .collect();
-        (!sel.is_empty()).then(|| Summary::from_scores(&sel))
+        (!sel.is_empty()).then_some(sel)
     });
     Ok(Evaluation {
         split: split.to_string(),
         summary: Summary::from_scores(&all),
-        memory,
+        standard_error: Summary::standard_errors(&all),
+        memory: memory.as_deref().map(Summary::from_scores),
+        memory_standard_error: memory.as_deref().map(Summary::standard_errors),
         scores,
         trajectories,
     })

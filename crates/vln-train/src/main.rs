@@ -484,6 +484,19 @@ fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
     };
     let report = train(prepared, &data, &cfg, &opts)?;
     write_evaluations(&run_dir.join("evaluations.json"), &report.best_evaluations)?;
+    // The cost of the run, for the ablation tables' wall-time column (vln-train table).
+    let speed = serde_json::json!({
+        "iterations": report.iterations,
+        "episodes": report.episodes,
+        "episodes_per_second": report.episodes_per_second,
+        "seconds_per_1000_episodes": 1000.0 / report.episodes_per_second.max(1e-9),
+        "threads": threads,
+        "timings": report.timings,
+    });
+    std::fs::write(
+        run_dir.join("speed.json"),
+        serde_json::to_string_pretty(&speed)? + "\n",
+    )?;
     println!(
         "trained {} iterations ({} episodes) at {:.2} episodes/s; loss {:.4} -> {:.4}",
         report.iterations,
@@ -546,6 +559,10 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
         println!("{}", serde_json::to_string_pretty(&ev)?);
     } else {
         println!("{} {}", a.split, format_summary(&ev.summary));
+        println!(
+            "{} standard errors: SR {:.3}  SPL {:.3}",
+            a.split, ev.standard_error.sr, ev.standard_error.spl
+        );
         if let Some(m) = &ev.memory {
             println!("{} {} [history-dependent only]", a.split, format_summary(m));
         }
@@ -558,34 +575,73 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
 }
 
 fn print_table(run_dirs: &[PathBuf]) -> Result<()> {
-    println!("| run | val_seen SR | val_seen SPL | val_unseen SR | val_unseen SPL | val_seen SR (history) | val_unseen SR (history) |");
-    println!("|---|---|---|---|---|---|---|");
+    println!(
+        "| run | s / 1000 episodes | val_seen SR | val_seen SPL | val_unseen TL | NE | OSR | SR | SPL \
+         | val_seen SR (history) | val_unseen SR (history) |"
+    );
+    println!("|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|");
     for dir in run_dirs {
-        let path = dir.join("evaluations.json");
-        let text = std::fs::read_to_string(&path)
-            .with_context(|| format!("reading {}", path.display()))?;
-        let v: serde_json::Value =
-            serde_json::from_str(&text).with_context(|| format!("parsing {}", path.display()))?;
-        let get = |split: &str, part: &str, metric: &str| {
-            v[split][part][metric]
-                .as_f64()
-                .map_or_else(|| "-".to_string(), |x| format!("{x:.3}"))
+        let read = |file: &str| -> Result<Option<serde_json::Value>> {
+            let path = dir.join(file);
+            if !path.exists() {
+                return Ok(None);
+            }
+            let text = std::fs::read_to_string(&path)
+                .with_context(|| format!("reading {}", path.display()))?;
+            Ok(Some(
+                serde_json::from_str(&text)
+                    .with_context(|| format!("parsing {}", path.display()))?,
+            ))
         };
+        let v = read("evaluations.json")?
+            .with_context(|| format!("{}: no evaluations.json", dir.display()))?;
+        let speed = read("speed.json")?;
         let name = dir
             .file_name()
             .map(|s| s.to_string_lossy().into_owned())
             .unwrap_or_default();
         println!(
-            "| {name} | {} | {} | {} | {} | {} | {} |",
-            get("val_seen", "summary", "sr"),
-            get("val_seen", "summary", "spl"),
-            get("val_unseen", "summary", "sr"),
-            get("val_unseen", "summary", "spl"),
-            get("val_seen", "memory", "sr"),
-            get("val_unseen", "memory", "sr"),
+            "| {name} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |",
+            speed
+                .as_ref()
+                .and_then(|s| s["seconds_per_1000_episodes"].as_f64())
+                .map_or_else(|| "-".to_string(), |x| format!("{x:.0}")),
+            table_cell(&v, "val_seen", "", "sr", 3),
+            table_cell(&v, "val_seen", "", "spl", 3),
+            table_cell(&v, "val_unseen", "", "tl", 2),
+            table_cell(&v, "val_unseen", "", "ne", 2),
+            table_cell(&v, "val_unseen", "", "osr", 3),
+            table_cell(&v, "val_unseen", "", "sr", 3),
+            table_cell(&v, "val_unseen", "", "spl", 3),
+            table_cell(&v, "val_seen", "memory", "sr", 3),
+            table_cell(&v, "val_unseen", "memory", "sr", 3),
         );
     }
     Ok(())
+}
+
+/// One metric of an evaluations.json as `mean ± standard error` (the error when the file has
+/// it); `part` is "" for the whole split or "memory" for its history-dependent episodes.
+fn table_cell(
+    v: &serde_json::Value,
+    split: &str,
+    part: &str,
+    metric: &str,
+    digits: usize,
+) -> String {
+    let (mean, se) = if part.is_empty() {
+        ("summary", "standard_error")
+    } else {
+        ("memory", "memory_standard_error")
+    };
+    match (
+        v[split][mean][metric].as_f64(),
+        v[split][se][metric].as_f64(),
+    ) {
+        (Some(m), Some(e)) => format!("{m:.digits$} ± {e:.digits$}"),
+        (Some(m), None) => format!("{m:.digits$}"),
+        _ => "-".to_string(),
+    }
 }
 
 fn main() -> Result<()> {

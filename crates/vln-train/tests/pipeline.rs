@@ -47,6 +47,14 @@ fn eval_numbers_equal_scoring_its_submission_file() {
         assert!((a - b).abs() < 1e-9, "{a} vs {b}");
     }
     assert_eq!(scores.len(), ev.scores.len());
+    // The standard errors: SR's from its binomial form, SPL's from the submission's own scores.
+    let n = ev.summary.episodes as f64;
+    let p = summary.sr;
+    let sr_se = (p * (1.0 - p) / (n - 1.0)).sqrt();
+    assert!((ev.standard_error.sr - sr_se).abs() < 1e-9, "{sr_se}");
+    let spl: Vec<f64> = scores.iter().map(|(_, s)| s.spl).collect();
+    let var = spl.iter().map(|x| (x - summary.spl).powi(2)).sum::<f64>() / (n - 1.0);
+    assert!((ev.standard_error.spl - (var / n).sqrt()).abs() < 1e-9);
 }
 
 #[test]

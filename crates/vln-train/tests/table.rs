@@ -1,0 +1,97 @@
+//! `vln-train table`: the ablation tables' rows, mean ± standard error from a run folder's
+//! evaluations.json and the seconds per 1000 episodes from its speed.json.
+
+use std::path::Path;
+use std::process::Command;
+
+fn write(dir: &Path, file: &str, text: &str) {
+    std::fs::create_dir_all(dir).unwrap();
+    std::fs::write(dir.join(file), text).unwrap();
+}
+
+fn summary(sr: f64, spl: f64, tl: f64) -> String {
+    format!(
+        r#"{{"tl": {tl}, "ne": 4.25, "osr": 0.7, "sr": {sr}, "spl": {spl}, "ndtw": 0.5, "sdtw": 0.4, "episodes": 900}}"#
+    )
+}
+
+/// Standard errors of a summary, with NE's and OSR's own.
+fn errors(sr: f64, spl: f64, tl: f64) -> String {
+    format!(
+        r#"{{"tl": {tl}, "ne": 0.11, "osr": 0.015, "sr": {sr}, "spl": {spl}, "ndtw": 0.01, "sdtw": 0.01, "episodes": 900}}"#
+    )
+}
+
+#[test]
+fn rows_give_mean_and_standard_error_and_the_cost() {
+    let root = tempfile::tempdir().unwrap();
+    let with_errors = root.path().join("gru");
+    let evals = format!(
+        r#"{{"val_seen": {{"summary": {}, "standard_error": {}, "memory": {}, "memory_standard_error": {}}},
+            "val_unseen": {{"summary": {}, "standard_error": {}}}}}"#,
+        summary(0.81, 0.751, 13.7),
+        errors(0.0131, 0.0125, 0.2),
+        summary(0.822, 0.79, 14.9),
+        errors(0.0262, 0.03, 0.4),
+        summary(0.6311, 0.5906, 16.388),
+        errors(0.0161, 0.0152, 0.3),
+    );
+    write(&with_errors, "evaluations.json", &evals);
+    write(
+        &with_errors,
+        "speed.json",
+        r#"{"seconds_per_1000_episodes": 74.6}"#,
+    );
+    // A run of an older trainer: no standard errors, no speed.json, no history episodes.
+    let old = root.path().join("old");
+    write(
+        &old,
+        "evaluations.json",
+        &format!(
+            r#"{{"val_seen": {{"summary": {}}}}}"#,
+            summary(0.5, 0.4, 10.0)
+        ),
+    );
+    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
+        .arg("table")
+        .arg(&with_errors)
+        .arg(&old)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = String::from_utf8(out.stdout).unwrap();
+    let lines: Vec<&str> = text.lines().collect();
+    assert_eq!(lines.len(), 4, "{text}");
+    assert!(
+        lines[0].starts_with("| run | s / 1000 episodes | val_seen SR |"),
+        "{text}"
+    );
+    assert_eq!(
+        lines[2],
+        "| gru | 75 | 0.810 ± 0.013 | 0.751 ± 0.013 | 16.39 ± 0.30 | 4.25 ± 0.11 \
+         | 0.700 ± 0.015 | 0.631 ± 0.016 | 0.591 ± 0.015 | 0.822 ± 0.026 | - |"
+    );
+    assert_eq!(
+        lines[3],
+        "| old | - | 0.500 | 0.400 | - | - | - | - | - | - | - |"
+    );
+
+    // A folder without evaluations.json is named in the error.
+    let missing = root.path().join("missing");
+    std::fs::create_dir_all(&missing).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
+        .arg("table")
+        .arg(&missing)
+        .output()
+        .unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("missing") && err.contains("evaluations.json"),
+        "{err}"
+    );
+}
