@@ -8,7 +8,9 @@
 //! a change in the machine's load hits them alike; it prints every run and the medians, and
 //! the speed-up of each thread count over the first. `VLN_BENCH_SMALL=1`: the small world
 //! (D = 64); `VLN_BENCH_ITERATIONS`: iterations per run (default 6); `VLN_BENCH_CASES`: a
-//! comma-separated subset of `il-teacher,il-sample,ppo-il-rl,ppo-rl`.
+//! comma-separated subset of `il-teacher,il-sample,ppo-il-rl,ppo-rl,il-sample-noninskv` (the
+//! last is not in the default set: the seed's non-insKV variant, `language_update`, for
+//! Table 4's training cost against `il-sample`).
 
 use std::time::Instant;
 
@@ -82,31 +84,46 @@ fn main() -> anyhow::Result<()> {
             "IL teacher forcing",
             TrainMode::Il,
             Feedback::Teacher,
+            false,
         ),
         (
             "il-sample",
             "IL sampling (student forcing)",
             TrainMode::Il,
             Feedback::Sample,
+            false,
         ),
         (
             "ppo-il-rl",
             "PPO il+rl (2 epochs)",
             TrainMode::IlRl,
             Feedback::Teacher,
+            false,
         ),
         (
             "ppo-rl",
             "PPO rl only (2 epochs)",
             TrainMode::Rl,
             Feedback::Teacher,
+            false,
+        ),
+        (
+            "il-sample-noninskv",
+            "IL sampling, non-insKV",
+            TrainMode::Il,
+            Feedback::Sample,
+            true,
         ),
     ];
     let mut summary = Vec::new();
-    for (key, name, mode, feedback) in cases {
+    for (key, name, mode, feedback, language_update) in cases {
         if !wanted.iter().any(|w| w == key) {
             continue;
         }
+        let model = ModelConfig {
+            language_update,
+            ..model.clone()
+        };
         let mut rates: Vec<Vec<f64>> = vec![Vec::new(); threads.len()];
         for r in 0..repeats {
             for (ti, &n) in threads.iter().enumerate() {
@@ -134,10 +151,11 @@ fn main() -> anyhow::Result<()> {
                 };
                 let report = train(prepared, &data, &cfg, &opts)?;
                 println!(
-                    "{name:<32} threads {n}, run {}: {:>7.2} episodes/s (batch {}, {} \
-                     iterations)\n    {}",
+                    "{name:<32} threads {n}, run {}: {:>7.2} episodes/s, {:.1} s / 1000 \
+                     episodes (batch {}, {} iterations)\n    {}",
                     r + 1,
                     report.episodes_per_second,
+                    1000.0 / report.episodes_per_second.max(1e-9),
                     cfg.batch_size,
                     iterations,
                     report.timings.breakdown()

@@ -95,3 +95,82 @@ fn rows_give_mean_and_standard_error_and_the_cost() {
         "{err}"
     );
 }
+
+#[test]
+fn a_trained_run_folder_gives_a_row_with_errors_and_its_cost() {
+    let root = tempfile::tempdir().unwrap();
+    let run = root.path().join("tiny");
+    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
+        .args([
+            "train",
+            "--small",
+            "--hidden-size",
+            "16",
+            "--layers",
+            "1",
+            "--heads",
+            "2",
+        ])
+        .args([
+            "--intermediate-size",
+            "32",
+            "--iterations",
+            "3",
+            "--batch-size",
+            "4",
+        ])
+        .args([
+            "--warmup",
+            "1",
+            "--eval-every",
+            "0",
+            "--no-progress",
+            "--seed",
+            "1",
+        ])
+        .arg("--out")
+        .arg(run.join("model"))
+        .arg("--run-dir")
+        .arg(&run)
+        .output()
+        .unwrap();
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let speed: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("speed.json")).unwrap()).unwrap();
+    assert_eq!(speed["episodes"], 12);
+    let eps = speed["episodes_per_second"].as_f64().unwrap();
+    let per_1000 = speed["seconds_per_1000_episodes"].as_f64().unwrap();
+    assert!(
+        eps > 0.0 && (per_1000 * eps - 1000.0).abs() < 1e-6,
+        "{speed}"
+    );
+    let evals: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(run.join("evaluations.json")).unwrap())
+            .unwrap();
+    for split in ["val_seen", "val_unseen"] {
+        // SR is 0/1 per episode: its standard error is sqrt(p (1 - p) / (n - 1)).
+        let p = evals[split]["summary"]["sr"].as_f64().unwrap();
+        let n = evals[split]["summary"]["episodes"].as_f64().unwrap();
+        let se = evals[split]["standard_error"]["sr"].as_f64().unwrap();
+        assert!(
+            (se - (p * (1.0 - p) / (n - 1.0)).sqrt()).abs() < 1e-12,
+            "{split}: {se}"
+        );
+    }
+    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
+        .arg("table")
+        .arg(&run)
+        .output()
+        .unwrap();
+    let text = String::from_utf8(out.stdout).unwrap();
+    let row = text.lines().nth(2).unwrap();
+    assert!(
+        row.starts_with(&format!("| tiny | {per_1000:.0} | ")),
+        "{text}"
+    );
+    assert!(row.matches(" ± ").count() >= 7, "{row}");
+}
