@@ -36,8 +36,9 @@ enum Command {
     Train(Box<TrainArgs>),
     /// Evaluate a model directory on a split: TL NE OSR SR SPL nDTW SDTW, trajectories as JSON.
     Eval(EvalArgs),
-    /// Print a Markdown table of finished runs (their evaluations.json): SR/SPL on val_seen and
-    /// val_unseen, and SR on the history-dependent episodes.
+    /// Print a Markdown table of finished runs (their evaluations.json and speed.json): the
+    /// training cost per 1000 episodes, SR/SPL on val_seen, TL/NE/OSR/SR/SPL on val_unseen and SR
+    /// on the history-dependent episodes, each as mean ± standard error.
     Table {
         /// Run folders.
         run_dirs: Vec<PathBuf>,
