@@ -150,23 +150,13 @@ impl Summary {
     /// Means of the per-episode scores (all zero for no episode).
     pub fn from_scores(scores: &[EpisodeScore]) -> Self {
         let n = scores.len();
-        let mean = |f: fn(&EpisodeScore) -> f64| {
+        Self::per_metric(n, |f| {
             if n == 0 {
                 0.0
             } else {
                 scores.iter().map(f).sum::<f64>() / n as f64
             }
-        };
-        Summary {
-            tl: mean(|s| s.tl),
-            ne: mean(|s| s.ne),
-            osr: mean(|s| s.osr),
-            sr: mean(|s| s.sr),
-            spl: mean(|s| s.spl),
-            ndtw: mean(|s| s.ndtw),
-            sdtw: mean(|s| s.sdtw),
-            episodes: n,
-        }
+        })
     }
 
     /// The standard error of each mean of [`Self::from_scores`]: the sample standard deviation
@@ -174,23 +164,27 @@ impl Summary {
     /// For a 0/1 metric such as SR this is `sqrt(p (1 - p) / (n - 1))`.
     pub fn standard_errors(scores: &[EpisodeScore]) -> Self {
         let n = scores.len();
-        let se = |f: fn(&EpisodeScore) -> f64| {
+        Self::per_metric(n, |f| {
             if n < 2 {
                 return 0.0;
             }
             let mean = scores.iter().map(f).sum::<f64>() / n as f64;
             let var = scores.iter().map(|s| (f(s) - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
             (var / n as f64).sqrt()
-        };
+        })
+    }
+
+    /// A summary of `episodes` episodes whose every metric is `stat` of that metric's field.
+    fn per_metric(episodes: usize, stat: impl Fn(fn(&EpisodeScore) -> f64) -> f64) -> Self {
         Summary {
-            tl: se(|s| s.tl),
-            ne: se(|s| s.ne),
-            osr: se(|s| s.osr),
-            sr: se(|s| s.sr),
-            spl: se(|s| s.spl),
-            ndtw: se(|s| s.ndtw),
-            sdtw: se(|s| s.sdtw),
-            episodes: n,
+            tl: stat(|s| s.tl),
+            ne: stat(|s| s.ne),
+            osr: stat(|s| s.osr),
+            sr: stat(|s| s.sr),
+            spl: stat(|s| s.spl),
+            ndtw: stat(|s| s.ndtw),
+            sdtw: stat(|s| s.sdtw),
+            episodes,
         }
     }
 }

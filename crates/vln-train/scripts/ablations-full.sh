@@ -20,13 +20,7 @@ cargo build --release -p vln-train >/dev/null
 OUT=${ABLATION_OUT:-.cache/ablations-full}
 ITER=${ABLATION_ITERATIONS:-600}
 JOBS=${ABLATION_JOBS:-2}
-BENCH=${VLN_BENCHMARK_DIR:-.cache}/benchmark
-if [ ! -f "$BENCH/R2R_train_aug80k.json" ]; then
-  cargo build --release -p vln-client >/dev/null
-  target/release/vln-client benchmark generate --aug-paths 80000 --out "$OUT/aug80k-world" >&2
-  cp "$OUT/aug80k-world/R2R_train_aug.json" "$BENCH/R2R_train_aug80k.json"
-  rm -rf "$OUT/aug80k-world"
-fi
+crates/vln-train/scripts/aug80k.sh "$OUT/aug80k-world"
 COMMON=(--threads 1 --seed 0 --iterations "$ITER" --batch-size 16 --lr 5e-4 --warmup 50
   --schedule cosine --eval-every 200 --feature-dropout 0.3 --il-feedback mixed
   --train-files train,train_aug80k --aug-ratio 0.5 --no-progress --log-every 50

@@ -52,13 +52,7 @@ phase 6 --resume "$OUT" --fresh-optimizer --train-files train,train_aug --aug-ra
 # training houses: R2R_train_aug80k.json, laid by the generator with --aug-paths 80000 and
 # copied beside the standard splits), a second cosine at a lower peak; phase 7 stopped at 5500
 # of an 11000-iteration schedule, phase 8 shortened it to end at 8000.
-BENCH=${VLN_BENCHMARK_DIR:-.cache}/benchmark
-if [ ! -f "$BENCH/R2R_train_aug80k.json" ]; then
-  cargo build --release -p vln-client >/dev/null
-  target/release/vln-client benchmark generate --aug-paths 80000 --out "$RUNS/aug80k-world" >&2
-  cp "$RUNS/aug80k-world/R2R_train_aug.json" "$BENCH/R2R_train_aug80k.json"
-  rm -rf "$RUNS/aug80k-world"
-fi
+crates/vln-train/scripts/aug80k.sh "$RUNS/aug80k-world"
 AUG80K=(--train-files train,train_aug80k --aug-ratio 0.5 --threads 2 --batch-size 16 --lr 4e-4
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.3 --il-feedback mixed)
 phase 7 --resume "$RUNS/phase6/last" --iterations 11000 --stop-after 5500 "${AUG80K[@]}"

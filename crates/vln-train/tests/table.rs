@@ -4,6 +4,15 @@
 use std::path::Path;
 use std::process::Command;
 
+/// `vln-train table DIRS...`.
+fn table(dirs: &[&Path]) -> std::process::Output {
+    Command::new(env!("CARGO_BIN_EXE_vln-train"))
+        .arg("table")
+        .args(dirs)
+        .output()
+        .unwrap()
+}
+
 fn write(dir: &Path, file: &str, text: &str) {
     std::fs::create_dir_all(dir).unwrap();
     std::fs::write(dir.join(file), text).unwrap();
@@ -52,12 +61,7 @@ fn rows_give_mean_and_standard_error_and_the_cost() {
             summary(0.5, 0.4, 10.0)
         ),
     );
-    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
-        .arg("table")
-        .arg(&with_errors)
-        .arg(&old)
-        .output()
-        .unwrap();
+    let out = table(&[&with_errors, &old]);
     assert!(
         out.status.success(),
         "{}",
@@ -83,11 +87,7 @@ fn rows_give_mean_and_standard_error_and_the_cost() {
     // A folder without evaluations.json is named in the error.
     let missing = root.path().join("missing");
     std::fs::create_dir_all(&missing).unwrap();
-    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
-        .arg("table")
-        .arg(&missing)
-        .output()
-        .unwrap();
+    let out = table(&[&missing]);
     assert!(!out.status.success());
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(
@@ -161,11 +161,7 @@ fn a_trained_run_folder_gives_a_row_with_errors_and_its_cost() {
             "{split}: {se}"
         );
     }
-    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
-        .arg("table")
-        .arg(&run)
-        .output()
-        .unwrap();
+    let out = table(&[&run]);
     let text = String::from_utf8(out.stdout).unwrap();
     let row = text.lines().nth(2).unwrap();
     assert!(
