@@ -123,7 +123,8 @@ fn by_value(features: Vec<f32>, dim: usize) -> Result<Vec<f32>> {
             ),
         ));
     }
-    if let Some((i, v)) = features.iter().enumerate().find(|(_, v)| !v.is_finite()) {
+    if let Some(i) = vln_model::navigator::first_non_finite(&features) {
+        let v = features[i];
         return Err(ServiceError::invalid(
             format!("observation.features[{i}]"),
             format!(

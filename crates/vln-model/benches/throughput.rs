@@ -360,6 +360,11 @@ fn bench_kernels(budget: Duration) {
         (37, 768, 3072),
         (512, 768, 3072),
         (80, 768, 768),
+        // bert-base's step at batch 32 (32 x (15 + 2) rows): QKV, output, FFN up and down.
+        (544, 768, 2304),
+        (544, 768, 768),
+        (544, 768, 3072),
+        (544, 3072, 768),
     ];
     println!(
         "\n| packed kernel, GFLOP/s | {} |",

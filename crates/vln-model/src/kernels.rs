@@ -43,6 +43,17 @@ enum Panels {
     Bf16(bf16::Bf16Panels),
 }
 
+impl Panels {
+    /// Bytes of packed weights.
+    fn bytes(&self) -> usize {
+        match self {
+            Panels::F32(w) => w.len() * 4,
+            Panels::F16(w) => w.len() * 2,
+            Panels::Bf16(p) => p.data.len() * 2,
+        }
+    }
+}
+
 /// Precision of packed weights.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
 pub enum PackedPrecision {
@@ -172,53 +183,74 @@ impl PackedLinear {
         }
         let panels_n = self.n.div_ceil(NR);
         let threads = rayon::current_num_threads().max(1);
-        // A few chunks per thread for balance; each chunk owns whole column panels.
-        let chunk = panels_n.div_ceil(threads * 2).max(1);
+        let (row_chunk, chunk) = task_shape(m, panels_n, threads, self.panels.bytes());
+        let row_chunks = m.div_ceil(row_chunk);
+        let panel_chunks = panels_n.div_ceil(chunk);
         let out_ptr = SendPtr(out);
-        (0..panels_n.div_ceil(chunk)).into_par_iter().for_each(|c| {
-            let out_ptr = &out_ptr;
-            for p in c * chunk..((c + 1) * chunk).min(panels_n) {
-                let range = p * self.k * NR..(p + 1) * self.k * NR;
-                let bias = &self.bias[p * NR..(p + 1) * NR];
-                let cols = NR.min(self.n - p * NR);
-                let mut m0 = 0;
-                while m0 < m {
-                    let rows = MR.min(m - m0);
-                    // SAFETY: the feature was checked by `supported()` before packing was used
-                    // (see `Linear::pack_for_inference`); tiles write disjoint (row, panel)
-                    // blocks of `out`, which outlives the parallel loop.
-                    unsafe {
-                        let xs = &x[m0 * self.k..(m0 + rows) * self.k];
-                        let o = out_ptr.0.add(m0 * self.n + p * NR);
-                        match &self.panels {
-                            Panels::F32(w) => kernel::<false>(
-                                xs,
-                                self.k,
-                                rows,
-                                w[range.clone()].as_ptr().cast(),
-                                bias,
-                                o,
-                                self.n,
-                                cols,
-                            ),
-                            Panels::F16(w) => kernel::<true>(
-                                xs,
-                                self.k,
-                                rows,
-                                w[range.clone()].as_ptr().cast(),
-                                bias,
-                                o,
-                                self.n,
-                                cols,
-                            ),
-                            Panels::Bf16(_) => unreachable!("handled above"),
+        (0..row_chunks * panel_chunks)
+            .into_par_iter()
+            .for_each(|t| {
+                let out_ptr = &out_ptr;
+                let (rc, c) = (t / panel_chunks, t % panel_chunks);
+                let (r0, r1) = (rc * row_chunk, ((rc + 1) * row_chunk).min(m));
+                for p in c * chunk..((c + 1) * chunk).min(panels_n) {
+                    let range = p * self.k * NR..(p + 1) * self.k * NR;
+                    let bias = &self.bias[p * NR..(p + 1) * NR];
+                    let cols = NR.min(self.n - p * NR);
+                    let mut m0 = r0;
+                    while m0 < r1 {
+                        let rows = MR.min(r1 - m0);
+                        // SAFETY: the feature was checked by `supported()` before packing was used
+                        // (see `Linear::pack_for_inference`); tiles write disjoint (row, panel)
+                        // blocks of `out`, which outlives the parallel loop.
+                        unsafe {
+                            let xs = &x[m0 * self.k..(m0 + rows) * self.k];
+                            let o = out_ptr.0.add(m0 * self.n + p * NR);
+                            match &self.panels {
+                                Panels::F32(w) => kernel::<false>(
+                                    xs,
+                                    self.k,
+                                    rows,
+                                    w[range.clone()].as_ptr().cast(),
+                                    bias,
+                                    o,
+                                    self.n,
+                                    cols,
+                                ),
+                                Panels::F16(w) => kernel::<true>(
+                                    xs,
+                                    self.k,
+                                    rows,
+                                    w[range.clone()].as_ptr().cast(),
+                                    bias,
+                                    o,
+                                    self.n,
+                                    cols,
+                                ),
+                                Panels::Bf16(_) => unreachable!("handled above"),
+                            }
                         }
+                        m0 += rows;
                     }
-                    m0 += rows;
                 }
-            }
-        });
+            });
     }
+}
+
+/// How the f32 kernel splits a product into tasks: `(rows per task, panels per task)`.
+///
+/// Small weights (the default model's, up to its 2176 x 192 visual projection) with many rows:
+/// row chunks of 32-128 (a multiple of the tile height) over all panels, so a chunk of
+/// activations stays in L2 while every panel passes over it and both threads get equal
+/// shares (split by panels alone, a 192-column layer is 6 panels: 3 tasks, one thread doing
+/// two of them). Large weights or few rows: whole panels per task, each weight streamed once.
+fn task_shape(m: usize, panels_n: usize, threads: usize, weight_bytes: usize) -> (usize, usize) {
+    const SMALL_WEIGHTS: usize = 4 << 20;
+    if m > 64 && weight_bytes <= SMALL_WEIGHTS {
+        let rows = m.div_ceil(4 * threads).div_ceil(MR) * MR;
+        return (rows.clamp(32, 128), panels_n.max(1));
+    }
+    (m.max(1), panels_n.div_ceil(threads * 2).max(1))
 }
 
 struct SendPtr(*mut f32);

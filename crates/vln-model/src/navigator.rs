@@ -243,8 +243,26 @@ pub struct Navigator {
     options: InferenceOptions,
 }
 
+/// The index of the first NaN or infinity in `values`, if any. Scans 64 values at a time with
+/// no early exit inside a block, which the compiler vectorises (a plain `position` stops to
+/// branch on every value): a step's 15 x 2048 candidate features are checked in microseconds.
+pub fn first_non_finite(values: &[f32]) -> Option<usize> {
+    const EXPONENT: u32 = 0x7f80_0000;
+    let blocks = values.chunks(64);
+    for (b, block) in blocks.enumerate() {
+        let bad = block
+            .iter()
+            .fold(false, |bad, v| bad | (v.to_bits() & EXPONENT == EXPONENT));
+        if bad {
+            let i = block.iter().position(|v| !v.is_finite()).unwrap_or(0);
+            return Some(b * 64 + i);
+        }
+    }
+    None
+}
+
 fn check_finite(field: &str, values: &[f32]) -> Result<()> {
-    match values.iter().position(|v| !v.is_finite()) {
+    match first_non_finite(values) {
         Some(index) => Err(ModelError::NonFinite {
             field: field.to_string(),
             index,
@@ -595,15 +613,19 @@ impl Navigator {
         check_angle("heading", input.heading)?;
         check_angle("elevation", input.elevation)?;
         for (j, c) in input.candidates.iter().enumerate() {
-            let field = format!("candidates[{j}].feature");
+            // Named only on error: formatting it for every candidate of every step costs more
+            // than the checks.
+            let field = || format!("candidates[{j}].feature");
             if c.feature.len() != d {
                 return Err(ModelError::Shape {
-                    field,
+                    field: field(),
                     expected: format!("{d} floats (visual feature size)"),
                     got: format!("{}", c.feature.len()),
                 });
             }
-            check_finite(&field, c.feature)?;
+            if first_non_finite(c.feature).is_some() {
+                check_finite(&field(), c.feature)?;
+            }
             check_angle(&format!("candidates[{j}].heading"), c.heading)?;
             check_angle(&format!("candidates[{j}].elevation"), c.elevation)?;
         }

@@ -11,7 +11,15 @@ fn packed_linear_matches_naive_product() {
         eprintln!("SKIPPED: no AVX-512 on this CPU (the plain candle matmul is used instead)");
         return;
     }
-    for &(m, k, n) in &[(1, 7, 5), (13, 19, 45), (16, 64, 96), (9, 33, 70)] {
+    // The last two have small weights and many rows: split into row chunks (one partial).
+    for &(m, k, n) in &[
+        (1, 7, 5),
+        (13, 19, 45),
+        (16, 64, 96),
+        (9, 33, 70),
+        (300, 90, 40),
+        (1000, 50, 200),
+    ] {
         let w: Vec<f32> = (0..n * k)
             .map(|i| ((i * 31 % 97) as f32 - 48.0) / 40.0)
             .collect();

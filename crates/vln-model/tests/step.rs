@@ -548,3 +548,28 @@ fn f16_packed_weights_keep_logits_within_1e_2() {
     assert!(d <= 1e-2, "f16 weights move logits by {d}");
     assert!(d > 0.0, "f16 packing had no effect");
 }
+
+#[test]
+fn first_non_finite_finds_the_first_bad_value_anywhere() {
+    use vln_model::navigator::first_non_finite;
+    let naive = |v: &[f32]| v.iter().position(|x| !x.is_finite());
+    for len in [0usize, 1, 63, 64, 65, 200] {
+        let clean: Vec<f32> = (0..len).map(|i| i as f32 * 0.5 - 3.0).collect();
+        assert_eq!(first_non_finite(&clean), None, "len {len}");
+        for at in 0..len {
+            for bad in [f32::NAN, f32::INFINITY, f32::NEG_INFINITY] {
+                let mut v = clean.clone();
+                v[at] = bad;
+                // A second bad value later must not hide the first.
+                if at + 70 < len {
+                    v[at + 70] = f32::NAN;
+                }
+                assert_eq!(first_non_finite(&v), naive(&v), "len {len} at {at} {bad}");
+                assert_eq!(first_non_finite(&v), Some(at));
+            }
+        }
+    }
+    // The largest finite values and subnormals are finite.
+    let edge = [f32::MAX, f32::MIN, f32::MIN_POSITIVE / 2.0, -0.0];
+    assert_eq!(first_non_finite(&edge), None);
+}
