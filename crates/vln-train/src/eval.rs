@@ -32,6 +32,35 @@ pub struct Evaluation {
     pub trajectories: Vec<TrajectoryEntry>,
 }
 
+/// How an evaluation walks its episodes.
+#[derive(Clone, Copy, Debug)]
+pub struct EvalOptions {
+    /// Episodes per rollout batch.
+    pub batch_size: usize,
+    /// Most actions per episode.
+    pub max_steps: usize,
+    /// Keep only the first that many episodes (0: all).
+    pub limit: usize,
+    /// A diagnosis, not a score: the standard deviation of a per-episode offset added to every
+    /// visual channel (the trainer's `--env-shift`: the same house in another decor; 0: none).
+    pub env_shift: f64,
+    /// Seed of the shifts (batch `i` draws from `seed + i`, so any number of workers agrees).
+    pub seed: u64,
+}
+
+impl EvalOptions {
+    /// Plain greedy evaluation: no shift.
+    pub fn new(batch_size: usize, max_steps: usize, limit: usize) -> Self {
+        Self {
+            batch_size,
+            max_steps,
+            limit,
+            env_shift: 0.0,
+            seed: 0,
+        }
+    }
+}
+
 /// Walks every episode greedily (most probable action, no dropout) in batches and scores it.
 /// `limit` keeps only the first that many episodes (0: all).
 pub fn evaluate(
@@ -42,7 +71,8 @@ pub fn evaluate(
     max_steps: usize,
     limit: usize,
 ) -> Result<Evaluation> {
-    evaluate_on(model, data, split, batch_size, max_steps, limit, None)
+    let opts = EvalOptions::new(batch_size, max_steps, limit);
+    evaluate_on(model, data, split, &opts, None)
 }
 
 /// [`evaluate`] with the rollout batches spread over `workers` (the same batches, each walked
@@ -51,28 +81,28 @@ pub fn evaluate_on(
     model: &GrvlnBert,
     data: &Dataset,
     split: &str,
-    batch_size: usize,
-    max_steps: usize,
-    limit: usize,
+    opts: &EvalOptions,
     workers: Option<&Workers>,
 ) -> Result<Evaluation> {
     let episodes = data.split(split)?;
+    let limit = opts.limit;
     let episodes = if limit > 0 && limit < episodes.len() {
         &episodes[..limit]
     } else {
         episodes
     };
     let options = RolloutOptions {
-        max_steps,
+        max_steps: opts.max_steps,
         feature_dropout: 0.0,
         env_dropout: 0.0,
-        env_shift: 0.0,
+        env_shift: opts.env_shift,
         mode: Mode::INFERENCE,
     };
+    let batch_size = opts.batch_size;
     let chunks: Vec<&[EpisodeData]> = episodes.chunks(batch_size.max(1)).collect();
     let walk = |i: usize| -> Result<Vec<((String, EpisodeScore), TrajectoryEntry)>> {
-        // Greedy rollouts draw no random numbers; the generator only satisfies the signature.
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+        // Greedy rollouts draw random numbers only for the diagnostic shift.
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(i as u64));
         let batch: Vec<&EpisodeData> = chunks[i].iter().collect();
         let ro = rollout(model, data, &batch, Driver::Argmax, options, &mut rng)?;
         let mut out = Vec::with_capacity(batch.len());

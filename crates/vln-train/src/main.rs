@@ -10,7 +10,7 @@ use vln_model::{
 use vln_train::checkpoint::load_checkpoint;
 use vln_train::curves::{plot_png, read_jsonl, write_csv};
 use vln_train::data::{default_tokenizer, DataSource, Dataset};
-use vln_train::eval::{evaluate_on, format_summary};
+use vln_train::eval::{evaluate_on, format_summary, EvalOptions};
 use vln_train::parallel::Workers;
 use vln_train::trainer::{prepare, train, write_evaluations, Init, RunOptions};
 use vln_train::{Algorithm, Feedback, Schedule, TrainConfig, TrainMode};
@@ -343,6 +343,14 @@ struct EvalArgs {
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
+    /// Diagnosis: add a per-episode offset of this standard deviation to every visual channel
+    /// (the same house in another decor, as the trainer's --env-shift), to tell how much of a
+    /// split's score rests on how its houses look.
+    #[arg(long, default_value_t = 0.0)]
+    env_shift: f64,
+    /// Seed of --env-shift's offsets.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 fn parse<T: std::str::FromStr<Err = vln_train::TrainError>>(s: &str) -> Result<T> {
@@ -533,6 +541,12 @@ fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
 }
 
 fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
+    if !(a.env_shift.is_finite() && a.env_shift >= 0.0) {
+        bail!(
+            "--env-shift: expected a finite standard deviation >= 0, got {}",
+            a.env_shift
+        );
+    }
     let ck = load_checkpoint(&a.model, None)?;
     let navigator = Navigator::load(&a.model)
         .with_context(|| format!("loading the model {}", a.model.display()))?;
@@ -547,15 +561,12 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
     } else {
         None
     };
-    let ev = evaluate_on(
-        navigator.model(),
-        &data,
-        &a.split,
-        a.batch_size,
-        a.max_steps,
-        a.limit,
-        workers.as_ref(),
-    )?;
+    let opts = EvalOptions {
+        env_shift: a.env_shift,
+        seed: a.seed,
+        ..EvalOptions::new(a.batch_size, a.max_steps, a.limit)
+    };
+    let ev = evaluate_on(navigator.model(), &data, &a.split, &opts, workers.as_ref())?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&ev)?);
     } else {

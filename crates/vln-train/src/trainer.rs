@@ -22,7 +22,7 @@ use crate::config::{Algorithm, Feedback, TrainConfig, TrainMode};
 use crate::curves::{append_jsonl, plot_png, read_jsonl, write_csv, CurvePoint};
 use crate::data::{default_tokenizer, subset_by_path, Dataset, EpisodeData};
 use crate::error::{Result, TrainError};
-use crate::eval::{evaluate_on, format_summary, Evaluation};
+use crate::eval::{evaluate_on, format_summary, EvalOptions, Evaluation};
 use crate::imitation::{il_loss, il_loss_sum};
 use crate::optim::clip_grad_norm;
 use crate::parallel::{clipped_store, partition, sum_gradients, Workers};
@@ -394,15 +394,8 @@ fn evaluate_splits(
     let mut out = Vec::new();
     for &split in splits {
         if data.splits.get(split).is_some_and(|s| !s.is_empty()) {
-            out.push(evaluate_on(
-                model,
-                data,
-                split,
-                opts.eval_batch_size,
-                cfg.max_steps,
-                limit,
-                workers,
-            )?);
+            let eval = EvalOptions::new(opts.eval_batch_size, cfg.max_steps, limit);
+            out.push(evaluate_on(model, data, split, &eval, workers)?);
         }
     }
     Ok(out)

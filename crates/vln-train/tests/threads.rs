@@ -8,7 +8,7 @@ use common::*;
 use vln_model::StateUpdate;
 use vln_train::checkpoint::load_checkpoint;
 use vln_train::curves::read_jsonl;
-use vln_train::eval::evaluate_on;
+use vln_train::eval::{evaluate_on, EvalOptions};
 use vln_train::parallel::Workers;
 use vln_train::trainer::{prepare, train, Init};
 use vln_train::{Feedback, TrainConfig, TrainMode};
@@ -113,9 +113,10 @@ fn evaluation_on_workers_equals_one_thread() {
     let data = small_world();
     let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 4).unwrap();
     let model = &prepared.trainable.frozen;
-    let one = evaluate_on(model, data, "val_unseen", 16, 15, 0, None).unwrap();
+    let opts = EvalOptions::new(16, 15, 0);
+    let one = evaluate_on(model, data, "val_unseen", &opts, None).unwrap();
     let workers = Workers::new(2).unwrap();
-    let two = evaluate_on(model, data, "val_unseen", 16, 15, 0, Some(&workers)).unwrap();
+    let two = evaluate_on(model, data, "val_unseen", &opts, Some(&workers)).unwrap();
     assert_eq!(one.trajectories, two.trajectories);
     assert_eq!(
         serde_json::to_string(&one.summary).unwrap(),
@@ -137,4 +138,39 @@ fn more_workers_than_episodes_still_train() {
         assert!(r.loss.iter().all(|l| l.is_finite()), "{mode:?}");
         assert_eq!(r.loss.len(), 2);
     }
+}
+
+#[test]
+fn shifted_evaluation_is_seeded_and_the_same_on_workers() {
+    let data = small_world();
+    let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 4).unwrap();
+    let model = &prepared.trainable.frozen;
+    let plain = evaluate_on(
+        model,
+        data,
+        "val_unseen",
+        &EvalOptions::new(16, 15, 0),
+        None,
+    )
+    .unwrap();
+    let shifted = |seed: u64, workers: Option<&Workers>| {
+        let opts = EvalOptions {
+            env_shift: 2.0,
+            seed,
+            ..EvalOptions::new(16, 15, 0)
+        };
+        evaluate_on(model, data, "val_unseen", &opts, workers).unwrap()
+    };
+    let workers = Workers::new(2).unwrap();
+    let a = shifted(3, None);
+    assert_eq!(a.trajectories, shifted(3, Some(&workers)).trajectories);
+    assert_ne!(
+        a.trajectories, plain.trajectories,
+        "the shift changed no walk"
+    );
+    assert_ne!(
+        a.trajectories,
+        shifted(4, None).trajectories,
+        "the seed changed nothing"
+    );
 }
