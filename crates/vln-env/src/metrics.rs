@@ -40,6 +40,21 @@ pub struct EpisodeScore {
     pub sdtw: f64,
 }
 
+impl EpisodeScore {
+    /// Field by field `self - other`: one episode's paired difference between two agents.
+    pub fn minus(&self, other: &EpisodeScore) -> EpisodeScore {
+        EpisodeScore {
+            tl: self.tl - other.tl,
+            ne: self.ne - other.ne,
+            osr: self.osr - other.osr,
+            sr: self.sr - other.sr,
+            spl: self.spl - other.spl,
+            ndtw: self.ndtw - other.ndtw,
+            sdtw: self.sdtw - other.sdtw,
+        }
+    }
+}
+
 /// Scores one trajectory against a reference path (indices into `graph`).
 ///
 /// `reference` runs from the start to the goal. An empty `trajectory` is scored as if the agent
@@ -172,6 +187,21 @@ impl Summary {
             let var = scores.iter().map(|s| (f(s) - mean).powi(2)).sum::<f64>() / (n - 1) as f64;
             (var / n as f64).sqrt()
         })
+    }
+
+    /// Metric by metric `f(self, other)` (the episode count is `self`'s): e.g. two runs'
+    /// standard errors combined into the error of their difference.
+    pub fn combine(&self, other: &Summary, f: impl Fn(f64, f64) -> f64) -> Summary {
+        Summary {
+            tl: f(self.tl, other.tl),
+            ne: f(self.ne, other.ne),
+            osr: f(self.osr, other.osr),
+            sr: f(self.sr, other.sr),
+            spl: f(self.spl, other.spl),
+            ndtw: f(self.ndtw, other.ndtw),
+            sdtw: f(self.sdtw, other.sdtw),
+            episodes: self.episodes,
+        }
     }
 
     /// A summary of `episodes` episodes whose every metric is `stat` of that metric's field.

@@ -12,6 +12,7 @@
 
 pub mod adamw;
 pub mod checkpoint;
+pub mod compare;
 pub mod config;
 pub mod curves;
 pub mod data;

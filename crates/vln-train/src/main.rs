@@ -36,6 +36,9 @@ enum Command {
     Train(Box<TrainArgs>),
     /// Evaluate a model directory on a split: TL NE OSR SR SPL nDTW SDTW, trajectories as JSON.
     Eval(EvalArgs),
+    /// Compare two model directories on the same episodes of a split: each metric's mean for
+    /// both, the mean of the per-episode differences and its paired standard error.
+    Compare(CompareArgs),
     /// Print a Markdown table of finished runs (their evaluations.json and speed.json): the
     /// training cost per 1000 episodes, SR/SPL on val_seen, TL/NE/OSR/SR/SPL on val_unseen and SR
     /// on the history-dependent episodes, each as mean ± standard error.
@@ -353,6 +356,33 @@ struct EvalArgs {
     seed: u64,
 }
 
+#[derive(Debug, Args)]
+struct CompareArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    /// The first model directory (A).
+    #[arg(long)]
+    model: PathBuf,
+    /// The second model directory (B).
+    #[arg(long)]
+    against: PathBuf,
+    /// The split.
+    #[arg(long, default_value = "val_unseen")]
+    split: String,
+    /// Episodes per rollout batch.
+    #[arg(long, default_value_t = 64)]
+    batch_size: usize,
+    /// Most actions per episode.
+    #[arg(long, default_value_t = 15)]
+    max_steps: usize,
+    /// Compare only the first N episodes (0: all).
+    #[arg(long, default_value_t = 0)]
+    limit: usize,
+    /// Print the comparison as JSON.
+    #[arg(long)]
+    json: bool,
+}
+
 fn parse<T: std::str::FromStr<Err = vln_train::TrainError>>(s: &str) -> Result<T> {
     Ok(s.parse::<T>()?)
 }
@@ -547,26 +577,12 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
             a.env_shift
         );
     }
-    let ck = load_checkpoint(&a.model, None)?;
-    let navigator = Navigator::load(&a.model)
-        .with_context(|| format!("loading the model {}", a.model.display()))?;
-    let data = Dataset::load_with_files(
-        &a.data.source()?,
-        &ck.tokenizer,
-        std::slice::from_ref(&a.split),
-    )?;
-    data.check_feature_dim(ck.config.visual_feature_size)?;
-    let workers = if threads > 1 {
-        Some(Workers::new(threads)?)
-    } else {
-        None
-    };
     let opts = EvalOptions {
         env_shift: a.env_shift,
         seed: a.seed,
         ..EvalOptions::new(a.batch_size, a.max_steps, a.limit)
     };
-    let ev = evaluate_on(navigator.model(), &data, &a.split, &opts, workers.as_ref())?;
+    let ev = evaluate_model(&a.model, &a.data, &a.split, &opts, threads)?;
     if a.json {
         println!("{}", serde_json::to_string_pretty(&ev)?);
     } else {
@@ -582,6 +598,54 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
     if let Some(out) = &a.out {
         vln_env::write_submission(out, &ev.trajectories)?;
         eprintln!("trajectories: {}", out.display());
+    }
+    Ok(())
+}
+
+/// Loads a model directory and the split's episodes (tokenised with the model's own tokenizer)
+/// and evaluates it on `threads` workers.
+fn evaluate_model(
+    model: &Path,
+    data: &DataArgs,
+    split: &str,
+    opts: &EvalOptions,
+    threads: usize,
+) -> Result<vln_train::eval::Evaluation> {
+    let ck = load_checkpoint(model, None)?;
+    let navigator =
+        Navigator::load(model).with_context(|| format!("loading the model {}", model.display()))?;
+    let data = Dataset::load_with_files(&data.source()?, &ck.tokenizer, &[split.to_string()])?;
+    data.check_feature_dim(ck.config.visual_feature_size)?;
+    let workers = if threads > 1 {
+        Some(Workers::new(threads)?)
+    } else {
+        None
+    };
+    Ok(evaluate_on(
+        navigator.model(),
+        &data,
+        split,
+        opts,
+        workers.as_ref(),
+    )?)
+}
+
+fn run_compare(a: &CompareArgs, threads: usize) -> Result<()> {
+    let opts = EvalOptions::new(a.batch_size, a.max_steps, a.limit);
+    let ea = evaluate_model(&a.model, &a.data, &a.split, &opts, threads)?;
+    let eb = evaluate_model(&a.against, &a.data, &a.split, &opts, threads)?;
+    let c = vln_train::compare::paired(&ea, &eb)?;
+    if a.json {
+        println!("{}", serde_json::to_string_pretty(&c)?);
+    } else {
+        print!(
+            "{}",
+            vln_train::compare::format_comparison(
+                &c,
+                &a.model.display().to_string(),
+                &a.against.display().to_string()
+            )
+        );
     }
     Ok(())
 }
@@ -670,6 +734,7 @@ fn main() -> Result<()> {
     match &cli.command {
         Command::Train(a) => run_train(a, threads),
         Command::Eval(a) => run_eval(a, threads),
+        Command::Compare(a) => run_compare(a, threads),
         Command::Table { run_dirs } => print_table(run_dirs),
         Command::Plot { run_dir } => {
             let points = read_jsonl(&run_dir.join("curves.jsonl"))?;
