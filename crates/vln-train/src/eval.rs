@@ -44,7 +44,11 @@ pub struct EvalOptions {
     /// A diagnosis, not a score: the standard deviation of a per-episode offset added to every
     /// visual channel (the trainer's `--env-shift`: the same house in another decor; 0: none).
     pub env_shift: f64,
-    /// Seed of the shifts (batch `i` draws from `seed + i`, so any number of workers agrees).
+    /// A diagnosis too: per-element feature dropout on the visual part (the trainer's
+    /// `--feature-dropout`, a fresh mask at every step; 0: none).
+    pub feature_dropout: f64,
+    /// Seed of the shifts and dropout masks (batch `i` draws from `seed + i`, so any number
+    /// of workers agrees).
     pub seed: u64,
 }
 
@@ -56,6 +60,7 @@ impl EvalOptions {
             max_steps,
             limit,
             env_shift: 0.0,
+            feature_dropout: 0.0,
             seed: 0,
         }
     }
@@ -93,7 +98,7 @@ pub fn evaluate_on(
     };
     let options = RolloutOptions {
         max_steps: opts.max_steps,
-        feature_dropout: 0.0,
+        feature_dropout: opts.feature_dropout,
         env_dropout: 0.0,
         env_shift: opts.env_shift,
         mode: Mode::INFERENCE,
@@ -101,7 +106,7 @@ pub fn evaluate_on(
     let batch_size = opts.batch_size;
     let chunks: Vec<&[EpisodeData]> = episodes.chunks(batch_size.max(1)).collect();
     let walk = |i: usize| -> Result<Vec<((String, EpisodeScore), TrajectoryEntry)>> {
-        // Greedy rollouts draw random numbers only for the diagnostic shift.
+        // Greedy rollouts draw random numbers only for the diagnostic shift and dropout.
         let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(opts.seed.wrapping_add(i as u64));
         let batch: Vec<&EpisodeData> = chunks[i].iter().collect();
         let ro = rollout(model, data, &batch, Driver::Argmax, options, &mut rng)?;

@@ -334,6 +334,10 @@ struct EvalArgs {
     /// Write the trajectories in R2R submission format.
     #[arg(long)]
     out: Option<PathBuf>,
+    /// Write every episode's scores as JSON lines: {"instr_id", "tl", "ne", "osr", "sr", "spl",
+    /// "ndtw", "sdtw"}, in episode order (for analyses by path length, house, ...).
+    #[arg(long)]
+    scores: Option<PathBuf>,
     /// Episodes per rollout batch.
     #[arg(long, default_value_t = 64)]
     batch_size: usize,
@@ -351,7 +355,12 @@ struct EvalArgs {
     /// split's score rests on how its houses look.
     #[arg(long, default_value_t = 0.0)]
     env_shift: f64,
-    /// Seed of --env-shift's offsets.
+    /// Diagnosis: per-element dropout of this probability on the visual features at every
+    /// step (a fresh mask each time, as the trainer's --feature-dropout), to tell how much of
+    /// a split's score rests on recognising individual views.
+    #[arg(long, default_value_t = 0.0)]
+    feature_dropout: f64,
+    /// Seed of --env-shift's offsets and --feature-dropout's masks.
     #[arg(long, default_value_t = 0)]
     seed: u64,
 }
@@ -577,8 +586,15 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
             a.env_shift
         );
     }
+    if !(0.0..1.0).contains(&a.feature_dropout) {
+        bail!(
+            "--feature-dropout: expected a probability in [0, 1), got {}",
+            a.feature_dropout
+        );
+    }
     let opts = EvalOptions {
         env_shift: a.env_shift,
+        feature_dropout: a.feature_dropout,
         seed: a.seed,
         ..EvalOptions::new(a.batch_size, a.max_steps, a.limit)
     };
@@ -599,7 +615,25 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
         vln_env::write_submission(out, &ev.trajectories)?;
         eprintln!("trajectories: {}", out.display());
     }
+    if let Some(path) = &a.scores {
+        write_scores(path, &ev.scores)?;
+        eprintln!("per-episode scores: {}", path.display());
+    }
     Ok(())
+}
+
+/// Writes per-episode scores as JSON lines, the instruction id first.
+fn write_scores(path: &Path, scores: &[(String, vln_env::EpisodeScore)]) -> Result<()> {
+    let mut text = String::new();
+    for (id, s) in scores {
+        let mut line = serde_json::to_value(s)?;
+        if let serde_json::Value::Object(m) = &mut line {
+            m.insert("instr_id".into(), serde_json::Value::String(id.clone()));
+        }
+        text.push_str(&serde_json::to_string(&line)?);
+        text.push('\n');
+    }
+    std::fs::write(path, text).with_context(|| format!("writing {}", path.display()))
 }
 
 /// Loads a model directory and the split's episodes (tokenised with the model's own tokenizer)

@@ -169,4 +169,60 @@ fn a_trained_run_folder_gives_a_row_with_errors_and_its_cost() {
         "{text}"
     );
     assert!(row.matches(" ± ").count() >= 7, "{row}");
+
+    // The same model through `eval --scores` and `compare` against itself.
+    let vln_train = |args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_vln-train"))
+            .args(["--threads", "2"])
+            .args(args)
+            .arg("--small")
+            .output()
+            .unwrap()
+    };
+    let model = run.join("model");
+    let model = model.to_str().unwrap();
+    let scores = root.path().join("scores.jsonl");
+    let out = vln_train(&[
+        "eval",
+        "--model",
+        model,
+        "--split",
+        "val_unseen",
+        "--scores",
+        scores.to_str().unwrap(),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&scores)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    let n = evals["val_unseen"]["summary"]["episodes"].as_u64().unwrap() as usize;
+    assert_eq!(lines.len(), n);
+    assert!(lines.iter().all(|l| l["instr_id"].is_string()));
+    let mean_spl = lines
+        .iter()
+        .map(|l| l["spl"].as_f64().unwrap())
+        .sum::<f64>()
+        / n as f64;
+    let spl = evals["val_unseen"]["summary"]["spl"].as_f64().unwrap();
+    assert!((mean_spl - spl).abs() < 1e-9, "{mean_spl} vs {spl}");
+    let out = vln_train(&["eval", "--model", model, "--feature-dropout", "1.5"]);
+    assert!(!out.status.success());
+    assert!(String::from_utf8_lossy(&out.stderr).contains("--feature-dropout"));
+    let out = vln_train(&["compare", "--model", model, "--against", model, "--json"]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let c: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    assert_eq!(c["episodes"].as_u64().unwrap() as usize, n);
+    assert_eq!(c["difference"]["sr"], 0.0);
+    assert_eq!(c["paired_standard_error"]["spl"], 0.0);
+    assert_eq!(c["success_only_a"], 0);
 }

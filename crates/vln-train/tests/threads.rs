@@ -141,7 +141,7 @@ fn more_workers_than_episodes_still_train() {
 }
 
 #[test]
-fn shifted_evaluation_is_seeded_and_the_same_on_workers() {
+fn shifted_or_dropped_evaluation_is_seeded_and_the_same_on_workers() {
     let data = small_world();
     let prepared = prepare(&Init::Random, &tiny_model(StateUpdate::Gru), 4).unwrap();
     let model = &prepared.trainable.frozen;
