@@ -268,11 +268,11 @@ fn argmaxes(logits: &[f32], group: usize) -> Vec<usize> {
 
 /// The bundled model is a trained one: its logits are sharper than random weights' (up to 6 on
 /// these inputs, random token ids and features far from its data) and its bf16 logits move
-/// further than the random-weight models' above: 1.18e-2 (AMX) / 1.37e-2 (AVX512-BF16), with its
-/// probabilities within 1.7e-3, for the model trained on
-/// augmented paths, 8.8e-3 for the one before it. So the bound here is 2e-2 on the logits,
-/// with the probabilities within 2e-3 and the same action at every step; the 1e-2 bound stays
-/// on the random-weight models at bert-base and PREVALENT sizes.
+/// further than the random-weight models' above. The model of phase 9 (the current one): 1.34e-2
+/// (AMX) on the logits, 2.3e-3 on the probabilities; phases 6-8's: 1.18e-2 (AMX) / 1.37e-2
+/// (AVX512-BF16), probabilities within 1.7e-3; the one before: 8.8e-3. So the bound here is 2e-2
+/// on the logits, with the probabilities within 3e-3 and the same action at every step; the
+/// 1e-2 bound stays on the random-weight models at bert-base and PREVALENT sizes.
 #[test]
 fn bf16_logits_within_2e_2_of_f32_on_the_bundled_model_with_the_same_actions() {
     let dir = Navigator::bundled_dir();
@@ -290,7 +290,7 @@ fn bf16_logits_within_2e_2_of_f32_on_the_bundled_model_with_the_same_actions() {
         );
         eprintln!("bundled model, {path}: max |logit - f32| = {d:.2e}, max |p - f32| = {dp:.2e}");
         assert!(d <= 2e-2, "{path}: bf16 logits move by {d}");
-        assert!(dp <= 2e-3, "{path}: bf16 probabilities move by {dp}");
+        assert!(dp <= 3e-3, "{path}: bf16 probabilities move by {dp}");
         assert_eq!(
             argmaxes(&got, group),
             argmaxes(&reference, group),

@@ -2,10 +2,12 @@
 # Trains the default model (models/default) on the full benchmark world, in the phases it was
 # trained in: imitation learning only, seed 0; phases 1-5 on the 10 200 training episodes, one
 # CPU thread (about four hours on one core), phases 6-8 on train + the augmented paths, two
-# threads (about four more hours on a shared 2-core machine).
+# threads (about four more hours on a shared 2-core machine), phase 9 on train + a file of
+# 231 180 augmented paths, two threads (about 1.5 hours).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint. --stop-after ends a phase where the
+# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9: the best model so
+# far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
 # (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL ends up
@@ -57,5 +59,12 @@ AUG80K=(--train-files train,train_aug80k --aug-ratio 0.5 --threads 2 --batch-siz
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.3 --il-feedback mixed)
 phase 7 --resume "$RUNS/phase6/last" --iterations 11000 --stop-after 5500 "${AUG80K[@]}"
 phase 8 --resume "$RUNS/phase7/last" --iterations 8000 "${AUG80K[@]}"
+# 9: the best model so far on a file of as many distinct augmented paths as the training houses
+# hold (--aug-paths 240000 gives 231 180: R2R_train_aug240k.json, 693 540 instructions), a
+# third cosine from a lower peak, fresh optimizer.
+crates/vln-train/scripts/aug-paths.sh "$RUNS/aug240k-world" 240000 train_aug240k
+phase 9 --resume "$OUT" --fresh-optimizer --train-files train,train_aug240k --aug-ratio 0.5 \
+  --threads 2 --iterations 6000 --batch-size 16 --lr 3e-4 --warmup 50 --schedule cosine \
+  --eval-every 500 --feature-dropout 0.3 --il-feedback mixed
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_unseen
