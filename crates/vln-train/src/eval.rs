@@ -53,7 +53,7 @@ pub struct EvalOptions {
 }
 
 impl EvalOptions {
-    /// Plain greedy evaluation: no shift.
+    /// Plain greedy evaluation: no shift, no dropout.
     pub fn new(batch_size: usize, max_steps: usize, limit: usize) -> Self {
         Self {
             batch_size,
