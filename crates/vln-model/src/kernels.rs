@@ -197,6 +197,12 @@ impl PackedLinear {
                     let range = p * self.k * NR..(p + 1) * self.k * NR;
                     let bias = &self.bias[p * NR..(p + 1) * NR];
                     let cols = NR.min(self.n - p * NR);
+                    // The panel's weights, and the kernel for their precision.
+                    let (run, panel): (Kernel, *const u8) = match &self.panels {
+                        Panels::F32(w) => (kernel::<false>, w[range].as_ptr().cast()),
+                        Panels::F16(w) => (kernel::<true>, w[range].as_ptr().cast()),
+                        Panels::Bf16(_) => unreachable!("handled above"),
+                    };
                     let mut m0 = r0;
                     while m0 < r1 {
                         let rows = MR.min(r1 - m0);
@@ -206,29 +212,7 @@ impl PackedLinear {
                         unsafe {
                             let xs = &x[m0 * self.k..(m0 + rows) * self.k];
                             let o = out_ptr.0.add(m0 * self.n + p * NR);
-                            match &self.panels {
-                                Panels::F32(w) => kernel::<false>(
-                                    xs,
-                                    self.k,
-                                    rows,
-                                    w[range.clone()].as_ptr().cast(),
-                                    bias,
-                                    o,
-                                    self.n,
-                                    cols,
-                                ),
-                                Panels::F16(w) => kernel::<true>(
-                                    xs,
-                                    self.k,
-                                    rows,
-                                    w[range.clone()].as_ptr().cast(),
-                                    bias,
-                                    o,
-                                    self.n,
-                                    cols,
-                                ),
-                                Panels::Bf16(_) => unreachable!("handled above"),
-                            }
+                            run(xs, self.k, rows, panel, bias, o, self.n, cols);
                         }
                         m0 += rows;
                     }
@@ -236,6 +220,10 @@ impl PackedLinear {
             });
     }
 }
+
+/// The f32 micro-kernel's signature, for f32 (`kernel::<false>`) or f16 (`kernel::<true>`)
+/// panels: `x` rows, `k`, rows, panel, bias, output, output stride, columns.
+type Kernel = unsafe fn(&[f32], usize, usize, *const u8, &[f32], *mut f32, usize, usize);
 
 /// How the f32 kernel splits a product into tasks: `(rows per task, panels per task)`.
 ///

@@ -338,15 +338,8 @@ struct EvalArgs {
     /// "ndtw", "sdtw"}, in episode order (for analyses by path length, house, ...).
     #[arg(long)]
     scores: Option<PathBuf>,
-    /// Episodes per rollout batch.
-    #[arg(long, default_value_t = 64)]
-    batch_size: usize,
-    /// Most actions per episode.
-    #[arg(long, default_value_t = 15)]
-    max_steps: usize,
-    /// Evaluate only the first N episodes (0: all).
-    #[arg(long, default_value_t = 0)]
-    limit: usize,
+    #[command(flatten)]
+    walk: WalkArgs,
     /// Print the summary as JSON.
     #[arg(long)]
     json: bool,
@@ -365,6 +358,26 @@ struct EvalArgs {
     seed: u64,
 }
 
+/// How `eval` and `compare` walk a split's episodes.
+#[derive(Debug, Args)]
+struct WalkArgs {
+    /// Episodes per rollout batch.
+    #[arg(long, default_value_t = 64)]
+    batch_size: usize,
+    /// Most actions per episode.
+    #[arg(long, default_value_t = 15)]
+    max_steps: usize,
+    /// Walk only the first N episodes (0: all).
+    #[arg(long, default_value_t = 0)]
+    limit: usize,
+}
+
+impl WalkArgs {
+    fn options(&self) -> EvalOptions {
+        EvalOptions::new(self.batch_size, self.max_steps, self.limit)
+    }
+}
+
 #[derive(Debug, Args)]
 struct CompareArgs {
     #[command(flatten)]
@@ -378,15 +391,8 @@ struct CompareArgs {
     /// The split.
     #[arg(long, default_value = "val_unseen")]
     split: String,
-    /// Episodes per rollout batch.
-    #[arg(long, default_value_t = 64)]
-    batch_size: usize,
-    /// Most actions per episode.
-    #[arg(long, default_value_t = 15)]
-    max_steps: usize,
-    /// Compare only the first N episodes (0: all).
-    #[arg(long, default_value_t = 0)]
-    limit: usize,
+    #[command(flatten)]
+    walk: WalkArgs,
     /// Print the comparison as JSON.
     #[arg(long)]
     json: bool,
@@ -596,7 +602,7 @@ fn run_eval(a: &EvalArgs, threads: usize) -> Result<()> {
         env_shift: a.env_shift,
         feature_dropout: a.feature_dropout,
         seed: a.seed,
-        ..EvalOptions::new(a.batch_size, a.max_steps, a.limit)
+        ..a.walk.options()
     };
     let ev = evaluate_model(&a.model, &a.data, &a.split, &opts, threads)?;
     if a.json {
@@ -665,7 +671,7 @@ fn evaluate_model(
 }
 
 fn run_compare(a: &CompareArgs, threads: usize) -> Result<()> {
-    let opts = EvalOptions::new(a.batch_size, a.max_steps, a.limit);
+    let opts = a.walk.options();
     let ea = evaluate_model(&a.model, &a.data, &a.split, &opts, threads)?;
     let eb = evaluate_model(&a.against, &a.data, &a.split, &opts, threads)?;
     let c = vln_train::compare::paired(&ea, &eb)?;
