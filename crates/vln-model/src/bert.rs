@@ -270,6 +270,23 @@ impl BertLayer {
         self.finish(&context, x, Mode::INFERENCE)
     }
 
+    /// One task's rows of a split layer ([`split_language_layers`]): the attention of rows
+    /// `start ..` (as many as `x_rows` holds) over all the layer's keys, then the attention
+    /// output and feed-forward blocks with `x_rows` as the residual.
+    fn split_rows(
+        &self,
+        kv: &SplitKv,
+        mask: &Tensor,
+        x_rows: &Tensor,
+        start: usize,
+    ) -> Result<Tensor> {
+        let range = start..start + x_rows.dims3()?.1;
+        let geometry = (self.heads, self.head_size, self.scale() as f32);
+        let (context, _) =
+            self_attention_rows(&kv.qkv, &kv.keys_t, &kv.values, mask, geometry, range)?;
+        self.finish(&context, x_rows, Mode::INFERENCE)
+    }
+
     /// Key/value projections of language rows `[B, T', H]`, cached for the whole episode.
     pub fn project_kv(&self, x: &Tensor) -> Result<LayerKv> {
         project_kv(
@@ -539,6 +556,71 @@ pub(crate) fn project_kv(
     })
 }
 
+/// A split layer's queries, keys and values of all rows, and its keys and values in the
+/// attention kernel's layouts.
+struct SplitKv {
+    qkv: Tensor,
+    keys_t: Tensor,
+    values: Tensor,
+}
+
+impl SplitKv {
+    /// Both halves' q/k/v rows joined, the keys and values laid out once for both tasks.
+    fn join(layer: &BertLayer, top: Tensor, bottom: Tensor) -> Result<Self> {
+        let qkv = Tensor::cat(&[top, bottom], 1)?;
+        let (keys_t, values) = self_attention_kv(&qkv, layer.heads, layer.head_size)?;
+        Ok(Self {
+            qkv,
+            keys_t,
+            values,
+        })
+    }
+}
+
+/// The inference language pass of one instruction (`x` `[1, T, H]`, the embeddings; `mask`
+/// additive `[1, 1, 1, T]`) through `layers` on two rayon tasks: rows `..split` and `split..`
+/// each run their rows of a layer's attention (over all `T` keys), its feed-forward block and
+/// the next layer's q/k/v product on a task of their own, and the halves meet once per layer,
+/// to lay out its keys and values. Returns every layer's output, as
+/// [`BertLayer::forward`] layer after layer: every row is the same sum.
+pub fn split_language_layers(
+    layers: &[BertLayer],
+    x: &Tensor,
+    mask: &Tensor,
+    split: usize,
+) -> Result<Vec<Tensor>> {
+    let (b, t, _) = x.dims3()?;
+    if b != 1 || split == 0 || split >= t {
+        candle_core::bail!("split language pass: rows {split} of {b} x {t} (batch 1 only)");
+    }
+    let mask = mask.reshape((b, t))?;
+    let x = x.contiguous()?;
+    let (mut top, mut bottom) = (x.narrow(1, 0, split)?, x.narrow(1, split, t - split)?);
+    let mut out = Vec::with_capacity(layers.len());
+    let Some(first) = layers.first() else {
+        return Ok(out);
+    };
+    let (qt, qb) = rayon::join(|| first.qkv_rows(&top), || first.qkv_rows(&bottom));
+    let mut kv = SplitKv::join(first, qt?, qb?)?;
+    for (l, layer) in layers.iter().enumerate() {
+        let next = layers.get(l + 1);
+        // This layer's rows, then the next layer's q/k/v of them, on one task per half.
+        let task = |rows: &Tensor, start: usize| -> Result<(Tensor, Option<Tensor>)> {
+            let y = layer.split_rows(&kv, &mask, rows, start)?;
+            let q = next.map(|n| n.qkv_rows(&y)).transpose()?;
+            Ok((y, q))
+        };
+        let (t_out, b_out) = rayon::join(|| task(&top, 0), || task(&bottom, split));
+        let ((yt, qt), (yb, qb)) = (t_out?, b_out?);
+        out.push(Tensor::cat(&[&yt, &yb], 1)?);
+        (top, bottom) = (yt, yb);
+        if let (Some(n), Some(qt), Some(qb)) = (next, qt, qb) {
+            kv = SplitKv::join(n, qt, qb)?;
+        }
+    }
+    Ok(out)
+}
+
 /// Per episode: transposed language keys, values, language length.
 pub(crate) type EpisodeSlices<'a> = (Vec<&'a [f32]>, Vec<&'a [f32]>, Vec<usize>);
 
@@ -584,12 +666,29 @@ pub(crate) fn fused_self_attention(
     head_size: usize,
     scale: f32,
 ) -> Result<(Tensor, Tensor)> {
-    use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
+    let t = qkv.dims3()?.1;
+    let qkv = qkv.contiguous()?;
+    let (keys_t, values) = self_attention_kv(&qkv, heads, head_size)?;
+    self_attention_rows(
+        &qkv,
+        &keys_t,
+        &values,
+        mask,
+        (heads, head_size, scale),
+        0..t,
+    )
+}
+
+/// The keys of `qkv` `[B, T, 3H]` (contiguous) transposed per head `[B, heads, hd, T]` and its
+/// values per head `[B, heads, T, hd]`: the layouts [`self_attention_rows`] reads.
+pub(crate) fn self_attention_kv(
+    qkv: &Tensor,
+    heads: usize,
+    head_size: usize,
+) -> Result<(Tensor, Tensor)> {
     let (b, t, h3) = qkv.dims3()?;
     let h_all = h3 / 3;
-    let qkv = qkv.contiguous()?;
-    // Keys transposed per head `[B, heads, hd, T]`, values `[B, heads, T, hd]`.
-    let keys_t = match head_block(&qkv, h_all, heads, head_size, HeadLayout::Transposed)? {
+    let keys_t = match head_block(qkv, h_all, heads, head_size, HeadLayout::Transposed)? {
         Some(k) => k,
         None => qkv
             .narrow(2, h_all, h_all)?
@@ -597,7 +696,7 @@ pub(crate) fn fused_self_attention(
             .permute((0, 2, 3, 1))?
             .contiguous()?,
     };
-    let values = match head_block(&qkv, 2 * h_all, heads, head_size, HeadLayout::Rows)? {
+    let values = match head_block(qkv, 2 * h_all, heads, head_size, HeadLayout::Rows)? {
         Some(v) => v,
         None => qkv
             .narrow(2, 2 * h_all, h_all)?
@@ -605,11 +704,32 @@ pub(crate) fn fused_self_attention(
             .transpose(1, 2)?
             .contiguous()?,
     };
+    Ok((keys_t, values))
+}
+
+/// The self-attention context of query rows `rows` (of every episode) over all `T` keys:
+/// `[B, rows.len(), H]`, and the first of those rows' scores `[B, heads, 1, T]`. `qkv`
+/// `[B, T, 3H]` contiguous, `keys_t`/`values` from [`self_attention_kv`], `mask` additive
+/// `[B, T]`. Each row's context is the same sum whichever rows are asked for.
+pub(crate) fn self_attention_rows(
+    qkv: &Tensor,
+    keys_t: &Tensor,
+    values: &Tensor,
+    mask: &Tensor,
+    (heads, head_size, scale): (usize, usize, f32),
+    rows: std::ops::Range<usize>,
+) -> Result<(Tensor, Tensor)> {
+    use crate::attention::{cross_attention, f32_slice, CrossInputs, CrossShapes};
+    let (b, t, h3) = qkv.dims3()?;
+    let h_all = h3 / 3;
+    if rows.start >= rows.end || rows.end > t || (b > 1 && rows.len() != t) {
+        candle_core::bail!("self-attention rows {rows:?} of {b} x {t} (a subset only at batch 1)");
+    }
     let mask = mask.contiguous()?;
     let shapes = CrossShapes {
         batch: b,
-        queries: t,
-        outputs: t,
+        queries: rows.len(),
+        outputs: rows.len(),
         language: t,
         heads,
         head_size,
@@ -623,10 +743,10 @@ pub(crate) fn fused_self_attention(
         let (ks, vs) = (f32_slice(&gk, lk)?, f32_slice(&gv, lv)?);
         let per = h_all * t;
         let inputs = CrossInputs {
-            q: f32_slice(&gq, lq)?,
+            q: &f32_slice(&gq, lq)?[rows.start * h3..],
             k: &[],
             v: &[],
-            own_stride: 3 * h_all,
+            own_stride: h3,
             keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
             values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
             language_len: vec![t; b],
@@ -637,7 +757,7 @@ pub(crate) fn fused_self_attention(
     };
     let dev = qkv.device();
     Ok((
-        Tensor::from_vec(ctx, (b, t, h_all), dev)?,
+        Tensor::from_vec(ctx, (b, rows.len(), h_all), dev)?,
         Tensor::from_vec(scores, (b, heads, 1, t), dev)?,
     ))
 }

@@ -17,7 +17,8 @@ use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
 use crate::bert::{
-    additive_mask, BertEmbeddings, BertLayer, BertPooler, CrossLayerOutput, LayerKv,
+    additive_mask, split_language_layers, BertEmbeddings, BertLayer, BertPooler, CrossLayerOutput,
+    LayerKv,
 };
 use crate::config::{Architecture, ModelConfig, StateUpdate};
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode};
@@ -373,6 +374,10 @@ impl GrvlnBert {
         let layers = self.layers();
         let mut out = Vec::with_capacity(layers.len() + 1);
         out.push(x.clone());
+        if let Some(split) = language_split(b, t, mode, ids.device()) {
+            out.extend(split_language_layers(layers, &x, &mask, split)?);
+            return Ok(out);
+        }
         for layer in layers {
             x = layer.forward(&x, &mask, mode)?;
             out.push(x.clone());
@@ -405,22 +410,17 @@ impl GrvlnBert {
         let cls = x.narrow(1, 0, 1)?.squeeze(1)?;
         let rows = x.narrow(1, 1, t - 1)?.contiguous()?;
         let valid_rows = valid.narrow(1, 1, t - 1)?.contiguous()?;
+        // One instruction's projections go a layer per task, as its split pass did.
+        let parallel = language_split(b, t, mode, ids.device()).is_some();
         let (initial_state, kv) = match &self.backbone {
             // The non-insKV variant recomputes everything from X at each step: no cache.
             Backbone::Single { .. } if self.config.language_update => (cls, Vec::new()),
-            Backbone::Single { layers, .. } => (
-                cls,
-                layers
-                    .iter()
-                    .map(|l| l.project_kv(&rows))
-                    .collect::<Result<Vec<_>>>()?,
-            ),
+            Backbone::Single { layers, .. } => {
+                (cls, map_layers(layers, parallel, |l| l.project_kv(&rows))?)
+            }
             Backbone::Two { cross_layers, .. } => (
                 self.pooler.forward(&cls)?,
-                cross_layers
-                    .iter()
-                    .map(|l| l.project_kv(&rows))
-                    .collect::<Result<Vec<_>>>()?,
+                map_layers(cross_layers, parallel, |l| l.project_kv(&rows))?,
             ),
         };
         Ok(LanguageBatch {
@@ -659,6 +659,47 @@ impl GrvlnBert {
     /// The critic's value estimate of states `[B, H]` -> `[B]`.
     pub fn critic(&self, state: &Tensor, mode: Mode) -> Result<Tensor> {
         self.critic.forward(state, mode)
+    }
+}
+
+/// Shortest instruction (tokens) whose batch-1 language pass is split over two threads.
+pub const LANGUAGE_SPLIT_TOKENS: usize = 32;
+
+/// Where a language pass splits its rows over two rayon tasks ([`BertLayer::forward_split`]):
+/// only one instruction at inference on a pool of more than one thread (a batch of several is
+/// wide enough for the products' own parallel loops). The first half is a multiple of the AMX
+/// kernel's 16-row tiles, so neither half's products pad more rows than the whole would.
+fn language_split(batch: usize, tokens: usize, mode: Mode, device: &Device) -> Option<usize> {
+    let eligible = batch == 1
+        && tokens >= LANGUAGE_SPLIT_TOKENS
+        && !mode.differentiable
+        && !mode.dropout
+        && device.is_cpu()
+        && rayon::current_num_threads() > 1;
+    eligible.then(|| split_rows(tokens))
+}
+
+/// `f` of every layer, in order; on rayon's pool when `parallel`.
+fn map_layers<L: Sync, R: Send>(
+    layers: &[L],
+    parallel: bool,
+    f: impl Fn(&L) -> Result<R> + Sync + Send,
+) -> Result<Vec<R>> {
+    use rayon::prelude::*;
+    if parallel {
+        layers.par_iter().map(f).collect()
+    } else {
+        layers.iter().map(f).collect()
+    }
+}
+
+/// The first half's rows of a split over `tokens` (>= 2) rows.
+fn split_rows(tokens: usize) -> usize {
+    let s = (tokens / 2).div_ceil(16) * 16;
+    if s < tokens {
+        s
+    } else {
+        tokens / 2
     }
 }
 

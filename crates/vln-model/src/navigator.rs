@@ -481,7 +481,7 @@ impl Navigator {
     /// Language pass over one tokenized instruction (`[CLS] .. [SEP]`): X, s_0 and every
     /// step layer's keys/values of X's language rows.
     pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
-        on_compute_threads(self.work(token_ids.len()), || {
+        on_compute_threads(self.language_work(token_ids.len()), || {
             self.check_token_ids(token_ids)?;
             self.encode_one(token_ids)
         })
@@ -492,7 +492,9 @@ impl Navigator {
     /// vocabulary size), so they are not checked a second time. Ids that would fail the check
     /// give an error from the tensor code, never undefined behaviour.
     pub fn encode_instruction_prevalidated(&self, token_ids: &[u32]) -> Result<InstructionCache> {
-        on_compute_threads(self.work(token_ids.len()), || self.encode_one(token_ids))
+        on_compute_threads(self.language_work(token_ids.len()), || {
+            self.encode_one(token_ids)
+        })
     }
 
     fn encode_one(&self, token_ids: &[u32]) -> Result<InstructionCache> {
@@ -506,8 +508,11 @@ impl Navigator {
     /// cache equals the one-by-one result to rounding). Each returned cache holds its own
     /// instruction's rows only. Errors name the instruction (`batch[2].token_ids[5]`).
     pub fn encode_instructions(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
-        let rows = batch.iter().map(|ids| ids.len()).sum();
-        on_compute_threads(self.work(rows), || self.encode_batch(batch))
+        let work = match batch {
+            [one] => self.language_work(one.len()),
+            _ => self.work(batch.iter().map(|ids| ids.len()).sum()),
+        };
+        on_compute_threads(work, || self.encode_batch(batch))
     }
 
     fn encode_batch(&self, batch: &[&[u32]]) -> Result<Vec<InstructionCache>> {
@@ -727,6 +732,19 @@ impl Navigator {
     /// The work measure of [`SERIAL_WORK`] for `rows` rows through the dense layers.
     fn work(&self, rows: usize) -> usize {
         rows.saturating_mul(self.config.hidden_size.pow(2))
+    }
+
+    /// The work measure of one instruction's language pass: from
+    /// [`crate::model::LANGUAGE_SPLIT_TOKENS`] tokens on, at least [`SERIAL_WORK`], so the
+    /// pass runs on the shared pool and splits its rows over two of its threads (two tasks
+    /// per layer, each of a quarter of a millisecond or more, where the products' own loops
+    /// would each wake the other worker).
+    fn language_work(&self, tokens: usize) -> usize {
+        if tokens >= crate::model::LANGUAGE_SPLIT_TOKENS {
+            self.work(tokens).max(SERIAL_WORK)
+        } else {
+            self.work(tokens)
+        }
     }
 
     /// The work of one batched step: every episode padded to the batch's candidates + STOP
