@@ -1,6 +1,6 @@
 //! Compiles `proto/vln/v1/navigator.proto` with protox (no protoc needed) and generates the
 //! prost messages and tonic client/server stubs, plus the encoded file descriptor set that
-//! server reflection serves.
+//! server reflection serves. `vln.v1.Observation` is the hand-written `src/observation.rs`.
 
 use std::path::PathBuf;
 
@@ -15,7 +15,10 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let descriptor_path = out.join("vln_v1_descriptor.bin");
     std::fs::write(&descriptor_path, prost::Message::encode_to_vec(&fds))?;
 
+    // `Observation` is written by hand (src/observation.rs): its packed features go as one
+    // block copy.
     tonic_prost_build::configure()
+        .extern_path(".vln.v1.Observation", "crate::observation::Observation")
         .build_client(true)
         .build_server(true)
         .compile_fds(fds)?;

@@ -15,7 +15,10 @@
 /// Generated code for the `vln.v1` package.
 pub mod v1 {
     tonic::include_proto!("vln.v1");
+    pub use crate::observation::Observation;
 }
+
+pub mod observation;
 
 pub use v1::*;
 
