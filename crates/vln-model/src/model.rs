@@ -348,6 +348,30 @@ impl GrvlnBert {
         }
     }
 
+    /// Where a language pass splits its rows over two rayon tasks
+    /// ([`crate::bert::split_language_layers`]): only one instruction at inference on the packed
+    /// kernels (whose rows are the same sums however many there are: candle's own matmul picks
+    /// its blocking by the row count, so there the split would move the caches by rounding
+    /// against a one-thread pass), on a pool of more than one thread (a batch of several is
+    /// wide enough for the products' own parallel loops). The first half is a multiple of the
+    /// AMX kernel's 16-row tiles, so neither half's products pad more rows than the whole would.
+    fn language_split(
+        &self,
+        batch: usize,
+        tokens: usize,
+        mode: Mode,
+        device: &Device,
+    ) -> Option<usize> {
+        let eligible = batch == 1
+            && tokens >= LANGUAGE_SPLIT_TOKENS
+            && !mode.differentiable
+            && !mode.dropout
+            && device.is_cpu()
+            && self.is_packed()
+            && rayon::current_num_threads() > 1;
+        eligible.then(|| split_rows(tokens))
+    }
+
     /// True when the dense layers use the packed inference kernel.
     pub fn is_packed(&self) -> bool {
         match &self.backbone {
@@ -374,7 +398,7 @@ impl GrvlnBert {
         let layers = self.layers();
         let mut out = Vec::with_capacity(layers.len() + 1);
         out.push(x.clone());
-        if let Some(split) = language_split(b, t, mode, ids.device()) {
+        if let Some(split) = self.language_split(b, t, mode, ids.device()) {
             out.extend(split_language_layers(layers, &x, &mask, split)?);
             return Ok(out);
         }
@@ -411,7 +435,7 @@ impl GrvlnBert {
         let rows = x.narrow(1, 1, t - 1)?.contiguous()?;
         let valid_rows = valid.narrow(1, 1, t - 1)?.contiguous()?;
         // One instruction's projections go a layer per task, as its split pass did.
-        let parallel = language_split(b, t, mode, ids.device()).is_some();
+        let parallel = self.language_split(b, t, mode, ids.device()).is_some();
         let (initial_state, kv) = match &self.backbone {
             // The non-insKV variant recomputes everything from X at each step: no cache.
             Backbone::Single { .. } if self.config.language_update => (cls, Vec::new()),
@@ -664,20 +688,6 @@ impl GrvlnBert {
 
 /// Shortest instruction (tokens) whose batch-1 language pass is split over two threads.
 pub const LANGUAGE_SPLIT_TOKENS: usize = 32;
-
-/// Where a language pass splits its rows over two rayon tasks ([`BertLayer::forward_split`]):
-/// only one instruction at inference on a pool of more than one thread (a batch of several is
-/// wide enough for the products' own parallel loops). The first half is a multiple of the AMX
-/// kernel's 16-row tiles, so neither half's products pad more rows than the whole would.
-fn language_split(batch: usize, tokens: usize, mode: Mode, device: &Device) -> Option<usize> {
-    let eligible = batch == 1
-        && tokens >= LANGUAGE_SPLIT_TOKENS
-        && !mode.differentiable
-        && !mode.dropout
-        && device.is_cpu()
-        && rayon::current_num_threads() > 1;
-    eligible.then(|| split_rows(tokens))
-}
 
 /// `f` of every layer, in order; on rayon's pool when `parallel`.
 fn map_layers<L: Sync, R: Send>(

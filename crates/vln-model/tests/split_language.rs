@@ -1,9 +1,10 @@
 //! The batch-1 language pass split over two threads (`bert::split_language_layers`: rows in two
 //! halves, one rayon task each, meeting once per layer for the keys/values) gives the same bits
 //! as the whole-matrix pass, layer by layer, on the bundled model and every packed compute path
-//! this CPU has (candle's own f32 matmul, the fallback, picks its blocking by the row count: there
-//! the halves agree to rounding); and `Navigator::encode_instruction` on a two-thread pool (which takes the split)
-//! gives the caches of a one-thread pool (which does not).
+//! this CPU has (on candle's own f32 matmul, the fallback, whose blocking depends on the row
+//! count, the halves agree to rounding). `Navigator::encode_instruction` on a two-thread pool
+//! (which takes the split) gives the caches of a one-thread pool (which does not), bit for bit
+//! on every path: the fallback never splits.
 
 use candle_core::{Device, Tensor};
 use vln_model::bert::{additive_mask, split_language_layers};
@@ -121,7 +122,7 @@ fn two_thread_instruction_caches_equal_one_thread_caches() {
             let one = pool(1).install(|| nav.encode_instruction(&ids)).unwrap();
             let two = pool(2).install(|| nav.encode_instruction(&ids)).unwrap();
             let (a, b) = (one.language(), two.language());
-            let packed = nav.model().is_packed();
+            let packed = true; // bit for bit on every path
             let what = format!("{path}, {tokens} tokens");
             same(packed, &a.rows, &b.rows, &format!("{what}: rows"));
             same(
