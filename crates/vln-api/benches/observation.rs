@@ -10,20 +10,9 @@ use criterion::{criterion_group, criterion_main, Criterion, Throughput};
 use prost::Message;
 use vln_api::{Candidate, Observation};
 
-/// `vln.v1.Observation` as prost's derive writes it.
-#[derive(Clone, PartialEq, prost::Message)]
-struct Derived {
-    #[prost(float, repeated, tag = "1")]
-    features: Vec<f32>,
-    #[prost(float, tag = "2")]
-    heading: f32,
-    #[prost(float, tag = "3")]
-    elevation: f32,
-    #[prost(message, repeated, tag = "4")]
-    candidates: Vec<Candidate>,
-    #[prost(message, optional, tag = "5")]
-    viewpoint: Option<vln_api::ViewpointRef>,
-}
+#[path = "../tests/support/derived.rs"]
+mod derived;
+use derived::Derived;
 
 fn observation() -> Observation {
     Observation {
@@ -44,13 +33,7 @@ fn observation() -> Observation {
 
 fn codec(c: &mut Criterion) {
     let ours = observation();
-    let theirs = Derived {
-        features: ours.features.clone(),
-        heading: ours.heading,
-        elevation: ours.elevation,
-        candidates: ours.candidates.clone(),
-        viewpoint: None,
-    };
+    let theirs = Derived::from(&ours);
     let wire = ours.encode_to_vec();
     assert_eq!(wire, theirs.encode_to_vec());
     let mut g = c.benchmark_group("observation");

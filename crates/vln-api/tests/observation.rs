@@ -6,20 +6,9 @@ use prost::bytes::{Buf, Bytes};
 use prost::Message;
 use vln_api::{Candidate, Observation, StepRequest, ViewpointRef};
 
-/// `vln.v1.Observation` as prost's derive writes it.
-#[derive(Clone, PartialEq, prost::Message)]
-struct Derived {
-    #[prost(float, repeated, tag = "1")]
-    features: Vec<f32>,
-    #[prost(float, tag = "2")]
-    heading: f32,
-    #[prost(float, tag = "3")]
-    elevation: f32,
-    #[prost(message, repeated, tag = "4")]
-    candidates: Vec<Candidate>,
-    #[prost(message, optional, tag = "5")]
-    viewpoint: Option<ViewpointRef>,
-}
+#[path = "support/derived.rs"]
+mod derived;
+use derived::Derived;
 
 /// The same message with its floats unpacked (one key per float), as an old encoder may send.
 #[derive(Clone, PartialEq, prost::Message)]
@@ -31,13 +20,7 @@ struct Unpacked {
 }
 
 fn derived(o: &Observation) -> Derived {
-    Derived {
-        features: o.features.clone(),
-        heading: o.heading,
-        elevation: o.elevation,
-        candidates: o.candidates.clone(),
-        viewpoint: o.viewpoint.clone(),
-    }
+    Derived::from(o)
 }
 
 fn bits(v: &[f32]) -> Vec<u32> {
