@@ -3,11 +3,12 @@
 # trained in: imitation learning only, seed 0; phases 1-5 on the 10 200 training episodes, one
 # CPU thread (about four hours on one core), phases 6-8 on train + the augmented paths, two
 # threads (about four more hours on a shared 2-core machine), phase 9 on train + a file of
-# 231 180 augmented paths, two threads (about 1.5 hours).
+# 231 180 augmented paths, two threads (about 1.5 hours), phase 10 on the same file at 70%
+# augmented (about 1.4 hours).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9: the best model so
-# far, OUT). --stop-after ends a phase where the
+# Every phase resumes the previous one's last/ checkpoint (phases 6, 9 and 10: the best model
+# so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
 # (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL ends up
@@ -66,5 +67,10 @@ crates/vln-train/scripts/aug-paths.sh "$RUNS/aug240k-world" 240000 train_aug240k
 phase 9 --resume "$OUT" --fresh-optimizer --train-files train,train_aug240k --aug-ratio 0.5 \
   --threads 2 --iterations 6000 --batch-size 16 --lr 3e-4 --warmup 50 --schedule cosine \
   --eval-every 500 --feature-dropout 0.3 --il-feedback mixed
+# 10: the best model so far on the same file at 70% augmented (11 of each 16), the CLI's
+# feature dropout 0.4, a fourth cosine from a lower peak, fresh optimizer.
+phase 10 --resume "$OUT" --fresh-optimizer --train-files train,train_aug240k --aug-ratio 0.7 \
+  --threads 2 --iterations 5000 --batch-size 16 --lr 2e-4 --warmup 50 --schedule cosine \
+  --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_unseen
