@@ -353,8 +353,8 @@ impl GrvlnBert {
     /// kernels (whose rows are the same sums however many there are: candle's own matmul picks
     /// its blocking by the row count, so there the split would move the caches by rounding
     /// against a one-thread pass), on a pool of more than one thread (a batch of several is
-    /// wide enough for the products' own parallel loops). The first half is a multiple of the
-    /// AMX kernel's 16-row tiles, so neither half's products pad more rows than the whole would.
+    /// wide enough for the products' own parallel loops). The halves are equal: the larger one
+    /// bounds the pass, and no split pads fewer 16-row AMX tiles into it than halving does.
     fn language_split(
         &self,
         batch: usize,
@@ -703,14 +703,10 @@ fn map_layers<L: Sync, R: Send>(
     }
 }
 
-/// The first half's rows of a split over `tokens` (>= 2) rows.
+/// The first half's rows of a split over `tokens` (>= 2) rows (measured against a first half
+/// rounded up to whole 16-row tiles: no slower in bf16, faster in f32).
 fn split_rows(tokens: usize) -> usize {
-    let s = (tokens / 2).div_ceil(16) * 16;
-    if s < tokens {
-        s
-    } else {
-        tokens / 2
-    }
+    tokens / 2
 }
 
 /// Builds the angle-feature tensor `[B, A]` for (heading, elevation) pairs.
