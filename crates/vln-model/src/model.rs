@@ -363,13 +363,19 @@ impl GrvlnBert {
         device: &Device,
     ) -> Option<usize> {
         let eligible = batch == 1
-            && tokens >= LANGUAGE_SPLIT_TOKENS
+            && self.splits_language_pass(tokens)
             && !mode.differentiable
             && !mode.dropout
             && device.is_cpu()
-            && self.is_packed()
             && rayon::current_num_threads() > 1;
         eligible.then(|| split_rows(tokens))
+    }
+
+    /// Whether one inference pass over an instruction of `tokens` tokens splits over two
+    /// threads when it runs on a pool of two or more (what the navigator needs to know to
+    /// run it on the shared pool rather than one thread).
+    pub fn splits_language_pass(&self, tokens: usize) -> bool {
+        tokens >= LANGUAGE_SPLIT_TOKENS && self.is_packed()
     }
 
     /// True when the dense layers use the packed inference kernel.

@@ -734,13 +734,13 @@ impl Navigator {
         rows.saturating_mul(self.config.hidden_size.pow(2))
     }
 
-    /// The work measure of one instruction's language pass: on the packed kernels and from
-    /// [`crate::model::LANGUAGE_SPLIT_TOKENS`] tokens on, at least [`SERIAL_WORK`], so the
-    /// pass runs on the shared pool and splits its rows over two of its threads (a pair of
-    /// tasks per layer, each a fifth of a millisecond or more for the default model, where
-    /// the products' own loops would each wake the other worker).
+    /// The work measure of one instruction's language pass: where the pass splits
+    /// ([`GrvlnBert::splits_language_pass`]), at least [`SERIAL_WORK`], so it runs on the
+    /// shared pool and splits its rows over two of its threads (a pair of tasks per layer,
+    /// each a fifth of a millisecond or more for the default model, where the products' own
+    /// loops would each wake the other worker).
     fn language_work(&self, tokens: usize) -> usize {
-        if tokens >= crate::model::LANGUAGE_SPLIT_TOKENS && self.model.is_packed() {
+        if self.model.splits_language_pass(tokens) {
             self.work(tokens).max(SERIAL_WORK)
         } else {
             self.work(tokens)
