@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use vln_env::benchmark::{
-    default_dir, ensure_at, generate, run_baseline, split_file, Baseline, BenchmarkConfig,
-    BenchmarkSummary, Split, SUMMARY_FILE,
+    default_dir, ensure_at, generate, run_baseline, split_file, write_recapture, Baseline,
+    BenchmarkConfig, BenchmarkSummary, Split, SUMMARY_FILE,
 };
 use vln_env::{load_r2r, Connectivity, Summary};
 
@@ -26,6 +26,9 @@ enum BenchmarkCommand {
     Generate(GenerateArgs),
     /// Score the random-walk, always-forward and shortest-path-oracle agents.
     Baselines(BaselinesArgs),
+    /// Render the training scans again through another draw of the sensor noise (a recapture:
+    /// same houses, objects and decor), into a feature store for the trainer's --recaptures.
+    Recapture(RecaptureArgs),
 }
 
 /// Which world: the full one or the small one used by tests and CI, with overrides.
@@ -104,12 +107,50 @@ struct BaselinesArgs {
     json: bool,
 }
 
+#[derive(Debug, Args)]
+struct RecaptureArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Which draw of the noise (1, 2, ...; 0 is the world's own features.f16.store).
+    #[arg(long)]
+    capture: u32,
+    /// The store to write (default: `<world folder>/features.capture<K>.f16.store`).
+    #[arg(long = "store")]
+    store: Option<PathBuf>,
+}
+
 /// Runs `vln-client benchmark ...`.
 pub fn run(args: BenchmarkArgs) -> Result<()> {
     match args.command {
         BenchmarkCommand::Generate(a) => run_generate(a),
         BenchmarkCommand::Baselines(a) => run_baselines(a),
+        BenchmarkCommand::Recapture(a) => run_recapture(a),
     }
+}
+
+fn run_recapture(args: RecaptureArgs) -> Result<()> {
+    let config = args.world.config();
+    if args.capture == 0 {
+        bail!("--capture: expected a draw > 0 (0 is the world's own features.f16.store)");
+    }
+    let out = args.store.clone().unwrap_or_else(|| {
+        args.world
+            .dir(&config)
+            .join(format!("features.capture{}.f16.store", args.capture))
+    });
+    let started = Instant::now();
+    let r = write_recapture(&config, args.capture, &out)
+        .with_context(|| format!("rendering capture {} into {}", args.capture, out.display()))?;
+    println!(
+        "capture {} of '{}': {} training scans, {} viewpoints in {} ({:.1} s)",
+        args.capture,
+        config.name,
+        r.scans.len(),
+        r.viewpoints,
+        out.display(),
+        started.elapsed().as_secs_f64()
+    );
+    Ok(())
 }
 
 fn run_generate(args: GenerateArgs) -> Result<()> {

@@ -28,6 +28,7 @@ fn render_equals_relu_of_the_weighted_concept_sum() {
     let quiet = RenderParams {
         noise: 0.0,
         style: 0.0,
+        capture: 0,
     };
     let r = SceneRenderer::new(g, &layout, &emb, quiet, SEED);
     for v in [0, g.len() / 2, g.len() - 1] {

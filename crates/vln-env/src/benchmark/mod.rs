@@ -31,7 +31,7 @@ pub use baselines::{run_baseline, Baseline};
 pub use render::RenderParams;
 pub use splits::Split;
 pub use stats::{BenchmarkSummary, SplitStats};
-pub use write::{generate, write_episodes};
+pub use write::{generate, write_episodes, write_recapture, Recapture};
 
 use crate::error::{EnvError, Result};
 
@@ -170,6 +170,7 @@ impl BenchmarkConfig {
         RenderParams {
             noise: self.noise,
             style: self.style,
+            capture: 0,
         }
     }
 }

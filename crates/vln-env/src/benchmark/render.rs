@@ -38,6 +38,10 @@ pub struct RenderParams {
     pub noise: f32,
     /// Weight of the per-scan decor vector.
     pub style: f32,
+    /// Which draw of the per-value noise: 0 is the world's own features; `k > 0` renders the
+    /// same houses, objects and decor through another draw of the sensor noise (a recapture:
+    /// the house photographed again), for training-time augmentation.
+    pub capture: u32,
 }
 
 impl Default for RenderParams {
@@ -45,6 +49,7 @@ impl Default for RenderParams {
         Self {
             noise: 0.3,
             style: 0.3,
+            capture: 0,
         }
     }
 }
@@ -254,10 +259,13 @@ impl<'a> SceneRenderer<'a> {
         let dim = self.embeddings.dim();
         let c = Concept::COUNT;
         let weights = self.view_weights(x);
-        let mut rng = SplitMix64::for_tag(
-            self.seed,
-            &format!("noise/{}/{}", self.graph.scan(), self.graph.viewpoint(x).id),
-        );
+        let (scan, id) = (self.graph.scan(), &self.graph.viewpoint(x).id);
+        // capture 0 keeps the original tag, so the world's own features are unchanged
+        let tag = match self.params.capture {
+            0 => format!("noise/{scan}/{id}"),
+            k => format!("noise/{k}/{scan}/{id}"),
+        };
+        let mut rng = SplitMix64::for_tag(self.seed, &tag);
         rng.fill_noise(out, self.params.noise);
         for v in 0..VIEWS {
             let row = &mut out[v * dim..(v + 1) * dim];

@@ -9,7 +9,7 @@ use std::time::Instant;
 use super::concepts::ConceptEmbeddings;
 use super::language::PathFacts;
 use super::layout::SceneLayout;
-use super::render::SceneRenderer;
+use super::render::{RenderParams, SceneRenderer};
 use super::rng::SplitMix64;
 use super::splits::{
     path_length, plan_split, PathOrigin, PlanSizes, PlannedPath, ScanContext, SourcePath, Split,
@@ -217,6 +217,7 @@ fn write_features(
     path: &Path,
     contexts: &[ScanContext<'_>],
     config: &BenchmarkConfig,
+    params: RenderParams,
 ) -> Result<usize> {
     let embeddings = ConceptEmbeddings::new(config.seed, config.dim);
     let mut writer = FeatureStoreWriter::create(path, config.dim, StorePrecision::F16)?;
@@ -235,13 +236,8 @@ fn write_features(
             s.spawn(move || loop {
                 let i = next.fetch_add(1, Ordering::Relaxed);
                 let Some(ctx) = contexts.get(i) else { break };
-                let renderer = SceneRenderer::new(
-                    ctx.graph,
-                    ctx.layout,
-                    embeddings,
-                    config.render_params(),
-                    config.seed,
-                );
+                let renderer =
+                    SceneRenderer::new(ctx.graph, ctx.layout, embeddings, params, config.seed);
                 let mut buf = vec![0f32; ctx.graph.len() * panorama];
                 for (v, out) in buf.chunks_exact_mut(panorama).enumerate() {
                     renderer.render(v, out);
@@ -445,6 +441,47 @@ pub fn write_episodes(config: &BenchmarkConfig, dir: &Path) -> Result<Vec<SplitS
     Ok(outputs.into_iter().map(|o| o.stats).collect())
 }
 
+/// What [`write_recapture`] wrote.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct Recapture {
+    /// The training scans rendered, in store order.
+    pub scans: Vec<String>,
+    /// Viewpoints written.
+    pub viewpoints: usize,
+}
+
+/// Renders the training scans of `config`'s world (the scans of R2R's training split, which
+/// `val_seen` shares; never an unseen one) through draw `capture` (> 0) of the sensor noise
+/// into a feature store at `out`: the same houses, objects and decor as the world's own
+/// `features.f16.store`, photographed again. Training on several captures keeps a model from
+/// recognising a view by its particular noise; evaluation stays on the world's own features.
+pub fn write_recapture(config: &BenchmarkConfig, capture: u32, out: &Path) -> Result<Recapture> {
+    if capture == 0 {
+        return Err(EnvError::Invalid(
+            "capture: expected a draw > 0 (0 is the world's own features.f16.store)".into(),
+        ));
+    }
+    let src = Sources::load(config)?;
+    let contexts: Vec<ScanContext<'_>> = src
+        .contexts()?
+        .iter()
+        .filter(|c| src.train_scans.contains(c.scan))
+        .map(copy_context)
+        .collect();
+    if let Some(parent) = out.parent().filter(|p| !p.as_os_str().is_empty()) {
+        std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    }
+    let params = RenderParams {
+        capture,
+        ..config.render_params()
+    };
+    let viewpoints = write_features(out, &contexts, config, params)?;
+    Ok(Recapture {
+        scans: contexts.iter().map(|c| c.scan.to_string()).collect(),
+        viewpoints,
+    })
+}
+
 /// Generates the world of `config` into `out` (replacing what is there) and returns its summary.
 ///
 /// The files are first written to a sibling temporary folder which then replaces `out`, so a
@@ -475,7 +512,12 @@ pub fn generate(config: &BenchmarkConfig, out: &Path) -> Result<BenchmarkSummary
     for o in &outputs {
         write_r2r(&split_file(&tmp, o.split), &o.entries)?;
     }
-    let viewpoints = write_features(&tmp.join(FEATURES_FILE), &contexts, config)?;
+    let viewpoints = write_features(
+        &tmp.join(FEATURES_FILE),
+        &contexts,
+        config,
+        config.render_params(),
+    )?;
 
     // The vocabulary of the standard splits (what the statistics quote); the augmented file
     // uses the same grammar, and the words it adds are listed apart.
