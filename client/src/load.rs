@@ -35,6 +35,12 @@ pub struct LoadArgs {
     #[arg(long, default_value_t = 1)]
     pub concurrency: usize,
 
+    /// HTTP/2 connections to the server, the episodes spread over them round-robin (ghz's
+    /// `--connections`). Each connection is one task on either side that frames all of its
+    /// streams, so many episodes on one connection queue behind it.
+    #[arg(long, default_value_t = 1)]
+    pub connections: usize,
+
     /// Stop after this many Step requests (whichever of --requests/--duration comes first).
     #[arg(long)]
     pub requests: Option<usize>,
@@ -135,7 +141,16 @@ pub async fn load(
     if episodes.is_empty() {
         return Err(ClientError::Invalid("no episodes to run".into()));
     }
+    if args.connections == 0 {
+        return Err(ClientError::Invalid(
+            "--connections: expected at least 1".into(),
+        ));
+    }
     let mut client = rpc::connect_with(&args.server, &args.connect).await?;
+    let mut clients = vec![client.clone()];
+    for _ in 1..args.connections.min(args.concurrency.max(1)) {
+        clients.push(rpc::connect_with(&args.server, &args.connect).await?);
+    }
     let form = ObservationForm::from_flag(args.by_reference);
     if form == ObservationForm::ByReference {
         rpc::check_form(&rpc::model_info(&mut client).await?, form)?;
@@ -156,8 +171,8 @@ pub async fn load(
     let started = Instant::now();
     let deadline = duration.map(|d| started + d);
     let mut workers = Vec::new();
-    for _ in 0..args.concurrency.max(1) {
-        let mut client = client.clone();
+    for w in 0..args.concurrency.max(1) {
+        let mut client = clients[w % clients.len()].clone();
         let world = world.clone();
         let episodes: Vec<vln_env::Episode> = episodes.to_vec();
         let (next_episode, steps_started, tally) =

@@ -60,6 +60,38 @@ impl ViewpointFeatures {
     /// widened). An empty id is INVALID_ARGUMENT; a viewpoint the store lacks is NOT_FOUND; a
     /// row holding NaN or infinity is INTERNAL (a damaged store is the server's fault).
     pub fn read(&self, viewpoint: &vln_api::ViewpointRef) -> Result<Vec<f32>> {
+        let row = self.row(viewpoint)?;
+        let features = self.store.read_row_vec(row);
+        debug_assert_eq!(features.len(), VIEWS * self.dim);
+        self.check_once(row, viewpoint, &features)?;
+        Ok(features)
+    }
+
+    /// The D features of each of `views` (each `< 36`) of a viewpoint, one view after the
+    /// other: what a step reads, its candidates' views, without widening the other views of
+    /// the panorama. The same errors as [`ViewpointFeatures::read`]; a row's first read checks
+    /// all of it, so a damaged view is INTERNAL whichever views a step asks for.
+    pub fn read_views(
+        &self,
+        viewpoint: &vln_api::ViewpointRef,
+        views: &[usize],
+    ) -> Result<Vec<f32>> {
+        let row = self.row(viewpoint)?;
+        if !self.is_checked(row) {
+            let whole = self.store.read_row_vec(row);
+            self.check_once(row, viewpoint, &whole)?;
+            let d = self.dim;
+            return Ok(views
+                .iter()
+                .flat_map(|&v| whole[v * d..(v + 1) * d].iter().copied())
+                .collect());
+        }
+        Ok(self.store.read_row_views(row, views))
+    }
+
+    /// The store's row of a viewpoint: INVALID_ARGUMENT for an empty id, NOT_FOUND for one
+    /// the store lacks.
+    fn row(&self, viewpoint: &vln_api::ViewpointRef) -> Result<usize> {
         let (scan, id) = (viewpoint.scan.as_str(), viewpoint.viewpoint_id.as_str());
         if scan.is_empty() {
             return Err(ServiceError::invalid(
@@ -73,30 +105,43 @@ impl ViewpointFeatures {
                 "required: the viewpoint id within the scan",
             ));
         }
-        let row =
-            self.store
-                .row_index(scan, id)
-                .ok_or_else(|| ServiceError::ViewpointNotFound {
-                    scan: scan.to_string(),
-                    viewpoint_id: id.to_string(),
-                })?;
-        let features = self.store.read_row_vec(row);
-        debug_assert_eq!(features.len(), VIEWS * self.dim);
-        let (word, bit) = (&self.checked[row / 64], 1u64 << (row % 64));
-        if word.load(Ordering::Relaxed) & bit == 0 {
-            // A fold, not an early exit, so that the check vectorizes.
-            if !features.iter().fold(true, |ok, v| ok & v.is_finite()) {
-                let i = features.iter().position(|v| !v.is_finite()).unwrap_or(0);
-                return Err(ServiceError::Internal(format!(
-                    "the feature store holds a non-finite value for viewpoint {id:?} of scan \
-                     {scan:?} (view {}, element {})",
-                    i / self.dim.max(1),
-                    i % self.dim.max(1)
-                )));
-            }
-            word.fetch_or(bit, Ordering::Relaxed);
+        self.store
+            .row_index(scan, id)
+            .ok_or_else(|| ServiceError::ViewpointNotFound {
+                scan: scan.to_string(),
+                viewpoint_id: id.to_string(),
+            })
+    }
+
+    fn is_checked(&self, row: usize) -> bool {
+        self.checked[row / 64].load(Ordering::Relaxed) & (1u64 << (row % 64)) != 0
+    }
+
+    /// Checks a whole row for non-finite values the first time it is read (INTERNAL: the
+    /// store is damaged), then remembers that it passed.
+    fn check_once(
+        &self,
+        row: usize,
+        viewpoint: &vln_api::ViewpointRef,
+        features: &[f32],
+    ) -> Result<()> {
+        if self.is_checked(row) {
+            return Ok(());
         }
-        Ok(features)
+        // A fold, not an early exit, so that the check vectorizes.
+        if !features.iter().fold(true, |ok, v| ok & v.is_finite()) {
+            let i = features.iter().position(|v| !v.is_finite()).unwrap_or(0);
+            return Err(ServiceError::Internal(format!(
+                "the feature store holds a non-finite value for viewpoint {:?} of scan {:?} \
+                 (view {}, element {})",
+                viewpoint.viewpoint_id,
+                viewpoint.scan,
+                i / self.dim.max(1),
+                i % self.dim.max(1)
+            )));
+        }
+        self.checked[row / 64].fetch_or(1u64 << (row % 64), Ordering::Relaxed);
+        Ok(())
     }
 }
 
@@ -155,6 +200,46 @@ mod tests {
             let e = f.read(&at("scan", "bad")).unwrap_err();
             assert_eq!(crate::status::code(&e), tonic::Code::Internal);
             assert!(e.to_string().contains("(view 2, element 1)"), "{e}");
+        }
+    }
+
+    #[test]
+    fn read_views_gives_the_slices_of_the_whole_row_before_and_after_its_check() {
+        let dir = tempfile::tempdir().unwrap();
+        let f = ViewpointFeatures::open(&store(dir.path(), 3), 3).unwrap();
+        let views = [20, 0, 35];
+        // The first read of the row checks it whole; the second reads only the views.
+        for round in 0..2 {
+            let whole = f.read(&at("scan", "vp")).unwrap();
+            let got = f.read_views(&at("scan", "vp"), &views).unwrap();
+            let want: Vec<f32> = views
+                .iter()
+                .flat_map(|&v| whole[v * 3..(v + 1) * 3].to_vec())
+                .collect();
+            assert_eq!(got, want, "round {round}");
+            if round == 0 {
+                // reset the check, so the next round's read_views starts unchecked
+                f.checked[0].store(0, Ordering::Relaxed);
+            }
+        }
+        let e = f.read_views(&at("scan", "nope"), &views).unwrap_err();
+        assert_eq!(crate::status::code(&e), tonic::Code::NotFound);
+    }
+
+    #[test]
+    fn a_damaged_view_is_internal_even_when_a_step_reads_other_views() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("nan.store");
+        let mut w = FeatureStoreWriter::create(&path, 2, StorePrecision::F32).unwrap();
+        let mut row = vec![0.5f32; VIEWS * 2];
+        row[2 * 30] = f32::NAN;
+        w.add("scan", "bad", &row).unwrap();
+        w.finish().unwrap();
+        let f = ViewpointFeatures::open(&path, 2).unwrap();
+        for _ in 0..2 {
+            let e = f.read_views(&at("scan", "bad"), &[1, 2]).unwrap_err();
+            assert_eq!(crate::status::code(&e), tonic::Code::Internal);
+            assert!(e.to_string().contains("(view 30, element 0)"), "{e}");
         }
     }
 

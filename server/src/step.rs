@@ -29,19 +29,29 @@ pub struct Candidate {
     pub viewpoint_id: String,
 }
 
-/// A validated observation: 36 x D finite features (view-major), finite angles, at most
-/// [`crate::validate::MAX_CANDIDATES`] candidates each in a view 0..36.
+/// A validated observation: the features of the views its candidates lie in (D finite floats
+/// each), finite angles, at most [`crate::validate::MAX_CANDIDATES`] candidates each in a view
+/// 0..36. By value it holds the whole 36 x D panorama the request carried; by reference only
+/// the candidates' views, read from the feature store (the model reads no other view).
 #[derive(Debug, Clone, Default, PartialEq)]
 pub struct Observation {
+    /// The held views, D floats each, in the order of `held`.
     features: Vec<f32>,
+    /// For each of the 36 views, its place in `features` (in views of D), or [`NOT_HELD`].
+    slot: Vec<u8>,
+    /// Floats per view.
+    dim: usize,
     heading: f32,
     elevation: f32,
     candidates: Vec<Candidate>,
 }
 
+/// `Observation::slot` of a view that is not held.
+const NOT_HELD: u8 = u8::MAX;
+
 impl Observation {
     /// Wraps parts that validation has checked (only [`crate::validate::observation`] and
-    /// tests build observations).
+    /// tests build observations): the whole panorama, 36 x D floats, view-major.
     pub(crate) fn from_checked(
         features: Vec<f32>,
         heading: f32,
@@ -49,22 +59,58 @@ impl Observation {
         candidates: Vec<Candidate>,
     ) -> Self {
         Self {
+            dim: features.len() / VIEWS,
             features,
+            slot: (0..VIEWS as u8).collect(),
             heading,
             elevation,
             candidates,
         }
     }
 
-    /// The panorama, 36 x D floats, view-major.
+    /// Wraps checked parts that hold only some views: `features` is `views.len()` rows of
+    /// `dim` floats, row `i` the features of view `views[i]` (each `< 36`, no repeats), and
+    /// every candidate's view is among them.
+    pub(crate) fn from_checked_views(
+        features: Vec<f32>,
+        views: &[usize],
+        dim: usize,
+        heading: f32,
+        elevation: f32,
+        candidates: Vec<Candidate>,
+    ) -> Self {
+        debug_assert_eq!(features.len(), views.len() * dim);
+        let mut slot = vec![NOT_HELD; VIEWS];
+        for (i, &v) in views.iter().enumerate() {
+            slot[v] = i as u8;
+        }
+        debug_assert!(candidates.iter().all(|c| slot[c.view_index] != NOT_HELD));
+        Self {
+            features,
+            slot,
+            dim,
+            heading,
+            elevation,
+            candidates,
+        }
+    }
+
+    /// The features held, view after view: the whole panorama (36 x D) of an observation sent
+    /// by value, the candidates' views of one sent by reference.
     pub fn features(&self) -> &[f32] {
         &self.features
     }
 
-    /// The D features of view `view` (a candidate's `view_index`).
+    /// The D features of view `view` (a candidate's `view_index`); empty for a view the
+    /// observation does not hold (by reference, a view no candidate lies in).
     pub fn view(&self, view: usize) -> &[f32] {
-        let d = self.features.len() / VIEWS;
-        &self.features[view * d..(view + 1) * d]
+        match self.slot.get(view) {
+            Some(&s) if s != NOT_HELD => {
+                let (d, s) = (self.dim, s as usize);
+                &self.features[s * d..(s + 1) * d]
+            }
+            _ => &[],
+        }
     }
 
     /// The agent's heading, radians.

@@ -137,16 +137,25 @@ fn by_value(features: Vec<f32>, dim: usize) -> Result<Vec<f32>> {
     Ok(features)
 }
 
-/// The panorama of an observation: its own `features` (by value), or those of its
-/// `viewpoint` read from the server's feature store (by reference). Exactly one must be set.
+/// What an observation's features are: its own (by value, checked here), or those of the
+/// views `views` of its `viewpoint`, read from the server's feature store (by reference).
+/// Exactly one must be set.
+enum Panorama {
+    /// The whole 36 x D panorama the request carried.
+    Whole(Vec<f32>),
+    /// The candidates' views, in `views` order.
+    Views(Vec<f32>),
+}
+
 fn panorama(
     features: Vec<f32>,
     viewpoint: Option<vln_api::ViewpointRef>,
     dim: usize,
     store: Option<&ViewpointFeatures>,
-) -> Result<Vec<f32>> {
+    views: &[usize],
+) -> Result<Panorama> {
     match (features.is_empty(), viewpoint) {
-        (false, None) => by_value(features, dim),
+        (false, None) => by_value(features, dim).map(Panorama::Whole),
         (true, None) => Err(ServiceError::invalid(
             "observation",
             format!(
@@ -174,17 +183,17 @@ fn panorama(
                               observation.features instead"
                         .into(),
                 })?
-                .read(&viewpoint)?;
+                .read_views(&viewpoint, views)?;
             // Checked for non-finite values by the store on the row's first read (INTERNAL:
             // a damaged store is the server's fault); the model is not asked to check again.
-            Ok(features)
+            Ok(Panorama::Views(features))
         }
     }
 }
 
 /// Checks an observation for a model with `dim` floats per view and converts it into the
-/// step's [`Observation`]; a by-reference observation takes its features from `store` (the
-/// server's `--features`, if any).
+/// step's [`Observation`]; a by-reference observation takes its candidates' views from `store`
+/// (the server's `--features`, if any).
 pub fn observation(
     obs: Option<vln_api::Observation>,
     dim: usize,
@@ -196,12 +205,6 @@ pub fn observation(
             "required: the features (or a viewpoint), heading, elevation and candidates",
         )
     })?;
-    let features = panorama(
-        std::mem::take(&mut obs.features),
-        obs.viewpoint.take(),
-        dim,
-        store,
-    )?;
     finite("observation.heading", obs.heading)?;
     finite("observation.elevation", obs.elevation)?;
     if obs.candidates.len() > MAX_CANDIDATES {
@@ -214,7 +217,9 @@ pub fn observation(
         ));
     }
     let mut candidates = Vec::with_capacity(obs.candidates.len());
-    for (i, c) in obs.candidates.into_iter().enumerate() {
+    // The distinct views the candidates lie in, in order of first appearance.
+    let mut views: Vec<usize> = Vec::new();
+    for (i, c) in std::mem::take(&mut obs.candidates).into_iter().enumerate() {
         if c.view_index as usize >= VIEWS {
             return Err(ServiceError::invalid(
                 format!("observation.candidates[{i}].view_index"),
@@ -226,19 +231,37 @@ pub fn observation(
             &format!("observation.candidates[{i}].elevation"),
             c.elevation,
         )?;
+        let view = c.view_index as usize;
+        if !views.contains(&view) {
+            views.push(view);
+        }
         candidates.push(Candidate {
-            view_index: c.view_index as usize,
+            view_index: view,
             heading: c.heading,
             elevation: c.elevation,
             viewpoint_id: c.viewpoint_id,
         });
     }
-    Ok(Observation::from_checked(
-        features,
-        obs.heading,
-        obs.elevation,
-        candidates,
-    ))
+    let panorama = panorama(
+        std::mem::take(&mut obs.features),
+        obs.viewpoint.take(),
+        dim,
+        store,
+        &views,
+    )?;
+    Ok(match panorama {
+        Panorama::Whole(features) => {
+            Observation::from_checked(features, obs.heading, obs.elevation, candidates)
+        }
+        Panorama::Views(features) => Observation::from_checked_views(
+            features,
+            &views,
+            dim,
+            obs.heading,
+            obs.elevation,
+            candidates,
+        ),
+    })
 }
 
 #[cfg(test)]
@@ -265,6 +288,46 @@ mod tests {
             ServiceError::InvalidArgument { field, .. } => field,
             other => panic!("expected InvalidArgument, got {other:?}"),
         }
+    }
+
+    #[test]
+    fn by_reference_holds_just_the_candidates_views_of_the_stored_panorama() {
+        use vln_env::{FeatureStoreWriter, StorePrecision};
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.store");
+        let dim = 4;
+        let whole: Vec<f32> = (0..VIEWS * dim).map(|i| i as f32 * 0.5).collect();
+        let mut w = FeatureStoreWriter::create(&path, dim, StorePrecision::F16).unwrap();
+        w.add("scan", "vp", &whole).unwrap();
+        w.finish().unwrap();
+        let store = ViewpointFeatures::open(&path, dim).unwrap();
+        let candidate = |view_index: u32| vln_api::Candidate {
+            view_index,
+            heading: 0.2,
+            elevation: 0.0,
+            viewpoint_id: format!("to{view_index}"),
+        };
+        let request = vln_api::Observation {
+            features: vec![],
+            candidates: vec![candidate(20), candidate(3), candidate(20)],
+            viewpoint: Some(vln_api::ViewpointRef {
+                scan: "scan".into(),
+                viewpoint_id: "vp".into(),
+            }),
+            ..obs(dim)
+        };
+        for _ in 0..2 {
+            let o = observation(Some(request.clone()), dim, Some(&store)).unwrap();
+            assert_eq!(o.features().len(), 2 * dim, "two distinct views held");
+            assert_eq!(o.view(20), &whole[20 * dim..21 * dim]);
+            assert_eq!(o.view(3), &whole[3 * dim..4 * dim]);
+            assert!(o.view(5).is_empty(), "no candidate lies in view 5");
+            assert_eq!(o.candidates().len(), 3);
+        }
+        // by value, every view is held
+        let o = observation(Some(obs(dim)), dim, Some(&store)).unwrap();
+        assert_eq!(o.features().len(), VIEWS * dim);
+        assert_eq!(o.view(5), &[0.5; 4]);
     }
 
     #[test]

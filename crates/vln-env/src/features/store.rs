@@ -31,6 +31,7 @@ use memmap2::Mmap;
 
 use super::{panorama_len, FeatureSource};
 use crate::error::{EnvError, Result};
+use crate::panorama::VIEWS;
 
 /// The first eight bytes of a feature store.
 pub const STORE_MAGIC: [u8; 8] = *b"VLNFEAT\0";
@@ -448,6 +449,47 @@ impl FeatureStore {
     }
 }
 
+impl FeatureStore {
+    /// The `dim` features of each view in `views` (each `< 36`) of row `row`, one after the
+    /// other, as a new vector of `views.len() * dim` floats: what a step that reads only its
+    /// candidates' views needs, a fraction of the whole panorama.
+    ///
+    /// # Panics
+    /// When `row >= len()` or a view is `>= 36`.
+    pub fn read_row_views(&self, row: usize, views: &[usize]) -> Vec<f32> {
+        assert!(
+            row < self.len(),
+            "row {row} of a store of {} rows",
+            self.len()
+        );
+        let bytes = self.row_bytes_at(row);
+        let d = self.dim;
+        let width = self.precision.bytes();
+        let mut out: Vec<f32> = Vec::with_capacity(views.len() * d);
+        for &v in views {
+            assert!(v < VIEWS, "view {v} of a {VIEWS}-view panorama");
+            let src = &bytes[v * d * width..(v + 1) * d * width];
+            match self.precision {
+                StorePrecision::F32 => out.extend(
+                    src.chunks_exact(4)
+                        .map(|c| f32::from_le_bytes([c[0], c[1], c[2], c[3]])),
+                ),
+                StorePrecision::F16 => {
+                    let at = out.len();
+                    // SAFETY: `src` holds 2 * d bytes and `out` has room for d more floats
+                    // (its capacity is views.len() * d); all d are written before the length
+                    // is set.
+                    unsafe {
+                        widen_f16_raw(src, out.as_mut_ptr().add(at), d);
+                        out.set_len(at + d);
+                    }
+                }
+            }
+        }
+        out
+    }
+}
+
 /// Little-endian f16 bytes to f32 (hardware conversion where the CPU has it).
 fn widen_f16(bytes: &[u8], out: &mut [f32]) {
     let n = out.len().min(bytes.len() / 2);
@@ -625,6 +667,30 @@ mod tests {
                 unsafe { widen_f16c(&bytes, out.as_mut_ptr(), odd) };
                 same(&out, "f16c");
             }
+        }
+    }
+
+    #[test]
+    fn row_views_are_the_panoramas_slices_in_the_order_asked() {
+        let dir = tempfile::tempdir().unwrap();
+        for precision in [StorePrecision::F32, StorePrecision::F16] {
+            let path = dir.path().join(format!("views-{precision:?}.bin"));
+            let dim = 5;
+            let mut w = FeatureStoreWriter::create(&path, dim, precision).unwrap();
+            // multiples of 0.25 below 2048: exact in f16
+            let panorama: Vec<f32> = (0..panorama_len(dim)).map(|i| i as f32 * 0.25).collect();
+            w.add("s", "a", &row(3.0, dim)).unwrap();
+            w.add("s", "b", &panorama).unwrap();
+            w.finish().unwrap();
+            let store = FeatureStore::open(&path).unwrap();
+            let views = [35, 0, 7, 7, 18];
+            let got = store.read_row_views(1, &views);
+            let want: Vec<f32> = views
+                .iter()
+                .flat_map(|&v| panorama[v * dim..(v + 1) * dim].iter().copied())
+                .collect();
+            assert_eq!(got, want, "{precision:?}");
+            assert!(store.read_row_views(0, &[]).is_empty());
         }
     }
 
