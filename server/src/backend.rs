@@ -214,6 +214,7 @@ impl ModelOptions {
             },
             precision,
             bf16_kernel,
+            split_steps: InferenceOptions::split_steps_from_env(),
         })
     }
 }

@@ -40,6 +40,7 @@ pub use kernels::Bf16Kernel;
 pub use model::{GrvlnBert, LanguageBatch, StepBatch, StepBatchOutput};
 pub use navigator::{
     CandidateInput, InferenceOptions, InstructionCache, Navigator, StepInput, StepOutput,
+    STEP_SPLIT_BATCH,
 };
 pub use nn::{angle_feature, Mode};
 pub use precision::{ComputePath, Precision};

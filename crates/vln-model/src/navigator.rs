@@ -1,5 +1,6 @@
 //! [`Navigator`]: a loaded model for no-grad inference over many concurrent episodes.
 
+use rayon::prelude::*;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -114,6 +115,9 @@ pub struct InferenceOptions {
     /// Forces one bf16 kernel (falling back where it is missing); `None` picks the best
     /// (`VLN_BF16_KERNEL=amx|avx512`).
     pub bf16_kernel: Option<Bf16Kernel>,
+    /// Cut a large batched step into one share per thread ([`Navigator::splits_step`];
+    /// default true; `VLN_MODEL_NO_STEP_SPLIT=1` turns it off, for comparisons).
+    pub split_steps: bool,
 }
 
 impl Default for InferenceOptions {
@@ -123,6 +127,7 @@ impl Default for InferenceOptions {
             weights: PackedPrecision::F32,
             precision: Precision::F32,
             bf16_kernel: None,
+            split_steps: true,
         }
     }
 }
@@ -137,9 +142,12 @@ impl InferenceOptions {
     }
 
     /// Options that run exactly `path` (for tests and benchmarks; a path this CPU lacks falls
-    /// back as [`InferenceOptions::resolve`] does).
+    /// back as [`InferenceOptions::resolve`] does), with `split_steps` from the environment.
     pub fn for_path(path: ComputePath) -> Self {
-        let base = InferenceOptions::default();
+        let base = InferenceOptions {
+            split_steps: Self::split_steps_from_env(),
+            ..InferenceOptions::default()
+        };
         match path {
             ComputePath::AmxBf16 => InferenceOptions {
                 precision: Precision::Bf16,
@@ -163,7 +171,16 @@ impl InferenceOptions {
         }
     }
 
-    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL`, `VLN_MODEL_F16_WEIGHTS`,
+    /// `split_steps` as the environment sets it: false when `VLN_MODEL_NO_STEP_SPLIT` is set
+    /// to anything but `0`.
+    pub fn split_steps_from_env() -> bool {
+        std::env::var("VLN_MODEL_NO_STEP_SPLIT")
+            .ok()
+            .filter(|v| !v.is_empty())
+            .is_none_or(|v| v == "0")
+    }
+
+    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL`, `VLN_MODEL_NO_STEP_SPLIT`, `VLN_MODEL_F16_WEIGHTS`,
     /// `VLN_PRECISION` and `VLN_BF16_KERNEL` (an unknown value is logged and ignored; use
     /// [`InferenceOptions::try_from_env`] to get the error).
     pub fn from_env() -> Self {
@@ -191,6 +208,7 @@ impl InferenceOptions {
             } else {
                 PackedPrecision::F32
             },
+            split_steps: Self::split_steps_from_env(),
             ..Default::default()
         };
         if !with_precision {
@@ -644,7 +662,7 @@ impl Navigator {
                 self.validate_step_input(input)
                     .map_err(|e| e.in_field(&format!("batch[{i}].")))?;
             }
-            self.step_batch(batch)
+            self.step_batch_split(batch)
         })
     }
 
@@ -654,7 +672,39 @@ impl Navigator {
     /// time. An input that would fail validation gives an error from the tensor code or
     /// meaningless numbers, never undefined behaviour.
     pub fn step_prevalidated(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
-        on_compute_threads(self.step_work(batch), || self.step_batch(batch))
+        on_compute_threads(self.step_work(batch), || self.step_batch_split(batch))
+    }
+
+    /// [`Self::step_batch`], the batch cut into one share per thread of the pool where that
+    /// pays ([`Self::splits_step`]): each share runs as one rayon task, its products' own
+    /// loops then mostly on the thread that runs it, so the threads meet once per step instead
+    /// of at every product, attention and LayerNorm.
+    fn step_batch_split(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
+        let threads = rayon::current_num_threads();
+        if !self.splits_step(batch.len(), threads) {
+            return self.step_batch(batch);
+        }
+        let share = batch.len().div_ceil(threads);
+        let parts: Vec<Result<Vec<StepOutput>>> = batch
+            .par_chunks(share)
+            .map(|part| self.step_batch(part))
+            .collect();
+        let mut out = Vec::with_capacity(batch.len());
+        for part in parts {
+            out.extend(part?);
+        }
+        Ok(out)
+    }
+
+    /// Whether a batched step of `batch` episodes on a pool of `threads` runs as one share per
+    /// thread: from [`STEP_SPLIT_BATCH`] episodes, on two or more threads, on the packed
+    /// kernels (whose every output row is the same sum whatever the batch holds, so the shares
+    /// give the whole batch's bits; candle's matmul, the fallback, blocks by row count).
+    pub fn splits_step(&self, batch: usize, threads: usize) -> bool {
+        self.options.split_steps
+            && batch >= STEP_SPLIT_BATCH
+            && threads >= 2
+            && self.model.is_packed()
     }
 
     fn step_batch(&self, batch: &[StepInput<'_>]) -> Result<Vec<StepOutput>> {
@@ -727,6 +777,10 @@ impl Navigator {
 /// 2.66-2.79 ms; from batch 8 (4.4 M) two threads were ahead (3% at 8, 32% at 32). bert-base
 /// (hidden 768) is above it even at batch 1.
 pub const SERIAL_WORK: usize = 4 << 20;
+
+/// From this many episodes a batched step splits into one share per thread
+/// ([`Navigator::splits_step`]).
+pub const STEP_SPLIT_BATCH: usize = 8;
 
 impl Navigator {
     /// The work measure of [`SERIAL_WORK`] for `rows` rows through the dense layers.
