@@ -543,6 +543,21 @@ impl Navigator {
             [one] => return Ok(vec![self.encode_one(one)?]), // checked above
             _ => {}
         }
+        let threads = rayon::current_num_threads();
+        if self.splits_encode_batch(threads) {
+            // One share of the instructions per thread, each pass on its own: the threads meet
+            // once, and every cache is its single pass's, bit for bit.
+            let share = batch.len().div_ceil(threads);
+            let parts: Vec<Result<Vec<InstructionCache>>> = batch
+                .par_chunks(share)
+                .map(|part| part.iter().map(|ids| self.encode_one(ids)).collect())
+                .collect();
+            let mut out = Vec::with_capacity(batch.len());
+            for part in parts {
+                out.extend(part?);
+            }
+            return Ok(out);
+        }
         let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
         let (mut ids, mut valid) = (Vec::with_capacity(batch.len() * t), Vec::new());
         for b in batch {
@@ -694,6 +709,14 @@ impl Navigator {
             out.extend(part?);
         }
         Ok(out)
+    }
+
+    /// Whether a batched language pass (two or more instructions) on a pool of `threads` runs
+    /// as one share of the instructions per thread, each instruction's pass on its own (as
+    /// [`Self::splits_step`], without a batch floor: the padded batched pass runs its small
+    /// products at a fraction of the step's rate).
+    pub fn splits_encode_batch(&self, threads: usize) -> bool {
+        self.options.split_steps && threads >= 2 && self.model.is_packed()
     }
 
     /// Whether a batched step of `batch` episodes on a pool of `threads` runs as one share per

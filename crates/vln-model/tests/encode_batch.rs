@@ -1,5 +1,7 @@
-//! `Navigator::encode_instructions`: one padded language pass over several instructions gives
-//! the caches (and so the steps) of one pass per instruction, for both backbones.
+//! `Navigator::encode_instructions`: one padded language pass over several instructions (on one
+//! thread), or one share of them per thread (on two, `Navigator::splits_encode_batch`), gives
+//! the caches (and so the steps) of one pass per instruction, for both backbones: to rounding
+//! padded, bit for bit in shares.
 
 mod common;
 
@@ -109,12 +111,54 @@ fn check(cfg: ModelConfig) {
     }
 }
 
+fn pool(threads: usize) -> rayon::ThreadPool {
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(threads)
+        .build()
+        .unwrap()
+}
+
+/// On one thread the padded pass; on two, shares of single passes.
+fn check_both(cfg: ModelConfig) {
+    pool(1).install(|| check(cfg.clone()));
+    pool(2).install(|| check(cfg.clone()));
+}
+
 #[test]
 fn batched_language_pass_equals_one_by_one_single_stream() {
-    check(tiny_config(StateUpdate::Gru));
+    check_both(tiny_config(StateUpdate::Gru));
 }
 
 #[test]
 fn batched_language_pass_equals_one_by_one_two_stream() {
-    check(tiny_two_stream_config(StateUpdate::Gru));
+    check_both(tiny_two_stream_config(StateUpdate::Gru));
+}
+
+#[test]
+fn shares_of_single_passes_give_each_instructions_own_bits() {
+    let nav = vln_model::Navigator::load(&vln_model::Navigator::bundled_dir()).unwrap();
+    let instructions: Vec<Vec<u32>> = [12usize, 80, 33, 47, 5]
+        .iter()
+        .map(|&n| {
+            let mut ids = vec![101u32];
+            ids.extend((0..n - 2).map(|i| 2000 + (i as u32 * 29 + n as u32) % 6000));
+            ids.push(102);
+            ids
+        })
+        .collect();
+    let refs: Vec<&[u32]> = instructions.iter().map(|v| v.as_slice()).collect();
+    assert!(!nav.splits_encode_batch(1));
+    if !nav.splits_encode_batch(2) {
+        return; // candle's matmul: the padded pass, checked to rounding above
+    }
+    let batched = pool(2).install(|| nav.encode_instructions(&refs)).unwrap();
+    for (ids, b) in refs.iter().zip(&batched) {
+        let one = pool(1).install(|| nav.encode_instruction(ids)).unwrap();
+        let (lb, lo) = (b.language(), one.language());
+        assert_eq!(flat(&lb.rows), flat(&lo.rows), "{} tokens", ids.len());
+        for (kb, ko) in lb.kv.iter().zip(&lo.kv) {
+            assert_eq!(flat(&kb.keys_t), flat(&ko.keys_t));
+            assert_eq!(flat(&kb.values), flat(&ko.values));
+        }
+    }
 }
