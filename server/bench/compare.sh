@@ -22,6 +22,7 @@
 # single-machine loopback run; read the figures with that in mind.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+. server/bench/wait-ready.sh
 MODEL="${1:-models/default}"
 SECS="${2:-5}"
 PORT="${VLN_BENCH_PORT:-50152}"
@@ -53,13 +54,7 @@ cargo bench -q -p vln-server --bench inprocess -- --model "$MODEL_ABS" --world "
   >"$OUTDIR/server.log" 2>&1 &
 SERVER_PID=$!
 trap 'kill "$SERVER_PID" 2>/dev/null || true; rm -rf "$OUTDIR"' EXIT
-for _ in $(seq 1 300); do
-  if "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \
-       --features "$WORLD/features.f16.store" --requests 1 --json >/dev/null 2>&1; then
-    break
-  fi
-  sleep 0.2
-done
+wait_ready "$CLIENT" "$PORT" "$WORLD" || true
 for C in $LEVELS; do
   echo "== gRPC, concurrency $C, ${SECS}s"
   "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \

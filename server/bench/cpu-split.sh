@@ -17,6 +17,7 @@
 # another server binary (an A/B against a build copied aside).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+. server/bench/wait-ready.sh
 MODEL="${1:-models/default}"
 EPISODES="${2:-64}"
 SECS="${3:-8}"
@@ -36,13 +37,7 @@ OUT="$(mktemp -d)"
   --features "$WORLD/features.f16.store" --log-format json >"$OUT/server.log" 2>&1 &
 SERVER_PID=$!
 trap 'kill "$SERVER_PID" 2>/dev/null || true; rm -rf "$OUT"' EXIT
-for _ in $(seq 1 300); do
-  if "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \
-       --features "$WORLD/features.f16.store" --requests 1 --json >/dev/null 2>&1; then
-    break
-  fi
-  sleep 0.2
-done
+wait_ready "$CLIENT" "$PORT" "$WORLD" || true
 
 # "tid comm ticks" for every thread of a process
 snap() {

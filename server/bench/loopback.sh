@@ -9,6 +9,7 @@
 # server/bench/compare.sh runs the same levels next to the in-process figures of the model.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+. server/bench/wait-ready.sh
 MODEL="${1:-models/default}"
 SECONDS_PER_RUN="${2:-10}"
 PORT="${VLN_BENCH_PORT:-50151}"
@@ -26,13 +27,7 @@ fi
   >"$WORLD/server.log" 2>&1 &
 SERVER_PID=$!
 trap 'kill "$SERVER_PID" 2>/dev/null || true' EXIT
-for _ in $(seq 1 100); do
-  if "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \
-       --features "$WORLD/features.f16.store" --requests 1 --json >/dev/null 2>&1; then
-    break
-  fi
-  sleep 0.2
-done
+wait_ready "$CLIENT" "$PORT" "$WORLD" 100 || true
 
 for C in 1 16 64; do
   echo "== concurrency $C, ${SECONDS_PER_RUN}s"

@@ -20,6 +20,7 @@
 # VLN_BENCH_NO_BUILD=1 uses the binaries already in target/release.
 set -euo pipefail
 cd "$(dirname "$0")/../.."
+. server/bench/wait-ready.sh
 MODEL="${1:-models/default}"
 ROUNDS="${2:-3}"
 SECS="${3:-4}"
@@ -55,13 +56,7 @@ load() { # load CONCURRENCY [--by-reference]
     --features "$WORLD/features.f16.store" --concurrency "$1" --warmup $(($1 * WARMUP)) \
     --duration "$SECS" --json "${@:2}"
 }
-for _ in $(seq 1 300); do
-  if "$CLIENT" load --server "http://127.0.0.1:$PORT" --episodes "$WORLD/R2R_val_unseen.json" \
-       --features "$WORLD/features.f16.store" --requests 1 --json >/dev/null 2>&1; then
-    break
-  fi
-  sleep 0.2
-done
+wait_ready "$CLIENT" "$PORT" "$WORLD" || true
 
 echo "== load average before: $(cut -d' ' -f1-3 /proc/loadavg 2>/dev/null || echo n/a)"
 for r in $(seq 1 "$ROUNDS"); do
