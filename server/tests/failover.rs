@@ -245,6 +245,45 @@ struct Forwarder {
     backends: Arc<std::sync::Mutex<Vec<SocketAddr>>>,
     connections: Arc<std::sync::Mutex<Vec<tokio::task::JoinHandle<()>>>>,
     task: tokio::task::JoinHandle<()>,
+    /// A process to SIGKILL when the next request body passes ([`Forwarder::kill_at_next_request`]).
+    armed: Arc<std::sync::Mutex<Option<u32>>>,
+}
+
+/// Client-to-server reads of at least this many bytes carry a request's message (a Step's
+/// observation); HTTP/2's own frames (pings, window updates, settings) are far smaller.
+const REQUEST_BYTES: usize = 1024;
+
+/// Copies client-to-server bytes; when a process is armed and a read carries a request, kills it
+/// first and drops the read, so that request is surely in flight on the replica that dies.
+async fn forward_requests(
+    mut from: tokio::net::tcp::OwnedReadHalf,
+    mut to: tokio::net::tcp::OwnedWriteHalf,
+    armed: Arc<std::sync::Mutex<Option<u32>>>,
+) {
+    use tokio::io::{AsyncReadExt, AsyncWriteExt};
+    let mut buf = vec![0u8; 64 * 1024];
+    loop {
+        let n = match from.read(&mut buf).await {
+            Ok(0) | Err(_) => return,
+            Ok(n) => n,
+        };
+        let victim = if n >= REQUEST_BYTES {
+            armed.lock().expect("armed").take()
+        } else {
+            None
+        };
+        if let Some(pid) = victim {
+            let killed = std::process::Command::new("kill")
+                .args(["-9", &pid.to_string()])
+                .status()
+                .expect("run kill");
+            assert!(killed.success(), "kill -9 {pid}");
+            return; // the request goes nowhere; both halves close
+        }
+        if to.write_all(&buf[..n]).await.is_err() {
+            return;
+        }
+    }
 }
 
 impl Forwarder {
@@ -257,16 +296,25 @@ impl Forwarder {
         let shared = backends.clone();
         let connections = Arc::new(std::sync::Mutex::new(Vec::new()));
         let handles = connections.clone();
+        let armed = Arc::new(std::sync::Mutex::new(None));
+        let arm = armed.clone();
         // Runs until the test drops the forwarder (the task is aborted then).
         let task = tokio::spawn(async move {
-            while let Ok((mut inbound, _)) = listener.accept().await {
+            while let Ok((inbound, _)) = listener.accept().await {
                 let list = shared.lock().expect("backends").clone();
+                let arm = arm.clone();
                 let handle = tokio::spawn(async move {
                     for backend in list {
-                        if let Ok(mut out) = tokio::net::TcpStream::connect(backend).await {
+                        if let Ok(out) = tokio::net::TcpStream::connect(backend).await {
                             let _ = out.set_nodelay(true);
                             let _ = inbound.set_nodelay(true);
-                            let _ = tokio::io::copy_bidirectional(&mut inbound, &mut out).await;
+                            let (from_client, mut to_client) = inbound.into_split();
+                            let (mut from_server, to_server) = out.into_split();
+                            // Whichever direction ends first ends the connection.
+                            tokio::select! {
+                                () = forward_requests(from_client, to_server, arm) => {}
+                                _ = tokio::io::copy(&mut from_server, &mut to_client) => {}
+                            }
                             return;
                         }
                     }
@@ -279,7 +327,16 @@ impl Forwarder {
             backends,
             connections,
             task,
+            armed,
         }
+    }
+
+    /// SIGKILLs process `pid` when the next request passes through, before it reaches the
+    /// replica: the kill then always breaks a call in flight (killed at an arbitrary moment,
+    /// a fast replica can be between calls of every episode, and a unary client then just
+    /// reconnects).
+    fn kill_at_next_request(&self, pid: u32) {
+        *self.armed.lock().expect("armed") = Some(pid);
     }
 
     /// Cuts every connection through the forwarder (both sides see them reset).
@@ -374,9 +431,10 @@ async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrup
         },
     };
     let hidden = indicatif::ProgressBar::hidden();
-    // Eight episodes at once, so that when the replica dies some call is almost surely in
-    // flight on it (with four, a fast server could leave the moment between calls, and a unary
-    // client then reconnects through the balancer without an error to retry).
+    // Eight episodes at once. The forwarder kills the replica as a request passes through it
+    // (held back, so it is in flight on the replica that dies): killed at an arbitrary moment,
+    // a fast replica can have answered every episode's call, all eight clients between calls,
+    // and a unary client then reconnects without an error to retry.
     let concurrency = 8;
     for transport in [rpc::Transport::Unary, rpc::Transport::Stream] {
         let opts = options(transport);
@@ -396,10 +454,16 @@ async fn replay_rides_through_a_killed_replica_with_the_metrics_of_an_uninterrup
         } else {
             &mut b
         };
+        let pid = victim.child.id();
         let outcome = replay_killing(&client, &world, &episodes, concurrency, &opts, &mut || {
-            victim.kill()
+            proxy.kill_at_next_request(pid)
         })
         .await;
+        assert!(
+            proxy.armed.lock().expect("armed").is_none(),
+            "{transport:?}: the replica was killed"
+        );
+        victim.child.wait().expect("reap the killed replica");
         assert!(outcome.retries > 0, "{transport:?}: the kill broke calls");
         assert_eq!(outcome.summary, reference.summary, "{transport:?}: metrics");
         assert_eq!(

@@ -506,8 +506,17 @@ fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
     };
     let prepared = prepare(&init, &base, cfg.seed)?;
     let c = &prepared.trainable.config;
+    // On --resume the stored initialisation is the lineage (how the first phase started).
+    let start = match &a.resume {
+        Some(dir) => format!(
+            "resumed from {} (first initialised: {})",
+            dir.display(),
+            prepared.initialisation
+        ),
+        None => prepared.initialisation.clone(),
+    };
     eprintln!(
-        "model: {}, hidden {} x {} layers ({} step layers), {} heads, state update {:?}, D = {}; {}",
+        "model: {}, hidden {} x {} layers ({} step layers), {} heads, state update {:?}, D = {}; {start}",
         c.architecture,
         c.hidden_size,
         c.num_hidden_layers,
@@ -515,7 +524,6 @@ fn run_train(a: &TrainArgs, threads: usize) -> Result<()> {
         c.num_attention_heads,
         c.state_update,
         c.visual_feature_size,
-        prepared.initialisation
     );
     let run_dir = a.run_dir.clone().unwrap_or_else(|| default_run_dir(&a.out));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
