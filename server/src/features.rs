@@ -210,17 +210,15 @@ mod tests {
         let views = [20, 0, 35];
         // The first read of the row checks it whole; the second reads only the views.
         for round in 0..2 {
-            let whole = f.read(&at("scan", "vp")).unwrap();
+            assert_eq!(f.is_checked(0), round == 1, "round {round}");
             let got = f.read_views(&at("scan", "vp"), &views).unwrap();
+            assert!(f.is_checked(0));
+            let whole = f.read(&at("scan", "vp")).unwrap();
             let want: Vec<f32> = views
                 .iter()
                 .flat_map(|&v| whole[v * 3..(v + 1) * 3].to_vec())
                 .collect();
             assert_eq!(got, want, "round {round}");
-            if round == 0 {
-                // reset the check, so the next round's read_views starts unchecked
-                f.checked[0].store(0, Ordering::Relaxed);
-            }
         }
         let e = f.read_views(&at("scan", "nope"), &views).unwrap_err();
         assert_eq!(crate::status::code(&e), tonic::Code::NotFound);

@@ -180,8 +180,9 @@ impl InferenceOptions {
             .is_none_or(|v| v == "0")
     }
 
-    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL`, `VLN_MODEL_NO_STEP_SPLIT`, `VLN_MODEL_F16_WEIGHTS`,
-    /// `VLN_PRECISION` and `VLN_BF16_KERNEL` (an unknown value is logged and ignored; use
+    /// Defaults, overridden by `VLN_MODEL_PLAIN_MATMUL`, `VLN_MODEL_NO_STEP_SPLIT`,
+    /// `VLN_MODEL_F16_WEIGHTS`, `VLN_PRECISION` and `VLN_BF16_KERNEL` (an unknown value is
+    /// logged and ignored; use
     /// [`InferenceOptions::try_from_env`] to get the error).
     pub fn from_env() -> Self {
         Self::try_from_env().unwrap_or_else(|e| {
@@ -722,7 +723,8 @@ impl Navigator {
     /// Whether a batched step of `batch` episodes on a pool of `threads` runs as one share per
     /// thread: from [`STEP_SPLIT_BATCH`] episodes, on two or more threads, on the packed
     /// kernels (whose every output row is the same sum whatever the batch holds, so the shares
-    /// give the whole batch's bits; candle's matmul, the fallback, blocks by row count).
+    /// give the whole batch's probabilities bit for bit, the state to rounding; candle's
+    /// matmul, the fallback, blocks by row count).
     pub fn splits_step(&self, batch: usize, threads: usize) -> bool {
         self.options.split_steps
             && batch >= STEP_SPLIT_BATCH
