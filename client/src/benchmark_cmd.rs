@@ -130,9 +130,6 @@ pub fn run(args: BenchmarkArgs) -> Result<()> {
 
 fn run_recapture(args: RecaptureArgs) -> Result<()> {
     let config = args.world.config();
-    if args.capture == 0 {
-        bail!("--capture: expected a draw > 0 (0 is the world's own features.f16.store)");
-    }
     let out = args.store.clone().unwrap_or_else(|| {
         args.world
             .dir(&config)

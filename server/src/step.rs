@@ -33,12 +33,12 @@ pub struct Candidate {
 /// each), finite angles, at most [`crate::validate::MAX_CANDIDATES`] candidates each in a view
 /// 0..36. By value it holds the whole 36 x D panorama the request carried; by reference only
 /// the candidates' views, read from the feature store (the model reads no other view).
-#[derive(Debug, Clone, Default, PartialEq)]
+#[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
-    /// The held views, D floats each, in the order of `held`.
+    /// The held views, D floats each, in slot order.
     features: Vec<f32>,
     /// For each of the 36 views, its place in `features` (in views of D), or [`NOT_HELD`].
-    slot: Vec<u8>,
+    slot: [u8; VIEWS],
     /// Floats per view.
     dim: usize,
     heading: f32,
@@ -48,6 +48,20 @@ pub struct Observation {
 
 /// `Observation::slot` of a view that is not held.
 const NOT_HELD: u8 = u8::MAX;
+
+impl Default for Observation {
+    /// No views, no candidates.
+    fn default() -> Self {
+        Self {
+            features: Vec::new(),
+            slot: [NOT_HELD; VIEWS],
+            dim: 0,
+            heading: 0.0,
+            elevation: 0.0,
+            candidates: Vec::new(),
+        }
+    }
+}
 
 impl Observation {
     /// Wraps parts that validation has checked (only [`crate::validate::observation`] and
@@ -61,7 +75,7 @@ impl Observation {
         Self {
             dim: features.len() / VIEWS,
             features,
-            slot: (0..VIEWS as u8).collect(),
+            slot: std::array::from_fn(|v| v as u8),
             heading,
             elevation,
             candidates,
@@ -80,7 +94,7 @@ impl Observation {
         candidates: Vec<Candidate>,
     ) -> Self {
         debug_assert_eq!(features.len(), views.len() * dim);
-        let mut slot = vec![NOT_HELD; VIEWS];
+        let mut slot = [NOT_HELD; VIEWS];
         for (i, &v) in views.iter().enumerate() {
             slot[v] = i as u8;
         }

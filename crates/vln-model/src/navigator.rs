@@ -548,16 +548,9 @@ impl Navigator {
         if self.splits_encode_batch(threads) {
             // One share of the instructions per thread, each pass on its own: the threads meet
             // once, and every cache is its single pass's, bit for bit.
-            let share = batch.len().div_ceil(threads);
-            let parts: Vec<Result<Vec<InstructionCache>>> = batch
-                .par_chunks(share)
-                .map(|part| part.iter().map(|ids| self.encode_one(ids)).collect())
-                .collect();
-            let mut out = Vec::with_capacity(batch.len());
-            for part in parts {
-                out.extend(part?);
-            }
-            return Ok(out);
+            return in_shares(batch, threads, |part| {
+                part.iter().map(|ids| self.encode_one(ids)).collect()
+            });
         }
         let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
         let (mut ids, mut valid) = (Vec::with_capacity(batch.len() * t), Vec::new());
@@ -700,16 +693,7 @@ impl Navigator {
         if !self.splits_step(batch.len(), threads) {
             return self.step_batch(batch);
         }
-        let share = batch.len().div_ceil(threads);
-        let parts: Vec<Result<Vec<StepOutput>>> = batch
-            .par_chunks(share)
-            .map(|part| self.step_batch(part))
-            .collect();
-        let mut out = Vec::with_capacity(batch.len());
-        for part in parts {
-            out.extend(part?);
-        }
-        Ok(out)
+        in_shares(batch, threads, |part| self.step_batch(part))
     }
 
     /// Whether a batched language pass (two or more instructions) on a pool of `threads` runs
@@ -832,6 +816,22 @@ impl Navigator {
         let cands = batch.iter().map(|i| i.candidates.len()).max().unwrap_or(0);
         self.work(batch.len() * (cands + 2))
     }
+}
+
+/// `f` over `items` cut into `threads` equal shares (the last may be shorter), one rayon task
+/// each, the results in the items' order; the first share's error, if any.
+fn in_shares<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    f: impl Fn(&[T]) -> Result<Vec<R>> + Sync + Send,
+) -> Result<Vec<R>> {
+    let share = items.len().div_ceil(threads.max(1)).max(1);
+    let parts: Vec<Result<Vec<R>>> = items.par_chunks(share).map(f).collect();
+    let mut out = Vec::with_capacity(items.len());
+    for part in parts {
+        out.extend(part?);
+    }
+    Ok(out)
 }
 
 /// Runs `f` on one of rayon's compute threads (inline when the caller already is one). The

@@ -18,6 +18,14 @@ fn instruction(n: usize, salt: u32) -> Vec<u32> {
     ids
 }
 
+/// The largest absolute difference of two equally long vectors.
+fn worst(a: &[f32], b: &[f32]) -> f32 {
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0f32, f32::max)
+}
+
 fn pool(threads: usize) -> rayon::ThreadPool {
     rayon::ThreadPoolBuilder::new()
         .num_threads(threads)
@@ -88,20 +96,10 @@ fn a_split_step_gives_every_episode_the_whole_batchs_answer() {
                 assert_eq!(w.logits, s.logits, "{what}");
                 assert_eq!(w.language_attention, s.language_attention, "{what}");
             } else {
-                let dp = w
-                    .probabilities
-                    .iter()
-                    .zip(&s.probabilities)
-                    .map(|(a, b)| (a - b).abs())
-                    .fold(0f32, f32::max);
+                let dp = worst(&w.probabilities, &s.probabilities);
                 assert!(dp <= 1e-6, "{what}: probabilities move by {dp}");
             }
-            let ds = w
-                .state
-                .iter()
-                .zip(&s.state)
-                .map(|(a, b)| (a - b).abs())
-                .fold(0f32, f32::max);
+            let ds = worst(&w.state, &s.state);
             assert!(ds <= 1e-5, "{what}: the state moves by {ds}");
         }
     }
