@@ -266,25 +266,92 @@ impl candle_core::InplaceOp2 for ResidualLayerNorm<'_> {
             candle_core::bail!("residual layer norm: shapes do not match");
         }
         let eps = self.eps;
+        #[cfg(target_arch = "x86_64")]
+        let (wide, avx2) = (
+            crate::cpu_features::CpuFeatures::get().avx512f,
+            std::arch::is_x86_feature_detected!("avx2"),
+        );
         x.par_chunks_mut(h * 32)
             .zip(r.par_chunks(h * 32))
             .for_each(|(xs, rs)| {
-                for (row, res) in xs.chunks_mut(h).zip(rs.chunks(h)) {
-                    let mut sum = 0f32;
-                    for (v, &q) in row.iter_mut().zip(res) {
-                        *v += q;
-                        sum += *v;
+                #[cfg(target_arch = "x86_64")]
+                {
+                    // SAFETY: each variant runs only where the CPU has its features.
+                    if wide {
+                        return unsafe {
+                            residual_layer_norm_rows_avx512(xs, rs, gamma, beta, eps)
+                        };
                     }
-                    let mean = sum / h as f32;
-                    let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / h as f32;
-                    let inv = 1.0 / (var + eps).sqrt();
-                    for ((v, g), b) in row.iter_mut().zip(gamma).zip(beta) {
-                        *v = (*v - mean) * inv * g + b;
+                    if avx2 {
+                        return unsafe { residual_layer_norm_rows_avx2(xs, rs, gamma, beta, eps) };
                     }
                 }
+                residual_layer_norm_rows(xs, rs, gamma, beta, eps)
             });
         Ok(())
     }
+}
+
+/// Lanes of the LayerNorm sums: a fixed order of additions the compiler can keep in vector
+/// registers (a single running sum is a serial chain of scalar adds), the same on every CPU.
+const NORM_LANES: usize = 16;
+
+/// The sum of `v` in [`NORM_LANES`] interleaved partial sums, then the partials in order.
+#[inline(always)]
+fn lane_sum(v: &[f32], f: impl Fn(f32) -> f32) -> f32 {
+    let mut acc = [0f32; NORM_LANES];
+    let chunks = v.chunks_exact(NORM_LANES);
+    let tail = chunks.remainder();
+    for c in chunks {
+        for (a, &x) in acc.iter_mut().zip(c) {
+            *a += f(x);
+        }
+    }
+    for (a, &x) in acc.iter_mut().zip(tail) {
+        *a += f(x);
+    }
+    acc.iter().fold(0f32, |s, &a| s + a)
+}
+
+/// `row <- LayerNorm(row + res)` for every row of `xs` (rows of `gamma.len()` values).
+#[inline(always)]
+fn residual_layer_norm_rows(xs: &mut [f32], rs: &[f32], gamma: &[f32], beta: &[f32], eps: f32) {
+    let h = gamma.len();
+    for (row, res) in xs.chunks_mut(h).zip(rs.chunks(h)) {
+        for (v, &q) in row.iter_mut().zip(res) {
+            *v += q;
+        }
+        let mean = lane_sum(row, |v| v) / h as f32;
+        let var = lane_sum(row, |v| (v - mean) * (v - mean)) / h as f32;
+        let inv = 1.0 / (var + eps).sqrt();
+        for ((v, g), b) in row.iter_mut().zip(gamma).zip(beta) {
+            *v = (*v - mean) * inv * g + b;
+        }
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn residual_layer_norm_rows_avx512(
+    xs: &mut [f32],
+    rs: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    residual_layer_norm_rows(xs, rs, gamma, beta, eps)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2")]
+unsafe fn residual_layer_norm_rows_avx2(
+    xs: &mut [f32],
+    rs: &[f32],
+    gamma: &[f32],
+    beta: &[f32],
+    eps: f32,
+) {
+    residual_layer_norm_rows(xs, rs, gamma, beta, eps)
 }
 
 /// Softmax over the last dimension.
@@ -336,6 +403,46 @@ mod tests {
             }
         }
         out
+    }
+
+    #[test]
+    fn the_layer_norm_rows_match_a_naive_one_on_every_vector_unit_bit_for_bit() {
+        // 37: two full lanes' chunks and a tail of 5; 192: the default model's width.
+        for h in [37usize, 192] {
+            let rows = 5;
+            let x: Vec<f32> = (0..rows * h)
+                .map(|i| ((i * 37 % 101) as f32 - 50.0) * 0.07 + 3.0)
+                .collect();
+            let r: Vec<f32> = (0..rows * h)
+                .map(|i| ((i * 13 % 29) as f32 - 14.0) * 0.11)
+                .collect();
+            let g: Vec<f32> = (0..h).map(|j| 0.5 + j as f32 * 0.02).collect();
+            let b: Vec<f32> = (0..h).map(|j| j as f32 * 0.01 - 0.2).collect();
+            let want = naive(&x, &r, &g, &b, h, 1e-12);
+            let mut plain = x.clone();
+            residual_layer_norm_rows(&mut plain, &r, &g, &b, 1e-12);
+            let worst = plain
+                .iter()
+                .zip(&want)
+                .map(|(a, c)| (a - c).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 2e-5, "h {h}: {worst}");
+            #[cfg(target_arch = "x86_64")]
+            {
+                if std::arch::is_x86_feature_detected!("avx2") {
+                    let mut y = x.clone();
+                    // SAFETY: the CPU has AVX2.
+                    unsafe { residual_layer_norm_rows_avx2(&mut y, &r, &g, &b, 1e-12) };
+                    assert_eq!(y, plain, "h {h}: avx2");
+                }
+                if std::arch::is_x86_feature_detected!("avx512f") {
+                    let mut y = x.clone();
+                    // SAFETY: the CPU has AVX-512F.
+                    unsafe { residual_layer_norm_rows_avx512(&mut y, &r, &g, &b, 1e-12) };
+                    assert_eq!(y, plain, "h {h}: avx512");
+                }
+            }
+        }
     }
 
     #[test]

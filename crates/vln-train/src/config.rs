@@ -196,6 +196,16 @@ pub struct TrainConfig {
     pub entropy_coef: f64,
     /// Add nDTW shaping to the reward.
     pub ndtw_reward: bool,
+    /// Critic warm-up (`--critic-warmup`): the first this many iterations of an RL run train
+    /// the critic alone, on detached states with the policy frozen, at `critic_lr`; the
+    /// learning-rate schedule (warm-up and decay) then runs over the remaining iterations.
+    /// A fresh critic on top of a trained policy otherwise steers the first updates with
+    /// meaningless advantages.
+    #[serde(default)]
+    pub critic_warmup: usize,
+    /// Learning rate of the critic warm-up iterations (0: the schedule's peak).
+    #[serde(default)]
+    pub critic_lr: f64,
     /// Data-parallel workers (`--threads`): each batch is split into this many shards, walked
     /// and differentiated side by side, their gradients summed in shard order. Runs are
     /// reproducible bit for bit for a given number; 1 is the sequential loop.
@@ -258,6 +268,8 @@ impl Default for TrainConfig {
             ppo_epochs: 2,
             value_coef: 0.5,
             entropy_coef: 0.01,
+            critic_warmup: 0,
+            critic_lr: 0.0,
             ndtw_reward: false,
             threads: default_threads(),
             selection_split: default_selection_split(),
@@ -346,6 +358,19 @@ impl TrainConfig {
         if self.threads == 0 {
             return bad("threads: expected a positive number, got 0".into());
         }
+        if self.critic_warmup > 0 && !self.mode.uses_rl() {
+            return bad(format!(
+                "critic-warmup: {} iterations need an RL mode (--mode rl or il+rl); imitation \
+                 alone has no critic",
+                self.critic_warmup
+            ));
+        }
+        if self.critic_warmup >= self.iterations && self.critic_warmup > 0 {
+            return bad(format!(
+                "critic-warmup: expected fewer than the {} iterations, got {}",
+                self.iterations, self.critic_warmup
+            ));
+        }
         if self.ppo_epochs == 0 {
             return bad("ppo-epochs: expected a positive number, got 0".into());
         }
@@ -355,12 +380,18 @@ impl TrainConfig {
             ("entropy-coef", self.entropy_coef),
             ("weight-decay", self.weight_decay),
             ("grad-clip", self.grad_clip),
+            ("critic-lr", self.critic_lr),
         ] {
             if !(v.is_finite() && v >= 0.0) {
                 return bad(format!("{name}: expected a non-negative number, got {v}"));
             }
         }
         Ok(())
+    }
+
+    /// Whether the iteration (0-based) is one of the critic warm-up's: the critic alone learns.
+    pub fn critic_warming(&self, iteration: usize) -> bool {
+        self.mode.uses_rl() && iteration < self.critic_warmup
     }
 
     /// How many episodes of each batch come from the main training file and how many from the
@@ -377,12 +408,23 @@ impl TrainConfig {
 
     /// The learning rate at an iteration (0-based): linear warm-up, then the schedule down to
     /// 10% of the peak at the last iteration.
+    /// With a critic warm-up, its iterations run at `critic_lr` and the schedule starts after
+    /// them.
     pub fn learning_rate_at(&self, iteration: usize) -> f64 {
         let peak = self.learning_rate;
+        if self.critic_warming(iteration) {
+            return if self.critic_lr > 0.0 {
+                self.critic_lr
+            } else {
+                peak
+            };
+        }
+        let iteration = iteration - self.critic_warmup;
+        let iterations = self.iterations.saturating_sub(self.critic_warmup);
         if iteration < self.warmup {
             return peak * (iteration + 1) as f64 / self.warmup as f64;
         }
-        let span = self.iterations.saturating_sub(self.warmup).max(1) as f64;
+        let span = iterations.saturating_sub(self.warmup).max(1) as f64;
         let progress = ((iteration - self.warmup) as f64 / span).min(1.0);
         let floor = 0.1 * peak;
         match self.schedule {

@@ -288,6 +288,13 @@ struct TrainArgs {
     /// Add nDTW shaping to the reward.
     #[arg(long)]
     ndtw_reward: bool,
+    /// RL modes: train the critic alone (policy frozen) for the first N iterations, then run
+    /// the learning-rate schedule over the rest.
+    #[arg(long, default_value_t = 0)]
+    critic_warmup: usize,
+    /// Learning rate of the critic warm-up iterations (0: --lr).
+    #[arg(long, default_value_t = 0.0)]
+    critic_lr: f64,
     /// The split whose SPL picks the best checkpoint: val_seen, or a held-out split of
     /// training-scan paths (R2R_<name>.json, e.g. val_train_seen); val_unseen is refused. The
     /// periodic evaluations run on it alone; val_unseen is evaluated once, for the picked
@@ -431,6 +438,8 @@ fn train_config(a: &TrainArgs, threads: usize) -> Result<TrainConfig> {
         value_coef: a.value_coef,
         entropy_coef: a.entropy_coef,
         ndtw_reward: a.ndtw_reward,
+        critic_warmup: a.critic_warmup,
+        critic_lr: a.critic_lr,
         threads,
         selection_split: a.selection_split.clone(),
         eval_every: a.eval_every,

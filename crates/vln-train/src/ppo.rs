@@ -208,8 +208,19 @@ impl RlSums {
     }
 }
 
+/// What an RL update trains.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum RlTarget {
+    /// The policy and the critic (the PPO or A2C loss).
+    Both,
+    /// The critic alone (the critic warm-up): its squared error on detached states, so no
+    /// gradient reaches the shared network; the policy and entropy terms are zero.
+    CriticOnly,
+}
+
 /// Replays a collected batch through the differentiable network and returns the PPO (or A2C)
 /// loss.
+#[allow(clippy::too_many_arguments)]
 pub fn rl_loss(
     model: &GrvlnBert,
     data: &Dataset,
@@ -217,9 +228,10 @@ pub fn rl_loss(
     collected: &Collected,
     cfg: &TrainConfig,
     mode: Mode,
+    target: RlTarget,
     rng: &mut ChaCha8Rng,
 ) -> Result<RlLoss> {
-    let sums = rl_sums(model, data, batch, collected, cfg, mode, rng)?;
+    let sums = rl_sums(model, data, batch, collected, cfg, mode, target, rng)?;
     let n = sums.decisions.max(1) as f64;
     let (total, policy, value, entropy) = sums.loss(n, cfg)?;
     Ok(RlLoss {
@@ -234,6 +246,7 @@ pub fn rl_loss(
 
 /// Replays a collected batch (or shard) through the differentiable network and returns the
 /// summed parts of the PPO (or A2C) loss.
+#[allow(clippy::too_many_arguments)]
 pub fn rl_sums(
     model: &GrvlnBert,
     data: &Dataset,
@@ -241,6 +254,7 @@ pub fn rl_sums(
     collected: &Collected,
     cfg: &TrainConfig,
     mode: Mode,
+    target: RlTarget,
     rng: &mut ChaCha8Rng,
 ) -> Result<RlSums> {
     let options = RolloutOptions {
@@ -278,6 +292,11 @@ pub fn rl_sums(
         let old = Tensor::from_vec(gather(&collected.old_log_probs), n, &dev)?;
         let adv = Tensor::from_vec(gather(&collected.advantages), n, &dev)?;
         let ret = Tensor::from_vec(gather(&collected.returns), n, &dev)?;
+        if target == RlTarget::CriticOnly {
+            let v = model.critic(&step.state.detach(), mode)?;
+            add(&mut value, (v - ret)?.sqr()?.sum_all()?)?;
+            continue;
+        }
         let logp_all = log_probs(step)?;
         let logp = pick(&logp_all, &step.actions)?;
         let ratio = (&logp - &old)?.exp()?;

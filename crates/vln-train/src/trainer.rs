@@ -26,7 +26,7 @@ use crate::eval::{evaluate_on, format_summary, EvalOptions, Evaluation};
 use crate::imitation::{il_loss, il_loss_sum};
 use crate::optim::clip_grad_norm;
 use crate::parallel::{clipped_store, partition, sum_gradients, Workers};
-use crate::ppo::{collect, collect_unnormalised, rl_loss, rl_sums, Collected, RlSums};
+use crate::ppo::{collect, collect_unnormalised, rl_loss, rl_sums, Collected, RlSums, RlTarget};
 use crate::rollout::{rollout, Driver, RolloutOptions, RolloutTiming};
 
 /// How the weights start.
@@ -574,6 +574,13 @@ impl ShardedStep<'_> {
     ) -> Result<()> {
         let (cfg, data, t, w) = (self.cfg, self.data, self.t, self.workers);
         let iteration_seed = mix(cfg.seed, self.it as u64, 0x7a11);
+        // A critic warm-up iteration: no imitation, the critic alone learns.
+        let warming = cfg.critic_warming(self.it);
+        let (uses_il, target) = if warming {
+            (false, RlTarget::CriticOnly)
+        } else {
+            (cfg.mode.uses_il(), RlTarget::Both)
+        };
         let mut shards: Vec<Shard<'_>> = balanced_shards(batch, w.len())
             .into_iter()
             .enumerate()
@@ -605,14 +612,7 @@ impl ShardedStep<'_> {
             let weights: Vec<usize> = order
                 .iter()
                 .zip(&all.actions)
-                .map(|(e, a)| {
-                    a.len()
-                        + if cfg.mode.uses_il() {
-                            e.reference.len()
-                        } else {
-                            0
-                        }
-                })
+                .map(|(e, a)| a.len() + if uses_il { e.reference.len() } else { 0 })
                 .collect();
             let groups = partition(&weights, shards.len());
             for (s, group) in shards.iter_mut().zip(groups) {
@@ -639,7 +639,7 @@ impl ShardedStep<'_> {
                     rl: None,
                     timing: RolloutTiming::default(),
                 };
-                if cfg.mode.uses_il() {
+                if uses_il {
                     let ro = rollout(
                         &t.model,
                         data,
@@ -663,6 +663,7 @@ impl ShardedStep<'_> {
                         c,
                         cfg,
                         self.train_mode,
+                        target,
                         &mut s.rng,
                     )?;
                     f.timing.add(&sums.timing);
@@ -947,11 +948,17 @@ pub fn train(
             } else {
                 None
             };
+            // A critic warm-up iteration: no imitation, the critic alone learns.
+            let (uses_il, target) = if cfg.critic_warming(it) {
+                (false, RlTarget::CriticOnly)
+            } else {
+                (cfg.mode.uses_il(), RlTarget::Both)
+            };
             for _ in 0..updates {
                 let clock = Instant::now();
                 let mut rollout_time = RolloutTiming::default();
                 let mut total: Option<Tensor> = None;
-                if cfg.mode.uses_il() {
+                if uses_il {
                     let ro = rollout(&t.model, data, &batch, driver_il, il_options, &mut rng)?;
                     rollout_time.add(&ro.timing);
                     if matches!(driver_il, Driver::Sample) && !cfg.mode.uses_rl() {
@@ -971,7 +978,7 @@ pub fn train(
                     total = Some((il * weight)?);
                 }
                 if let Some(c) = &collected {
-                    let rl = rl_loss(&t.model, data, &batch, c, cfg, train_mode, &mut rng)?;
+                    let rl = rl_loss(&t.model, data, &batch, c, cfg, train_mode, target, &mut rng)?;
                     rollout_time.add(&rl.timing);
                     window.rl += scalar(&rl.total)?;
                     window.rl_n += 1;
