@@ -341,7 +341,13 @@ fn packed_gflops(
         .collect();
     let p = PackedLinear::pack_with(&w, None, n, k, precision);
     let mut out = vec![0f32; m * n];
-    let t = time(budget, || p.forward(&x, m, &mut out));
+    // Timed on a pool thread, as the model calls its products: called from outside a pool,
+    // every product would also pay for handing itself to a worker and waking the caller.
+    let pool = rayon::ThreadPoolBuilder::new()
+        .num_threads(rayon::current_num_threads())
+        .build()
+        .ok()?;
+    let t = pool.install(|| time(budget, || p.forward(&x, m, &mut out)));
     Some((2.0 * (m * k * n) as f64 / t / 1e9, p.kernel_name()))
 }
 
@@ -365,6 +371,13 @@ fn bench_kernels(budget: Duration) {
         (544, 768, 768),
         (544, 768, 3072),
         (544, 3072, 768),
+        // The default model's language pass (80 tokens, hidden 192): QKV, FFN up and down,
+        // one step layer's cached keys/values, and all four layers' stacked.
+        (80, 192, 576),
+        (80, 192, 768),
+        (80, 768, 192),
+        (79, 192, 384),
+        (79, 192, 1344),
     ];
     println!(
         "\n| packed kernel, GFLOP/s | {} |",

@@ -179,6 +179,21 @@ impl BertLayer {
         Ok(())
     }
 
+    /// The key and value projections (the cached language rows' products).
+    pub(crate) fn key_value(&self) -> (&Linear, &Linear) {
+        (&self.key, &self.value)
+    }
+
+    /// True when the key and value projections use the packed inference kernels.
+    pub(crate) fn key_value_packed(&self) -> bool {
+        self.key.is_packed() && self.value.is_packed()
+    }
+
+    /// `(heads, head_size)` of the attention.
+    pub(crate) fn head_geometry(&self) -> (usize, usize) {
+        (self.heads, self.head_size)
+    }
+
     /// True when this layer projects query, key and value in one fused product.
     pub fn has_fused_qkv(&self) -> bool {
         self.fused_qkv.is_some()

@@ -25,6 +25,7 @@ mod heads;
 pub mod hf;
 pub mod import;
 pub mod kernels;
+mod language_kv;
 pub mod model;
 pub mod navigator;
 pub mod nn;

@@ -21,6 +21,7 @@ use crate::bert::{
     LayerKv,
 };
 use crate::config::{Architecture, ModelConfig, StateUpdate};
+use crate::language_kv::StackedKv;
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode};
 use crate::state::{Critic, GruCell};
 use crate::two_stream::{CrossModalLayer, VisionEncoder};
@@ -177,6 +178,9 @@ enum Backbone {
         layers: Vec<BertLayer>,
         img_projection: Linear,
         cand_norm: LayerNorm,
+        /// Inference only: every layer's language keys and values in one product per
+        /// precision (built by `pack_for_inference`).
+        stacked_kv: Option<StackedKv>,
     },
     /// `lalayer.N` for the language pass, `addlayer.N` for the step; candidates through
     /// `vision_encoder`.
@@ -231,6 +235,7 @@ impl GrvlnBert {
                     h,
                 )?,
                 cand_norm: LayerNorm::load(vb.pp("cand_LayerNorm"), h, eps)?,
+                stacked_kv: None,
             },
             Architecture::TwoStream => Backbone::Two {
                 language_layers: bert_layers(vb.pp("lalayer"), cfg.num_hidden_layers)?,
@@ -295,14 +300,16 @@ impl GrvlnBert {
             Backbone::Single {
                 layers,
                 img_projection,
+                stacked_kv,
                 ..
             } => {
                 let last = layers.len().saturating_sub(1);
+                let scores = |i: usize| if i == last { exact } else { precision };
                 for (i, l) in layers.iter_mut().enumerate() {
-                    let scores = if i == last { exact } else { precision };
-                    l.pack_for_inference_with_scores(precision, scores)?;
+                    l.pack_for_inference_with_scores(precision, scores(i))?;
                 }
                 img_projection.pack_for_inference_with(exact)?;
+                *stacked_kv = StackedKv::build(layers, scores, |_| precision)?;
             }
             Backbone::Two {
                 language_layers,
@@ -445,8 +452,20 @@ impl GrvlnBert {
         let (initial_state, kv) = match &self.backbone {
             // The non-insKV variant recomputes everything from X at each step: no cache.
             Backbone::Single { .. } if self.config.language_update => (cls, Vec::new()),
-            Backbone::Single { layers, .. } => {
-                (cls, map_layers(layers, parallel, |l| l.project_kv(&rows))?)
+            Backbone::Single {
+                layers, stacked_kv, ..
+            } => {
+                let stacked = match stacked_kv {
+                    Some(s) if !mode.differentiable && !rows.track_op() => {
+                        s.project(&rows, parallel)?
+                    }
+                    _ => None,
+                };
+                let kv = match stacked {
+                    Some(kv) => kv,
+                    None => map_layers(layers, parallel, |l| l.project_kv(&rows))?,
+                };
+                (cls, kv)
             }
             Backbone::Two { cross_layers, .. } => (
                 self.pooler.forward(&cls)?,

@@ -1,0 +1,133 @@
+//! The cached language keys and values of every step layer from one product per weight
+//! precision, instead of two (or one fused) per layer.
+//!
+//! At the end of a language pass each step layer projects the same instruction rows to its
+//! keys and values. Per layer that is a small product (80 x 192 x 384 in the default model),
+//! whose fixed costs (converting the rows to bf16, the tile set-up, the parallel region, the
+//! output buffer) weighed about as much as its arithmetic: the four layers took 0.3 ms of a
+//! 1.6 ms pass. Stacked, the rows are converted once and the threads share one wide product.
+//! Every output column is the same sum as in its own layer's product (the packed kernels sum
+//! each column over k in an order that does not depend on the other columns), so the caches are
+//! the per-layer ones bit for bit (`tests/stacked_kv.rs`).
+
+use candle_core::{Result, Tensor};
+
+use crate::bert::{BertLayer, LayerKv};
+use crate::heads::{head_block, HeadLayout};
+use crate::kernels::PackedPrecision;
+use crate::nn::Linear;
+
+/// Where one layer's keys or values sit in the stacked outputs.
+#[derive(Clone, Copy, Debug)]
+struct Block {
+    group: usize,
+    offset: usize,
+}
+
+/// Every step layer's key and value projections, stacked per weight precision.
+#[derive(Clone, Debug)]
+pub(crate) struct StackedKv {
+    /// One packed product per precision, its columns the blocks that have that precision.
+    groups: Vec<Linear>,
+    /// Per layer: its keys' block and its values' block.
+    blocks: Vec<[Block; 2]>,
+    heads: usize,
+    head_size: usize,
+}
+
+impl StackedKv {
+    /// Stacks the layers' keys and values; `key_precision(l)` / `value_precision(l)` are the
+    /// precisions layer `l`'s own products were packed with. `None` when the packed kernels
+    /// are not in use (nothing to gain) or there are no layers.
+    pub(crate) fn build<'a>(
+        layers: &'a [BertLayer],
+        key_precision: impl Fn(usize) -> PackedPrecision,
+        value_precision: impl Fn(usize) -> PackedPrecision,
+    ) -> Result<Option<Self>> {
+        let Some(first) = layers.first() else {
+            return Ok(None);
+        };
+        if !layers.iter().all(BertLayer::key_value_packed) {
+            return Ok(None);
+        }
+        let (heads, head_size) = first.head_geometry();
+        let width = heads * head_size;
+        // (precision, parts) per group, in order of first use.
+        let mut groups: Vec<(PackedPrecision, Vec<&Linear>)> = Vec::new();
+        let mut place = |p: PackedPrecision, part: &'a Linear| -> Block {
+            let group = match groups.iter().position(|(q, _)| *q == p) {
+                Some(g) => g,
+                None => {
+                    groups.push((p, Vec::new()));
+                    groups.len() - 1
+                }
+            };
+            let offset = groups[group].1.len() * width;
+            groups[group].1.push(part);
+            Block { group, offset }
+        };
+        let mut blocks = Vec::with_capacity(layers.len());
+        for (l, layer) in layers.iter().enumerate() {
+            if layer.head_geometry() != (heads, head_size) {
+                return Ok(None);
+            }
+            let (key, value) = layer.key_value();
+            let k = place(key_precision(l), key);
+            let v = place(value_precision(l), value);
+            blocks.push([k, v]);
+        }
+        let mut packed = Vec::with_capacity(groups.len());
+        for (precision, parts) in &groups {
+            let mut stacked = Linear::stacked(parts)?;
+            stacked.pack_for_inference_with(*precision)?;
+            if !stacked.is_packed() {
+                return Ok(None);
+            }
+            packed.push(stacked);
+        }
+        Ok(Some(Self {
+            groups: packed,
+            blocks,
+            heads,
+            head_size,
+        }))
+    }
+
+    /// Every layer's keys and values of `rows` `[B, T', H]` (no gradient graph), in the
+    /// caches' layouts; `parallel`: the groups' products and the layers' re-layouts side by
+    /// side on the rayon pool. `None` when `rows` is not a plain f32 CPU tensor.
+    pub(crate) fn project(&self, rows: &Tensor, parallel: bool) -> Result<Option<Vec<LayerKv>>> {
+        use rayon::prelude::*;
+        let outputs: Vec<Tensor> = if parallel {
+            self.groups
+                .par_iter()
+                .map(|g| g.forward(rows))
+                .collect::<Result<_>>()?
+        } else {
+            self.groups
+                .iter()
+                .map(|g| g.forward(rows))
+                .collect::<Result<_>>()?
+        };
+        let (heads, hd) = (self.heads, self.head_size);
+        let layout = |[k, v]: &[Block; 2]| -> Result<Option<LayerKv>> {
+            let keys_t = head_block(
+                &outputs[k.group],
+                k.offset,
+                heads,
+                hd,
+                HeadLayout::Transposed,
+            )?;
+            let values = head_block(&outputs[v.group], v.offset, heads, hd, HeadLayout::Rows)?;
+            Ok(keys_t
+                .zip(values)
+                .map(|(keys_t, values)| LayerKv { keys_t, values }))
+        };
+        let laid: Vec<Option<LayerKv>> = if parallel {
+            self.blocks.par_iter().map(layout).collect::<Result<_>>()?
+        } else {
+            self.blocks.iter().map(layout).collect::<Result<_>>()?
+        };
+        Ok(laid.into_iter().collect())
+    }
+}
