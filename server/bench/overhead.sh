@@ -17,7 +17,8 @@
 #   size with the highest median).
 # MODEL_DIR defaults to models/default, ROUNDS to 3, SECONDS (per run) to 4. VLN_BENCH_WARMUP
 # (default 4) is the unmeasured steps per episode at the start of each gRPC run;
-# VLN_BENCH_NO_BUILD=1 uses the binaries already in target/release.
+# VLN_BENCH_NO_BUILD=1 uses the binaries already in target/release; VLN_BENCH_SERVER=BIN runs
+# another server binary (a build copied aside, for an A/B).
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 . server/bench/wait-ready.sh
@@ -39,7 +40,7 @@ if [ "${VLN_BENCH_NO_BUILD:-0}" = 1 ] && [ -z "$INPROC" ]; then
   INPROC=$(ls -t target/release/deps/inprocess-* | grep -v '\.d$' | head -1)
 fi
 [ -x "$INPROC" ] || { echo "the inprocess bench did not build" >&2; exit 1; }
-SERVER=target/release/vln-server
+SERVER="${VLN_BENCH_SERVER:-target/release/vln-server}"
 CLIENT=target/release/vln-client
 if [ ! -f "$WORLD/features.f16.store" ]; then
   "$CLIENT" benchmark generate --small --dim 2048 --out "$WORLD"
