@@ -7,7 +7,7 @@
 //! candidates' features, as the episodes of a server's batch do.
 //!
 //! `cargo bench -p vln-model --bench throughput [-- default|bert-base|prevalent] [--batches 1,8] [--seconds S]
-//! [--no-baseline] [--linear] [--kernels] [--steps-only] [--paths amx-bf16,avx512-f32]`
+//! [--no-baseline] [--linear] [--kernels] [--wake] [--steps-only] [--paths amx-bf16,avx512-f32]`
 //! (`--linear` adds single dense layers, candle matmul vs the packed kernel; `--kernels` the
 //! packed f32 / bf16 kernels on 2048^3 and the step's skinny products; `--steps-only` times the
 //! language pass only once; `--no-baseline` skips the matmul/bandwidth measurements, e.g. for
@@ -15,7 +15,8 @@
 //! `--system-malloc` leaves glibc's malloc thresholds as they are, see `vln_model::allocator`;
 //! `--cpu-clock` times each call by the process's CPU time instead of the wall clock: with
 //! `RAYON_NUM_THREADS=1` that is the work a call costs, whatever else the machine runs, for
-//! comparing two builds on a busy machine; `--batches x` skips the steps).
+//! comparing two builds on a busy machine; `--batches x` skips the steps; `--wake` how long an
+//! idle worker of a two-thread pool takes to pick up a task after the pool was idle).
 
 use std::time::{Duration, Instant};
 
@@ -351,6 +352,49 @@ fn packed_gflops(
     Some((2.0 * (m * k * n) as f64 / t / 1e9, p.kernel_name()))
 }
 
+/// How long an idle rayon worker takes to pick up work: after the pool has been idle for a
+/// gap, a worker joins a 2 ms busy task with a task that records when it started and where.
+/// A second half still on the first thread after 2 ms was never taken by the other worker.
+/// This bounds what two threads can give a call of a millisecond or two after a pause.
+fn bench_wake() {
+    let Ok(pool) = rayon::ThreadPoolBuilder::new().num_threads(2).build() else {
+        return;
+    };
+    println!(
+        "\n| pool idle before | second half taken by the other worker | median wait when taken |"
+    );
+    println!("|---:|---:|---:|");
+    for gap_us in [0u64, 100, 1000, 5000, 20000] {
+        let mut waits = Vec::new();
+        let rounds = 40;
+        for _ in 0..rounds {
+            std::thread::sleep(Duration::from_micros(gap_us));
+            let wait = pool.install(|| {
+                let start = Instant::now();
+                let me = rayon::current_thread_index();
+                let (_, (waited, by)) = rayon::join(
+                    || {
+                        let end = Instant::now() + Duration::from_millis(2);
+                        while Instant::now() < end {
+                            std::hint::spin_loop();
+                        }
+                    },
+                    || (start.elapsed(), rayon::current_thread_index()),
+                );
+                (by != me).then_some(waited.as_secs_f64() * 1e6)
+            });
+            waits.extend(wait);
+        }
+        let taken = waits.len();
+        let median = if waits.is_empty() {
+            "-".to_string()
+        } else {
+            format!("{:.0} us", median(waits))
+        };
+        println!("| {gap_us} us | {taken} of {rounds} | {median} |");
+    }
+}
+
 /// The packed kernels' rates on 2048^3 and on the step's skinny products.
 fn bench_kernels(budget: Duration) {
     let mut kinds = vec![PackedPrecision::F32];
@@ -414,6 +458,7 @@ fn main() {
     let mut linear = false;
     let mut steps_only = false;
     let mut kernels = false;
+    let mut wake = false;
     let mut paths: Option<Vec<ComputePath>> = None;
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -429,6 +474,7 @@ fn main() {
             "--steps-only" => steps_only = true,
             "--cpu-clock" => CPU_CLOCK.store(true, std::sync::atomic::Ordering::Relaxed),
             "--kernels" => kernels = true,
+            "--wake" => wake = true,
             "--paths" => {
                 let all = ComputePath::available();
                 paths = it.next().map(|s| {
@@ -466,6 +512,9 @@ fn main() {
     }
     if kernels {
         bench_kernels(budget);
+    }
+    if wake {
+        bench_wake();
     }
     // Default: the f32 kernel and the best bf16 kernel (and AVX512-BF16 beside AMX).
     let paths = paths.unwrap_or_else(|| {

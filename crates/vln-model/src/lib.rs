@@ -15,6 +15,7 @@
 pub mod activation;
 pub mod allocator;
 pub mod attention;
+mod awake;
 pub mod bert;
 pub mod checkpoint_file;
 pub mod config;

@@ -16,6 +16,7 @@
 use candle_core::{DType, Device, Result, Tensor};
 use candle_nn::VarBuilder;
 
+use crate::awake::KeepAwake;
 use crate::bert::{
     additive_mask, split_language_layers, BertEmbeddings, BertLayer, BertPooler, CrossLayerOutput,
     LayerKv,
@@ -436,6 +437,12 @@ impl GrvlnBert {
         if t < 2 {
             candle_core::bail!("language pass needs at least [CLS] and one token, got {t}");
         }
+        // A split pass's halves and projections go to the other workers as soon as they are
+        // queued, from the first layer on (started here, before the embeddings, so that a
+        // sleeping worker has the most time to wake).
+        let _awake = self
+            .language_split(b, t, mode, ids.device())
+            .and_then(|_| KeepAwake::start());
         let valid = match valid {
             Some(v) => v.to_dtype(DType::F32)?,
             None => Tensor::ones((b, t), DType::F32, ids.device())?,
