@@ -6,26 +6,12 @@
 //! (which takes the split) gives the caches of a one-thread pool (which does not), bit for bit
 //! on every path: the fallback never splits.
 
+mod common;
+
 use candle_core::{Device, Tensor};
+use common::{bits, instruction};
 use vln_model::bert::{additive_mask, split_language_layers};
 use vln_model::{ComputePath, InferenceOptions, Mode, Navigator};
-
-fn instruction(n: usize) -> Vec<u32> {
-    let mut ids = vec![101u32];
-    ids.extend((0..n - 2).map(|i| 1000 + (i as u32 * 53) % 9000));
-    ids.push(102);
-    ids
-}
-
-fn bits(t: &Tensor) -> Vec<u32> {
-    t.flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
-}
 
 /// Bit for bit on the packed kernels, to rounding on candle's matmul.
 fn same(packed: bool, a: &Tensor, b: &Tensor, what: &str) {

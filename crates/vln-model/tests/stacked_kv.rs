@@ -3,25 +3,11 @@
 //! (`BertLayer::project_kv` of the pass's rows) bit for bit, on the bundled model and every
 //! packed compute path this CPU has, on one thread and on two, alone and in a batch.
 
+mod common;
+
 use candle_core::{DType, Tensor};
+use common::{bits, instruction};
 use vln_model::{ComputePath, InferenceOptions, Mode, Navigator};
-
-fn instruction(n: usize) -> Vec<u32> {
-    let mut ids = vec![101u32];
-    ids.extend((0..n - 2).map(|i| 1000 + (i as u32 * 71) % 9000));
-    ids.push(102);
-    ids
-}
-
-fn bits(t: &Tensor) -> Vec<u32> {
-    t.flatten_all()
-        .unwrap()
-        .to_vec1::<f32>()
-        .unwrap()
-        .iter()
-        .map(|x| x.to_bits())
-        .collect()
-}
 
 fn pool(threads: usize) -> rayon::ThreadPool {
     rayon::ThreadPoolBuilder::new()

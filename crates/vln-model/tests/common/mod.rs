@@ -100,6 +100,25 @@ pub fn tiny_navigator(cfg: &ModelConfig, seed: u64) -> Navigator {
     .unwrap()
 }
 
+/// `[CLS]`, `n - 2` token ids spread over the vocabulary, `[SEP]`.
+pub fn instruction(n: usize) -> Vec<u32> {
+    let mut ids = vec![101u32];
+    ids.extend((0..n - 2).map(|i| 1000 + (i as u32 * 53) % 9000));
+    ids.push(102);
+    ids
+}
+
+/// The bits of every value of an f32 tensor (for bit-for-bit comparisons).
+pub fn bits(t: &Tensor) -> Vec<u32> {
+    t.flatten_all()
+        .unwrap()
+        .to_vec1::<f32>()
+        .unwrap()
+        .iter()
+        .map(|x| x.to_bits())
+        .collect()
+}
+
 pub fn random_vec(rng: &mut impl Rng, n: usize, scale: f32) -> Vec<f32> {
     (0..n).map(|_| rng.random_range(-scale..scale)).collect()
 }
