@@ -179,6 +179,13 @@ impl BertLayer {
         Ok(())
     }
 
+    /// Drops the fused key/value copy of the weights: the model's stacked product
+    /// (`language_kv::StackedKv`) projects the language rows instead, and `project_kv` then
+    /// takes the separate key and value products (the same sums, bit for bit).
+    pub(crate) fn drop_fused_kv(&mut self) {
+        self.fused_kv = None;
+    }
+
     /// The key and value projections (the cached language rows' products).
     pub(crate) fn key_value(&self) -> (&Linear, &Linear) {
         (&self.key, &self.value)

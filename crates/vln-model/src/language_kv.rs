@@ -8,7 +8,8 @@
 //! 1.6 ms pass. Stacked, the rows are converted once and the threads share one wide product.
 //! Every output column is the same sum as in its own layer's product (the packed kernels sum
 //! each column over k in an order that does not depend on the other columns), so the caches are
-//! the per-layer ones bit for bit (`tests/stacked_kv.rs`).
+//! the per-layer ones bit for bit (`tests/stacked_kv.rs`). It replaces the layers' own fused
+//! key/value copies, so the packed weights take no more memory than before.
 
 use candle_core::{Result, Tensor};
 

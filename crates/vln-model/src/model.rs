@@ -311,6 +311,10 @@ impl GrvlnBert {
                 }
                 img_projection.pack_for_inference_with(exact)?;
                 *stacked_kv = StackedKv::build(layers, scores, |_| precision)?;
+                // One packed copy of the key/value weights for the language rows is enough.
+                if stacked_kv.is_some() {
+                    layers.iter_mut().for_each(BertLayer::drop_fused_kv);
+                }
             }
             Backbone::Two {
                 language_layers,
