@@ -408,6 +408,7 @@ impl TrainConfig {
 
     /// The learning rate at an iteration (0-based): linear warm-up, then the schedule down to
     /// 10% of the peak at the last iteration.
+    ///
     /// With a critic warm-up, its iterations run at `critic_lr` and the schedule starts after
     /// them.
     pub fn learning_rate_at(&self, iteration: usize) -> f64 {

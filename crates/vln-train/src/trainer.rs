@@ -574,13 +574,7 @@ impl ShardedStep<'_> {
     ) -> Result<()> {
         let (cfg, data, t, w) = (self.cfg, self.data, self.t, self.workers);
         let iteration_seed = mix(cfg.seed, self.it as u64, 0x7a11);
-        // A critic warm-up iteration: no imitation, the critic alone learns.
-        let warming = cfg.critic_warming(self.it);
-        let (uses_il, target) = if warming {
-            (false, RlTarget::CriticOnly)
-        } else {
-            (cfg.mode.uses_il(), RlTarget::Both)
-        };
+        let (uses_il, target) = objective(cfg, self.it);
         let mut shards: Vec<Shard<'_>> = balanced_shards(batch, w.len())
             .into_iter()
             .enumerate()
@@ -787,6 +781,16 @@ impl ShardedStep<'_> {
     }
 }
 
+/// What iteration `it` trains: whether it imitates, and what its RL updates train. A critic
+/// warm-up iteration does not imitate and trains the critic alone.
+fn objective(cfg: &TrainConfig, it: usize) -> (bool, RlTarget) {
+    if cfg.critic_warming(it) {
+        (false, RlTarget::CriticOnly)
+    } else {
+        (cfg.mode.uses_il(), RlTarget::Both)
+    }
+}
+
 /// Runs the training loop.
 pub fn train(
     prepared: Prepared,
@@ -948,12 +952,7 @@ pub fn train(
             } else {
                 None
             };
-            // A critic warm-up iteration: no imitation, the critic alone learns.
-            let (uses_il, target) = if cfg.critic_warming(it) {
-                (false, RlTarget::CriticOnly)
-            } else {
-                (cfg.mode.uses_il(), RlTarget::Both)
-            };
+            let (uses_il, target) = objective(cfg, it);
             for _ in 0..updates {
                 let clock = Instant::now();
                 let mut rollout_time = RolloutTiming::default();
