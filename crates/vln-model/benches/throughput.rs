@@ -22,6 +22,7 @@ use std::time::{Duration, Instant};
 
 use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
+use vln_model::kernels::huge::WeightBuf;
 use vln_model::kernels::{Bf16Kernel, PackedLinear, PackedPrecision};
 use vln_model::weights::{random_tensors, StoragePrecision};
 use vln_model::{
@@ -99,13 +100,30 @@ fn matmul_peak(budget: Duration) -> f64 {
 }
 
 /// Read bandwidth: summing a 512 MiB f32 tensor (GB/s).
-fn bandwidth(budget: Duration) -> f64 {
+/// Memory read bandwidth in GB/s, summing 512 MiB of u32 (larger than the last-level cache
+/// share): `(one thread on 4 KiB pages, all threads on 4 KiB pages, all threads on the weights'
+/// buffers)`. The last is what the packed weights get: 2 MiB-aligned and advised for huge pages
+/// (`kernels::huge`), which lifts sequential reads where transparent huge pages are enabled.
+fn bandwidth(budget: Duration) -> (f64, f64, f64) {
+    use rayon::prelude::*;
     let n = 128 << 20;
-    let x = Tensor::ones(n, DType::F32, &Device::Cpu).unwrap();
-    let t = time(budget, || {
-        x.sum_all().unwrap();
-    });
-    (n * 4) as f64 / t / 1e9
+    let plain: Vec<u32> = (0..n as u32).collect();
+    let huge = WeightBuf::copy_of(&plain);
+    let sum = |x: &[u32]| x.iter().fold(0u32, |a, &v| a.wrapping_add(v));
+    let read = |x: &[u32], parallel: bool| {
+        let t = time(budget, || {
+            let s = if parallel {
+                x.par_chunks(1 << 20)
+                    .map(sum)
+                    .reduce(|| 0, u32::wrapping_add)
+            } else {
+                sum(x)
+            };
+            std::hint::black_box(s);
+        });
+        (n * 4) as f64 / t / 1e9
+    };
+    (read(&plain, false), read(&plain, true), read(&huge, true))
 }
 
 /// Floating-point operations of one episode's step (multiply-add = 2), language K/V cached.
@@ -324,6 +342,9 @@ fn bench_linear(m: usize, k: usize, n: usize, budget: Duration) {
 }
 
 /// Packed-kernel throughput on `[m, k] x [k, n]` (GFLOP/s).
+/// `--cold-weights MB`: the kernel table's weights cycle through this many MiB of copies.
+static COLD_WEIGHTS_MB: std::sync::atomic::AtomicUsize = std::sync::atomic::AtomicUsize::new(0);
+
 fn packed_gflops(
     m: usize,
     k: usize,
@@ -340,7 +361,14 @@ fn packed_gflops(
     let x: Vec<f32> = (0..m * k)
         .map(|i| ((i % 241) as f32 - 120.0) * 1e-2)
         .collect();
-    let p = PackedLinear::pack_with(&w, None, n, k, precision);
+    // With `--cold-weights MB`, the calls cycle through enough copies of the weights to
+    // fill MB, as a pass over many layers streams them, instead of one copy held in cache.
+    let cold = COLD_WEIGHTS_MB.load(std::sync::atomic::Ordering::Relaxed);
+    let packed = PackedLinear::pack_with(&w, None, n, k, precision);
+    let copies = (cold << 20).div_ceil(packed.weight_bytes().max(1)).max(1);
+    let ps: Vec<PackedLinear> = std::iter::once(packed)
+        .chain((1..copies).map(|_| PackedLinear::pack_with(&w, None, n, k, precision)))
+        .collect();
     let mut out = vec![0f32; m * n];
     // Timed on a pool thread, as the model calls its products: called from outside a pool,
     // every product would also pay for handing itself to a worker and waking the caller.
@@ -348,8 +376,14 @@ fn packed_gflops(
         .num_threads(rayon::current_num_threads())
         .build()
         .ok()?;
-    let t = pool.install(|| time(budget, || p.forward(&x, m, &mut out)));
-    Some((2.0 * (m * k * n) as f64 / t / 1e9, p.kernel_name()))
+    let mut i = 0;
+    let t = pool.install(|| {
+        time(budget, || {
+            ps[i % ps.len()].forward(&x, m, &mut out);
+            i += 1;
+        })
+    });
+    Some((2.0 * (m * k * n) as f64 / t / 1e9, ps[0].kernel_name()))
 }
 
 /// How long an idle rayon worker takes to pick up work: after the pool has been idle for a
@@ -396,7 +430,7 @@ fn bench_wake() {
 }
 
 /// The packed kernels' rates on 2048^3 and on the step's skinny products.
-fn bench_kernels(budget: Duration) {
+fn bench_kernels(budget: Duration, only: &[(usize, usize, usize)]) {
     let mut kinds = vec![PackedPrecision::F32];
     for k in [Bf16Kernel::Amx, Bf16Kernel::Avx512] {
         if k.available() {
@@ -423,10 +457,17 @@ fn bench_kernels(budget: Duration) {
         (79, 192, 384),
         (79, 192, 1344),
     ];
+    let shapes: Vec<_> = if only.is_empty() {
+        shapes.to_vec()
+    } else {
+        only.to_vec()
+    };
     println!(
         "\n| packed kernel, GFLOP/s | {} |",
         shapes
+            .iter()
             .map(|(m, k, n)| format!("{m}x{k} @ {k}x{n}"))
+            .collect::<Vec<_>>()
             .join(" | ")
     );
     println!("|---|{}", "---:|".repeat(shapes.len()));
@@ -446,6 +487,12 @@ fn bench_kernels(budget: Duration) {
     }
 }
 
+/// `MxKxN` as `(m, k, n)`.
+fn parse_shape(s: &str) -> Option<(usize, usize, usize)> {
+    let mut it = s.split('x').map(|v| v.trim().parse().ok());
+    Some((it.next()??, it.next()??, it.next()??))
+}
+
 fn main() {
     let args: Vec<String> = std::env::args().skip(1).collect();
     if !args.iter().any(|a| a == "--system-malloc") {
@@ -459,6 +506,7 @@ fn main() {
     let mut steps_only = false;
     let mut kernels = false;
     let mut wake = false;
+    let mut shapes = Vec::new();
     let mut paths: Option<Vec<ComputePath>> = None;
     let mut it = args.iter();
     while let Some(a) = it.next() {
@@ -475,6 +523,17 @@ fn main() {
             "--cpu-clock" => CPU_CLOCK.store(true, std::sync::atomic::Ordering::Relaxed),
             "--kernels" => kernels = true,
             "--wake" => wake = true,
+            "--cold-weights" => {
+                let mb = it.next().and_then(|s| s.parse().ok()).unwrap_or(0);
+                COLD_WEIGHTS_MB.store(mb, std::sync::atomic::Ordering::Relaxed)
+            }
+            // `--shapes MxKxN,..`: the kernel table's shapes instead of its own list.
+            "--shapes" => {
+                shapes = it
+                    .next()
+                    .map(|s| s.split(',').filter_map(parse_shape).collect())
+                    .unwrap_or_default()
+            }
             "--paths" => {
                 let all = ComputePath::available();
                 paths = it.next().map(|s| {
@@ -492,12 +551,17 @@ fn main() {
         which = vec!["default".into(), "bert-base".into()];
     }
     let budget = Duration::from_secs_f64(seconds);
-    let (peak, bw) = if baseline {
+    let (peak, (bw1, bw_plain, bw)) = if baseline {
         (matmul_peak(budget), bandwidth(budget))
     } else {
-        (f64::NAN, f64::NAN)
+        (f64::NAN, (f64::NAN, f64::NAN, f64::NAN))
     };
-    println!("candle f32 matmul 2048^3: {peak:.1} GFLOP/s; memory read bandwidth (sum of 512 MiB): {bw:.1} GB/s");
+    println!(
+        "candle f32 matmul 2048^3: {peak:.1} GFLOP/s; memory read bandwidth (sum of 512 MiB): \
+         {bw1:.1} GB/s on one thread, {bw_plain:.1} on {threads} (4 KiB pages), {bw:.1} on {threads} \
+         in the weights' buffers (huge pages where enabled; the streaming figures below use this)",
+        threads = rayon::current_num_threads()
+    );
     if linear {
         println!("\n| dense layer | candle matmul | packed kernel |\n|---|---:|---:|");
         for &(m, k, n) in &[
@@ -511,7 +575,7 @@ fn main() {
         }
     }
     if kernels {
-        bench_kernels(budget);
+        bench_kernels(budget, &shapes);
     }
     if wake {
         bench_wake();

@@ -17,6 +17,7 @@ use rayon::prelude::*;
 
 mod amx;
 pub mod bf16;
+pub mod huge;
 
 pub use bf16::Bf16Kernel;
 
@@ -38,8 +39,8 @@ pub struct PackedLinear {
 /// products and sums stay f32).
 #[derive(Debug)]
 enum Panels {
-    F32(Vec<f32>),
-    F16(Vec<u16>),
+    F32(huge::WeightBuf<f32>),
+    F16(huge::WeightBuf<u16>),
     Bf16(bf16::Bf16Panels),
 }
 
@@ -115,13 +116,16 @@ impl PackedLinear {
             }
         }
         let panels = match precision {
-            PackedPrecision::F32 | PackedPrecision::Bf16(_) => Panels::F32(panels),
-            PackedPrecision::F16 => Panels::F16(
-                panels
+            PackedPrecision::F32 | PackedPrecision::Bf16(_) => {
+                Panels::F32(huge::WeightBuf::copy_of(&panels))
+            }
+            PackedPrecision::F16 => {
+                let half: Vec<u16> = panels
                     .into_iter()
                     .map(|v| half::f16::from_f32(v).to_bits())
-                    .collect(),
-            ),
+                    .collect();
+                Panels::F16(huge::WeightBuf::copy_of(&half))
+            }
         };
         PackedLinear {
             k,
@@ -139,6 +143,11 @@ impl PackedLinear {
     /// Output width.
     pub fn out_dim(&self) -> usize {
         self.n
+    }
+
+    /// Bytes of packed weights (what one product streams).
+    pub fn weight_bytes(&self) -> usize {
+        self.panels.bytes()
     }
 
     /// The kernel this layer runs: `amx-bf16`, `avx512-bf16`, `avx512-f32` or `avx512-f16w`

@@ -80,7 +80,7 @@ pub fn to_bf16_bits(v: f32) -> u16 {
 /// Packed bf16 weights of one layer.
 #[derive(Debug)]
 pub(crate) struct Bf16Panels {
-    pub data: Vec<u16>,
+    pub data: super::huge::WeightBuf<u16>,
     pub kpad: usize,
     pub kernel: Bf16Kernel,
 }
@@ -98,7 +98,11 @@ impl Bf16Panels {
                 data[base + (kk / 2) * 64 + kk % 2] = to_bf16_bits(*w);
             }
         }
-        Bf16Panels { data, kpad, kernel }
+        Bf16Panels {
+            data: super::huge::WeightBuf::copy_of(&data),
+            kpad,
+            kernel,
+        }
     }
 }
 
