@@ -304,14 +304,44 @@ impl Job<'_> {
     /// the bias and dropping padded rows and columns.
     ///
     /// # Safety
-    /// `out` must be valid for `m x n` floats and no other task may write this block.
+    /// `out` must be valid for `m x n` floats and no other task may write this block; the CPU
+    /// must have AVX-512F (every bf16 kernel needs it).
     pub unsafe fn store_block(&self, block: &[f32], m0: usize, rows: usize, p: usize) {
+        #[cfg(target_arch = "x86_64")]
+        // SAFETY: the caller's contract.
+        unsafe {
+            self.store_block_avx512(block, m0, rows, p)
+        }
+        #[cfg(not(target_arch = "x86_64"))]
+        {
+            let _ = (block, m0, rows, p);
+            unreachable!("bf16 panels are only built where a bf16 kernel is available")
+        }
+    }
+
+    /// [`Self::store_block`] in 16-lane masked AVX-512 (compiled for the baseline, the copy was
+    /// 4 lanes wide with a scalar remainder: about a fifth of the AMX kernel's time at 640 rows).
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn store_block_avx512(&self, block: &[f32], m0: usize, rows: usize, p: usize) {
+        use std::arch::x86_64::*;
         let cols = NR.min(self.n - p * NR);
-        let bias = &self.bias[p * NR..p * NR + cols];
-        for r in 0..rows.min(self.m.saturating_sub(m0)) {
+        let bias = self.bias.as_ptr().add(p * NR);
+        let mask = |from: usize| -> __mmask16 {
+            let w = cols.saturating_sub(from).min(16);
+            ((1u32 << w) - 1) as __mmask16
+        };
+        let (lo, hi) = (mask(0), mask(16));
+        let b0 = _mm512_maskz_loadu_ps(lo, bias);
+        let b1 = _mm512_maskz_loadu_ps(hi, bias.add(16));
+        let src = block.as_ptr();
+        for r in 0..rows.min(self.m.saturating_sub(m0)).min(block.len() / NR) {
             let dst = self.out.add((m0 + r) * self.n + p * NR);
-            for (j, b) in bias.iter().enumerate() {
-                *dst.add(j) = block[r * NR + j] + b;
+            let v0 = _mm512_add_ps(_mm512_loadu_ps(src.add(r * NR)), b0);
+            _mm512_mask_storeu_ps(dst, lo, v0);
+            if hi != 0 {
+                let v1 = _mm512_add_ps(_mm512_loadu_ps(src.add(r * NR + 16)), b1);
+                _mm512_mask_storeu_ps(dst.add(16), hi, v1);
             }
         }
     }
