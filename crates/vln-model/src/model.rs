@@ -407,6 +407,24 @@ impl GrvlnBert {
         mode: Mode,
     ) -> Result<Vec<Tensor>> {
         let (b, t) = ids.dims2()?;
+        self.hidden_states(
+            ids,
+            valid,
+            mode,
+            self.language_split(b, t, mode, ids.device()),
+        )
+    }
+
+    /// [`Self::language_hidden_states`] with the rows split at `split` (over two tasks), or
+    /// not.
+    fn hidden_states(
+        &self,
+        ids: &Tensor,
+        valid: Option<&Tensor>,
+        mode: Mode,
+        split: Option<usize>,
+    ) -> Result<Vec<Tensor>> {
+        let (b, t) = ids.dims2()?;
         let valid = match valid {
             Some(v) => v.to_dtype(DType::F32)?,
             None => Tensor::ones((b, t), DType::F32, ids.device())?,
@@ -416,7 +434,7 @@ impl GrvlnBert {
         let layers = self.layers();
         let mut out = Vec::with_capacity(layers.len() + 1);
         out.push(x.clone());
-        if let Some(split) = self.language_split(b, t, mode, ids.device()) {
+        if let Some(split) = split {
             out.extend(split_language_layers(layers, &x, &mask, split)?);
             return Ok(out);
         }
@@ -437,6 +455,20 @@ impl GrvlnBert {
         valid: Option<&Tensor>,
         mode: Mode,
     ) -> Result<LanguageBatch> {
+        self.encode_language_with(ids, valid, mode, true)
+    }
+
+    /// [`Self::encode_language`]; with `allow_split` false, a single instruction's pass never
+    /// splits its rows over two tasks (the same sums, so the same caches bit for bit). For a
+    /// pass that runs beside others, one per thread: there the halves would run one after the
+    /// other on one thread, each streaming every weight.
+    pub fn encode_language_with(
+        &self,
+        ids: &Tensor,
+        valid: Option<&Tensor>,
+        mode: Mode,
+        allow_split: bool,
+    ) -> Result<LanguageBatch> {
         let (b, t) = ids.dims2()?;
         if t < 2 {
             candle_core::bail!("language pass needs at least [CLS] and one token, got {t}");
@@ -444,22 +476,23 @@ impl GrvlnBert {
         // A split pass's halves and projections go to the other workers as soon as they are
         // queued, from the first layer on (started here, before the embeddings, so that a
         // sleeping worker has the most time to wake).
-        let _awake = self
+        let split = self
             .language_split(b, t, mode, ids.device())
-            .and_then(|_| KeepAwake::start());
+            .filter(|_| allow_split);
+        let _awake = split.and_then(|_| KeepAwake::start());
         let valid = match valid {
             Some(v) => v.to_dtype(DType::F32)?,
             None => Tensor::ones((b, t), DType::F32, ids.device())?,
         };
         let x = self
-            .language_hidden_states(ids, Some(&valid), mode)?
+            .hidden_states(ids, Some(&valid), mode, split)?
             .pop()
             .ok_or_else(|| candle_core::Error::Msg("model has no layers".into()))?;
         let cls = x.narrow(1, 0, 1)?.squeeze(1)?;
         let rows = x.narrow(1, 1, t - 1)?.contiguous()?;
         let valid_rows = valid.narrow(1, 1, t - 1)?.contiguous()?;
         // One instruction's projections go a layer per task, as its split pass did.
-        let parallel = self.language_split(b, t, mode, ids.device()).is_some();
+        let parallel = split.is_some();
         let (initial_state, kv) = match &self.backbone {
             // The non-insKV variant recomputes everything from X at each step: no cache.
             Backbone::Single { .. } if self.config.language_update => (cls, Vec::new()),

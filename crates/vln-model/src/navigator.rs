@@ -502,7 +502,7 @@ impl Navigator {
     pub fn encode_instruction(&self, token_ids: &[u32]) -> Result<InstructionCache> {
         on_compute_threads(self.language_work(token_ids.len()), || {
             self.check_token_ids(token_ids)?;
-            self.encode_one(token_ids)
+            self.encode_one(token_ids, true)
         })
     }
 
@@ -512,13 +512,17 @@ impl Navigator {
     /// give an error from the tensor code, never undefined behaviour.
     pub fn encode_instruction_prevalidated(&self, token_ids: &[u32]) -> Result<InstructionCache> {
         on_compute_threads(self.language_work(token_ids.len()), || {
-            self.encode_one(token_ids)
+            self.encode_one(token_ids, true)
         })
     }
 
-    fn encode_one(&self, token_ids: &[u32]) -> Result<InstructionCache> {
+    /// One instruction's pass; `split` allows it to split its rows over two threads (not when
+    /// it runs in a share beside other passes).
+    fn encode_one(&self, token_ids: &[u32], split: bool) -> Result<InstructionCache> {
         let ids = Tensor::from_slice(token_ids, (1, token_ids.len()), &self.device)?;
-        let language = self.model.encode_language(&ids, None, Mode::INFERENCE)?;
+        let language = self
+            .model
+            .encode_language_with(&ids, None, Mode::INFERENCE, split)?;
         self.cache(token_ids, language)
     }
 
@@ -541,15 +545,17 @@ impl Navigator {
         }
         match batch {
             [] => return Ok(Vec::new()),
-            [one] => return Ok(vec![self.encode_one(one)?]), // checked above
+            [one] => return Ok(vec![self.encode_one(one, true)?]), // checked above
             _ => {}
         }
         let threads = rayon::current_num_threads();
         if self.splits_encode_batch(threads) {
             // One share of the instructions per thread, each pass on its own: the threads meet
-            // once, and every cache is its single pass's, bit for bit.
+            // once, and every cache is its single pass's, bit for bit. A pass in a share does
+            // not split its rows: the other thread is busy with its own share, so the halves
+            // would run one after the other, each streaming every weight.
             return in_shares(batch, threads, |part| {
-                part.iter().map(|ids| self.encode_one(ids)).collect()
+                part.iter().map(|ids| self.encode_one(ids, false)).collect()
             });
         }
         let t = batch.iter().map(|ids| ids.len()).max().unwrap_or(0);
