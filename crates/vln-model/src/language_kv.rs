@@ -16,6 +16,7 @@ use candle_core::{Result, Tensor};
 use crate::bert::{BertLayer, LayerKv};
 use crate::heads::{head_block, HeadLayout};
 use crate::kernels::PackedPrecision;
+use crate::model::map_layers;
 use crate::nn::Linear;
 
 /// Where one layer's keys or values sit in the stacked outputs.
@@ -98,18 +99,7 @@ impl StackedKv {
     /// caches' layouts; `parallel`: the groups' products and the layers' re-layouts side by
     /// side on the rayon pool. `None` when `rows` is not a plain f32 CPU tensor.
     pub(crate) fn project(&self, rows: &Tensor, parallel: bool) -> Result<Option<Vec<LayerKv>>> {
-        use rayon::prelude::*;
-        let outputs: Vec<Tensor> = if parallel {
-            self.groups
-                .par_iter()
-                .map(|g| g.forward(rows))
-                .collect::<Result<_>>()?
-        } else {
-            self.groups
-                .iter()
-                .map(|g| g.forward(rows))
-                .collect::<Result<_>>()?
-        };
+        let outputs = map_layers(&self.groups, parallel, |g| g.forward(rows))?;
         let (heads, hd) = (self.heads, self.head_size);
         let layout = |[k, v]: &[Block; 2]| -> Result<Option<LayerKv>> {
             let keys_t = head_block(
@@ -124,11 +114,7 @@ impl StackedKv {
                 .zip(values)
                 .map(|(keys_t, values)| LayerKv { keys_t, values }))
         };
-        let laid: Vec<Option<LayerKv>> = if parallel {
-            self.blocks.par_iter().map(layout).collect::<Result<_>>()?
-        } else {
-            self.blocks.iter().map(layout).collect::<Result<_>>()?
-        };
+        let laid = map_layers(&self.blocks, parallel, layout)?;
         Ok(laid.into_iter().collect())
     }
 }

@@ -758,8 +758,8 @@ impl GrvlnBert {
 /// Shortest instruction (tokens) whose batch-1 language pass is split over two threads.
 pub const LANGUAGE_SPLIT_TOKENS: usize = 32;
 
-/// `f` of every layer, in order; on rayon's pool when `parallel`.
-fn map_layers<L: Sync, R: Send>(
+/// `f` of every item (layer, product), in order; on rayon's pool when `parallel`.
+pub(crate) fn map_layers<L: Sync, R: Send>(
     layers: &[L],
     parallel: bool,
     f: impl Fn(&L) -> Result<R> + Sync + Send,

@@ -405,6 +405,14 @@ mod tests {
         out
     }
 
+    /// The largest |a - b| over the pairs.
+    fn max_abs_diff(a: &[f32], b: &[f32]) -> f32 {
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0f32, f32::max)
+    }
+
     #[test]
     fn the_layer_norm_rows_match_a_naive_one_on_every_vector_unit_bit_for_bit() {
         // 37: two full lanes' chunks and a tail of 5; 192: the default model's width.
@@ -421,11 +429,7 @@ mod tests {
             let want = naive(&x, &r, &g, &b, h, 1e-12);
             let mut plain = x.clone();
             residual_layer_norm_rows(&mut plain, &r, &g, &b, 1e-12);
-            let worst = plain
-                .iter()
-                .zip(&want)
-                .map(|(a, c)| (a - c).abs())
-                .fold(0f32, f32::max);
+            let worst = max_abs_diff(&plain, &want);
             assert!(worst < 2e-5, "h {h}: {worst}");
             #[cfg(target_arch = "x86_64")]
             {
@@ -465,12 +469,7 @@ mod tests {
         let want = naive(&x, &r, &g, &b, h, 1e-12);
         let residual = Tensor::from_vec(r.clone(), (2, rows / 2, h), &dev).unwrap();
         let flat = |t: &Tensor| t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
-        let worst = |got: &[f32]| {
-            got.iter()
-                .zip(&want)
-                .map(|(a, c)| (a - c).abs())
-                .fold(0f32, f32::max)
-        };
+        let worst = |got: &[f32]| max_abs_diff(got, &want);
         // fused, in place
         let fresh = Tensor::from_vec(x.clone(), (2, rows / 2, h), &dev).unwrap();
         let fused = ln

@@ -3,8 +3,9 @@
 //! A product at few rows (a language pass or a batch-1 step of a large model) streams its
 //! weights from memory once, and at that point the read bandwidth bounds it. On 4 KiB pages the
 //! hardware prefetchers stop at every page boundary and every page costs a TLB entry; on 2 MiB
-//! pages a sequential read runs faster (on the development machine 11 -> 16 GB/s on one thread,
-//! 22 -> 29 GB/s on two; `crates/vln-model/README.md`, issue 14 seventh round). Buffers of at
+//! pages a sequential read runs faster (on the development machine, two threads: 18-25 GB/s on
+//! 4 KiB pages against 24-30 GB/s here, the baseline line of `cargo bench -p vln-model --bench
+//! throughput`; `crates/vln-model/README.md`, issue 14 seventh round). Buffers of at
 //! least [`HUGE_MIN_BYTES`] are aligned to 2 MiB and advised with `MADV_HUGEPAGE` before their
 //! first write, so the kernel backs them with huge pages when transparent huge pages are set to
 //! `always` or `madvise`; elsewhere (or when the kernel has none to give) they are ordinary
