@@ -475,6 +475,27 @@ mod avx512 {
         }
     }
 
+    /// Asks for (episode, head) `bh`'s language keys and values in L2 while this one computes:
+    /// rayon hands each thread a contiguous run of heads, so `bh` is usually this thread's next
+    /// task. Each block is contiguous but read in an order (keys column by column, 4-16 times
+    /// over) the hardware prefetchers do not run ahead of, and once the batch's caches outgrow
+    /// the caches every first read waits on memory.
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn prefetch_next_head(x: &CrossInputs<'_>, s: CrossShapes, bh: usize) {
+        if bh >= s.batch * s.heads {
+            return;
+        }
+        let view = HeadView::new(x, s, bh);
+        for block in [view.kt, view.vl] {
+            let p = block.as_ptr() as *const i8;
+            let bytes = std::mem::size_of_val(block);
+            for off in (0..bytes).step_by(64) {
+                _mm_prefetch::<_MM_HINT_T1>(p.add(off));
+            }
+        }
+    }
+
     /// `W` = head size / 16 (zmm registers per row of the context).
     #[target_feature(enable = "avx512f")]
     unsafe fn head_w<const W: usize, const RB: usize>(
@@ -486,6 +507,7 @@ mod avx512 {
         sc: *mut f32,
     ) {
         let view = HeadView::new(x, s, bh);
+        prefetch_next_head(x, s, bh + 1);
         // Only the output rows are queried; the own keys are all `no` rows.
         let (nq, nt, hd) = (s.outputs, s.language, s.head_size);
         let HeadView {
