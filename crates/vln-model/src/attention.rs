@@ -10,9 +10,88 @@
 //! Two implementations of one (episode, head): a plain one (the reference, and what runs without
 //! AVX-512) and an AVX-512 one that computes four query rows per pass over the keys/values, with
 //! a vectorised exp (Cephes' polynomial, about 1 ulp).
+//!
+//! The language caches are f32 or bf16 ([`CacheSlice`]). A bf16 cache is widened to f32 head by
+//! head in the thread's scratch (a shift, exact) before the same f32 arithmetic runs on it, so
+//! a bf16 cache gives the bits an f32 cache holding the same values gives: it halves the bytes
+//! a step reads from its caches, and the rounding happens once, where the cache is written.
 
 use candle_core::{CpuStorage, Layout, Result, Storage};
+use half::bf16;
 use rayon::prelude::*;
+
+/// One episode's cached language keys or values as the kernels read them: f32, or bf16 (read
+/// as the f32 of the same value).
+#[derive(Clone, Copy, Debug)]
+pub enum CacheSlice<'a> {
+    /// f32 elements.
+    F32(&'a [f32]),
+    /// bf16 elements.
+    Bf16(&'a [bf16]),
+}
+
+impl<'a> CacheSlice<'a> {
+    /// Elements.
+    pub fn len(&self) -> usize {
+        match self {
+            CacheSlice::F32(s) => s.len(),
+            CacheSlice::Bf16(s) => s.len(),
+        }
+    }
+
+    /// True when it holds no elements.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+
+    /// Elements `range` (which must lie inside it).
+    pub fn sub(&self, range: std::ops::Range<usize>) -> CacheSlice<'a> {
+        match self {
+            CacheSlice::F32(s) => CacheSlice::F32(&s[range]),
+            CacheSlice::Bf16(s) => CacheSlice::Bf16(&s[range]),
+        }
+    }
+
+    /// Start of the elements, and their bytes (for prefetching).
+    fn bytes(&self) -> (*const u8, usize) {
+        match self {
+            CacheSlice::F32(s) => (s.as_ptr().cast(), std::mem::size_of_val(*s)),
+            CacheSlice::Bf16(s) => (s.as_ptr().cast(), std::mem::size_of_val(*s)),
+        }
+    }
+
+    /// The elements as f32: borrowed, or widened into a new vector.
+    fn to_f32(self) -> std::borrow::Cow<'a, [f32]> {
+        match self {
+            CacheSlice::F32(s) => std::borrow::Cow::Borrowed(s),
+            CacheSlice::Bf16(s) => std::borrow::Cow::Owned(s.iter().map(|x| x.to_f32()).collect()),
+        }
+    }
+}
+
+impl<'a> From<&'a [f32]> for CacheSlice<'a> {
+    fn from(s: &'a [f32]) -> Self {
+        CacheSlice::F32(s)
+    }
+}
+
+impl<'a> From<&'a [bf16]> for CacheSlice<'a> {
+    fn from(s: &'a [bf16]) -> Self {
+        CacheSlice::Bf16(s)
+    }
+}
+
+/// The contiguous elements of a CPU tensor's storage that holds a language cache (f32 or bf16).
+pub fn cache_slice<'a>(storage: &'a Storage, layout: &Layout) -> Result<CacheSlice<'a>> {
+    let Some((a, b)) = layout.contiguous_offsets() else {
+        candle_core::bail!("fused attention: expected a contiguous language cache");
+    };
+    match storage {
+        Storage::Cpu(CpuStorage::F32(v)) => Ok(CacheSlice::F32(&v[a..b])),
+        Storage::Cpu(CpuStorage::BF16(v)) => Ok(CacheSlice::Bf16(&v[a..b])),
+        _ => candle_core::bail!("fused attention: expected an f32 or bf16 CPU language cache"),
+    }
+}
 
 /// Sizes of one fused attention call.
 #[derive(Clone, Copy, Debug)]
@@ -90,9 +169,9 @@ pub struct CrossInputs<'a> {
     /// are column blocks of one fused `[B, Q, 3H]` projection.
     pub own_stride: usize,
     /// Per episode, its cached language keys, transposed, `[heads, head_size, T_b]`.
-    pub keys_t: Vec<&'a [f32]>,
+    pub keys_t: Vec<CacheSlice<'a>>,
     /// Per episode, its cached language values `[heads, T_b, head_size]`.
-    pub values: Vec<&'a [f32]>,
+    pub values: Vec<CacheSlice<'a>>,
     /// Per episode, `T_b` (at most `CrossShapes::language`).
     pub language_len: Vec<usize>,
     /// Additive language mask `[B, T]` (`T = CrossShapes::language`).
@@ -225,9 +304,9 @@ struct HeadView<'a> {
     /// Width of a score row: language positions, then own keys.
     width: usize,
     /// Transposed language keys `[hd, T_b]` of this head.
-    kt: &'a [f32],
+    kt: CacheSlice<'a>,
     /// Language values `[T_b, hd]` of this head.
-    vl: &'a [f32],
+    vl: CacheSlice<'a>,
     /// Additive language mask `[T]` of this episode.
     lmask: &'a [f32],
     /// Additive own mask `[no]` of this episode.
@@ -246,8 +325,8 @@ impl<'a> HeadView<'a> {
             tb,
             no,
             width: nt + no,
-            kt: &x.keys_t[b][h * hd * tb..(h + 1) * hd * tb],
-            vl: &x.values[b][h * tb * hd..(h + 1) * tb * hd],
+            kt: x.keys_t[b].sub(h * hd * tb..(h + 1) * hd * tb),
+            vl: x.values[b].sub(h * tb * hd..(h + 1) * tb * hd),
             lmask: &x.language_mask[b * nt..(b + 1) * nt],
             omask: &x.own_mask[b * no..(b + 1) * no],
         }
@@ -289,6 +368,7 @@ unsafe fn head_plain(
         ..
     } = view;
     let row = |r: usize| view.row(x, s, r)..view.row(x, s, r) + hd;
+    let (kt, vl) = (kt.to_f32(), vl.to_f32());
     let mut scores = vec![0f32; width];
     let mut acc = vec![0f32; hd];
     for r in 0..nq {
@@ -341,7 +421,8 @@ unsafe fn head_plain(
 
 #[cfg(target_arch = "x86_64")]
 mod avx512 {
-    use super::{CrossInputs, CrossShapes, HeadView};
+    use super::{CacheSlice, CrossInputs, CrossShapes, HeadView};
+    use half::bf16;
     use std::arch::x86_64::*;
 
     thread_local! {
@@ -488,11 +569,40 @@ mod avx512 {
         }
         let view = HeadView::new(x, s, bh);
         for block in [view.kt, view.vl] {
-            let p = block.as_ptr() as *const i8;
-            let bytes = std::mem::size_of_val(block);
+            let (p, bytes) = block.bytes();
+            let p = p.cast::<i8>();
             for off in (0..bytes).step_by(64) {
                 _mm_prefetch::<_MM_HINT_T1>(p.add(off));
             }
+        }
+    }
+
+    /// The elements of `c` as f32: its own data, or widened into `room` (as long as a bf16 `c`).
+    #[inline]
+    #[target_feature(enable = "avx512f")]
+    unsafe fn as_f32_ptr(c: CacheSlice<'_>, room: &mut [f32]) -> *const f32 {
+        match c {
+            CacheSlice::F32(s) => s.as_ptr(),
+            CacheSlice::Bf16(s) => {
+                widen_bf16(s, room);
+                room.as_ptr()
+            }
+        }
+    }
+
+    /// `dst[i] = src[i]` as f32, 16 at a time: a bf16 is the top half of its f32.
+    #[target_feature(enable = "avx512f")]
+    pub(super) unsafe fn widen_bf16(src: &[bf16], dst: &mut [f32]) {
+        let n = src.len().min(dst.len());
+        let whole = n / 16 * 16;
+        let (s, d) = (src.as_ptr().cast::<__m256i>(), dst.as_mut_ptr());
+        for i in (0..whole).step_by(16) {
+            let h = _mm256_loadu_si256(s.byte_add(2 * i));
+            let w = _mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(h));
+            _mm512_storeu_ps(d.add(i), _mm512_castsi512_ps(w));
+        }
+        for i in whole..n {
+            dst[i] = src[i].to_f32();
         }
     }
 
@@ -517,17 +627,27 @@ mod avx512 {
             omask,
             ..
         } = view;
-        let (kt, vl, lmask) = (view.kt.as_ptr(), view.vl.as_ptr(), view.lmask.as_ptr());
+        let lmask = view.lmask.as_ptr();
         let row = |r: usize| view.row(x, s, r);
         let nq_pad = nq.div_ceil(RB) * RB;
         // This thread's scratch: scaled query rows (zero rows up to a whole pass), the own keys
-        // transposed `[hd, no]`, the scores / probabilities and the row sums' inverses.
+        // transposed `[hd, no]`, the scores / probabilities and the row sums' inverses, then
+        // room for this head's language keys and values widened to f32 where they are bf16.
         let mut scratch = SCRATCH.with(|c| c.take());
         let (q_len, ko_len, p_len) = (nq_pad * hd, hd * no, nq_pad * width);
-        scratch.resize(q_len + ko_len + p_len + nq_pad, 0.0);
+        let widened = |c: &CacheSlice<'_>| match c {
+            CacheSlice::F32(_) => 0,
+            CacheSlice::Bf16(b) => b.len(),
+        };
+        let (kw_len, vw_len) = (widened(&view.kt), widened(&view.vl));
+        scratch.resize(q_len + ko_len + p_len + nq_pad + kw_len + vw_len, 0.0);
         let (qs, rest) = scratch.split_at_mut(q_len);
         let (kto, rest) = rest.split_at_mut(ko_len);
-        let (p, inv) = rest.split_at_mut(p_len);
+        let (p, rest) = rest.split_at_mut(p_len);
+        let (inv, rest) = rest.split_at_mut(nq_pad);
+        let (kw, vw) = rest.split_at_mut(kw_len);
+        let kt = as_f32_ptr(view.kt, kw);
+        let vl = as_f32_ptr(view.vl, vw);
         let sv = _mm512_set1_ps(scale);
         for r in 0..nq_pad {
             for w in 0..W {
@@ -650,6 +770,7 @@ mod avx512 {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use half::bf16;
     use rand::{Rng, SeedableRng};
 
     struct Case {
@@ -722,8 +843,8 @@ mod tests {
             k: &c.k,
             v: &c.v,
             own_stride: c.s.heads * c.s.head_size,
-            keys_t: c.kt.iter().map(|x| &x[..]).collect(),
-            values: c.vl.iter().map(|x| &x[..]).collect(),
+            keys_t: c.kt.iter().map(|x| x[..].into()).collect(),
+            values: c.vl.iter().map(|x| x[..].into()).collect(),
             language_len: c.lens.clone(),
             language_mask: &c.lmask,
             own_mask: &c.omask,
@@ -900,6 +1021,73 @@ mod tests {
             x.own_stride = 3 * h_all;
             let got = cross_attention_with(&x, c.s, 0.2, kernel).expect("valid");
             assert_eq!(got, want, "{kernel:?}");
+        }
+    }
+
+    #[test]
+    fn bf16_caches_give_the_bits_of_f32_caches_of_the_same_values() {
+        // The kernels widen a bf16 cache exactly, so rounding the caches to bf16 and passing
+        // them as bf16 or as f32 must give the same outputs, bit for bit, in both kernels;
+        // and those outputs stay within bf16's rounding of the f32 caches' (against naive).
+        for (heads, hd, nq, lens, outputs) in [
+            (3, 32, 15, vec![80, 37, 61], 15),
+            (4, 64, 16, vec![80, 5], 1),
+            (2, 16, 5, vec![7, 20, 13], 5),
+            (2, 24, 3, vec![6, 9], 3),
+        ] {
+            let mut c = case(heads, hd, nq, &lens, 11);
+            c.s.outputs = outputs;
+            let round =
+                |v: &Vec<f32>| -> Vec<bf16> { v.iter().map(|&x| bf16::from_f32(x)).collect() };
+            let (kb, vb): (Vec<Vec<bf16>>, Vec<Vec<bf16>>) = (
+                c.kt.iter().map(round).collect(),
+                c.vl.iter().map(round).collect(),
+            );
+            let widen = |v: &Vec<bf16>| -> Vec<f32> { v.iter().map(|x| x.to_f32()).collect() };
+            let mut rounded = case(heads, hd, nq, &lens, 11);
+            rounded.s.outputs = outputs;
+            rounded.kt = kb.iter().map(widen).collect();
+            rounded.vl = vb.iter().map(widen).collect();
+            let mut as_bf16 = inputs(&c);
+            as_bf16.keys_t = kb.iter().map(|x| x[..].into()).collect();
+            as_bf16.values = vb.iter().map(|x| x[..].into()).collect();
+            let scale = 1.0 / (hd as f32).sqrt();
+            for kernel in [AttentionKernel::Plain, AttentionKernel::Avx512] {
+                let want = cross_attention_with(&inputs(&rounded), c.s, scale, kernel).expect("ok");
+                let got = cross_attention_with(&as_bf16, c.s, scale, kernel).expect("valid");
+                assert!(got == want, "{kernel:?} hd {hd}: bf16 cache differs");
+                let (full_ctx, exact_sc) = naive(&c, scale as f64);
+                let h_all = heads * hd;
+                let exact_ctx: Vec<f64> = (0..lens.len())
+                    .flat_map(|b| full_ctx[b * nq * h_all..][..outputs * h_all].to_vec())
+                    .collect();
+                let (ec, es) = (worst(&got.0, &exact_ctx), worst(&got.1, &exact_sc));
+                assert!(
+                    ec < 0.05 && es < 0.05,
+                    "{kernel:?} hd {hd}: ctx {ec}, scores {es}"
+                );
+            }
+        }
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[test]
+    fn widening_bf16_matches_the_scalar_conversion() {
+        if !std::arch::is_x86_feature_detected!("avx512f") {
+            eprintln!("skipped: no AVX-512F on this CPU");
+            return;
+        }
+        // Every bit pattern, in a length that leaves a remainder after the 16-wide loop.
+        let src: Vec<bf16> = (0..=u16::MAX).chain(0..7).map(bf16::from_bits).collect();
+        let mut dst = vec![0f32; src.len()];
+        // SAFETY: AVX-512F checked above.
+        unsafe { avx512::widen_bf16(&src, &mut dst) };
+        for (a, b) in src.iter().zip(&dst) {
+            if a.is_nan() {
+                assert!(b.is_nan(), "{:#06x}", a.to_bits());
+            } else {
+                assert_eq!(a.to_f32().to_bits(), b.to_bits(), "{:#06x}", a.to_bits());
+            }
         }
     }
 

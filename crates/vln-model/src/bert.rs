@@ -339,8 +339,12 @@ impl BertLayer {
         let k = self.split_heads(&self.key.forward(hidden)?)?;
         let v = self.split_heads(&self.value.forward(hidden)?)?;
         let scale = self.scale();
-        let scores_language =
-            (q.matmul(&language.keys_t)? * scale)?.broadcast_add(language_mask)?;
+        // A packed bf16 model's caches are bf16; this path computes in the queries' dtype.
+        let (keys_t, values) = (
+            language.keys_t.to_dtype(q.dtype())?,
+            language.values.to_dtype(q.dtype())?,
+        );
+        let scores_language = (q.matmul(&keys_t)? * scale)?.broadcast_add(language_mask)?;
         let scores_own = (q.matmul(&k.t()?)? * scale)?.broadcast_add(own_mask)?;
         let t_lang = scores_language.dim(D::Minus1)?;
         let q_rows = scores_own.dim(D::Minus1)?;
@@ -349,7 +353,7 @@ impl BertLayer {
         let probs = dropout(&probs, self.attention_dropout, mode)?;
         let p_lang = probs.narrow(3, 0, t_lang)?.contiguous()?;
         let p_own = probs.narrow(3, t_lang, q_rows)?.contiguous()?;
-        let context = (p_lang.matmul(&language.values)? + p_own.matmul(&v)?)?;
+        let context = (p_lang.matmul(&values)? + p_own.matmul(&v)?)?;
         let context = self.merge_heads(&context)?;
         let hidden = self.finish(&context, hidden, mode)?;
         Ok(CrossLayerOutput {
@@ -644,7 +648,11 @@ pub fn split_language_layers(
 }
 
 /// Per episode: transposed language keys, values, language length.
-pub(crate) type EpisodeSlices<'a> = (Vec<&'a [f32]>, Vec<&'a [f32]>, Vec<usize>);
+pub(crate) type EpisodeSlices<'a> = (
+    Vec<crate::attention::CacheSlice<'a>>,
+    Vec<crate::attention::CacheSlice<'a>>,
+    Vec<usize>,
+);
 
 /// Per episode, its transposed language keys and values as slices of the caches `kts` (whose
 /// storages `kt_guards` / `vl_guards` hold, each cache `[b_i, heads, head_size, T_i]`), and
@@ -658,18 +666,18 @@ pub(crate) fn episode_slices<'a, G>(
 where
     G: std::ops::Deref<Target = candle_core::Storage>,
 {
-    use crate::attention::f32_slice;
+    use crate::attention::cache_slice;
     let (mut keys_t, mut values, mut lens) = (Vec::new(), Vec::new(), Vec::new());
     for ((kt, (gkt, lkt)), (gvl, lvl)) in kts.iter().zip(kt_guards).zip(vl_guards) {
         let (bi, _, _, ti) = kt.dims4()?;
-        let (ks, vs) = (f32_slice(gkt, lkt)?, f32_slice(gvl, lvl)?);
+        let (ks, vs) = (cache_slice(gkt, lkt)?, cache_slice(gvl, lvl)?);
         let per = h_all * ti;
         if ks.len() != bi * per || vs.len() != bi * per {
             candle_core::bail!("step: a language cache does not match the model's shape");
         }
         for i in 0..bi {
-            keys_t.push(&ks[i * per..(i + 1) * per]);
-            values.push(&vs[i * per..(i + 1) * per]);
+            keys_t.push(ks.sub(i * per..(i + 1) * per));
+            values.push(vs.sub(i * per..(i + 1) * per));
             lens.push(ti);
         }
     }
@@ -769,8 +777,8 @@ pub(crate) fn self_attention_rows(
             k: &[],
             v: &[],
             own_stride: h3,
-            keys_t: (0..b).map(|i| &ks[i * per..(i + 1) * per]).collect(),
-            values: (0..b).map(|i| &vs[i * per..(i + 1) * per]).collect(),
+            keys_t: (0..b).map(|i| ks[i * per..(i + 1) * per].into()).collect(),
+            values: (0..b).map(|i| vs[i * per..(i + 1) * per].into()).collect(),
             language_len: vec![t; b],
             language_mask: f32_slice(&gm, lm)?,
             own_mask: &[],

@@ -150,6 +150,11 @@ impl PackedLinear {
         self.panels.bytes()
     }
 
+    /// True when it runs a bf16 kernel (inputs and weights rounded to bf16).
+    pub fn is_bf16(&self) -> bool {
+        matches!(self.panels, Panels::Bf16(_))
+    }
+
     /// The kernel this layer runs: `amx-bf16`, `avx512-bf16`, `avx512-f32` or `avx512-f16w`
     /// (f16 weights, f32 arithmetic).
     pub fn kernel_name(&self) -> &'static str {

@@ -10,11 +10,17 @@
 //! each column over k in an order that does not depend on the other columns), so the caches are
 //! the per-layer ones bit for bit (`tests/stacked_kv.rs`). It replaces the layers' own fused
 //! key/value copies, so the packed weights take no more memory than before.
+//!
+//! A block whose product is packed bf16 is cached in bf16 (rounded to nearest even as it is
+//! laid out): each step reads every cache of every episode, so at batch 32 in bert-base the
+//! caches are as many bytes as the weights (189 MB in f32). The attention kernels widen them
+//! exactly and keep f32 arithmetic. The last layer's keys stay f32 with its f32 key product
+//! (its scores form the new state), and `VLN_MODEL_F32_LANGUAGE_CACHES=1` keeps every cache f32.
 
-use candle_core::{Result, Tensor};
+use candle_core::{DType, Result, Tensor};
 
 use crate::bert::{BertLayer, LayerKv};
-use crate::heads::{head_block, HeadLayout};
+use crate::heads::{head_block_as, HeadLayout};
 use crate::kernels::PackedPrecision;
 use crate::model::map_layers;
 use crate::nn::Linear;
@@ -26,11 +32,24 @@ struct Block {
     offset: usize,
 }
 
+/// The cache dtype of a stacked product: bf16 where it runs on a bf16 kernel, unless
+/// `VLN_MODEL_F32_LANGUAGE_CACHES` is set (to anything but `0`); f32 otherwise.
+fn cache_dtype(product: &Linear) -> DType {
+    let f32_only = std::env::var("VLN_MODEL_F32_LANGUAGE_CACHES").is_ok_and(|v| v != "0");
+    if product.computes_in_bf16() && !f32_only {
+        DType::BF16
+    } else {
+        DType::F32
+    }
+}
+
 /// Every step layer's key and value projections, stacked per weight precision.
 #[derive(Clone, Debug)]
 pub(crate) struct StackedKv {
     /// One packed product per precision, its columns the blocks that have that precision.
     groups: Vec<Linear>,
+    /// Per group, the dtype its blocks are cached in.
+    dtypes: Vec<DType>,
     /// Per layer: its keys' block and its values' block.
     blocks: Vec<[Block; 2]>,
     heads: usize,
@@ -88,6 +107,7 @@ impl StackedKv {
             packed.push(stacked);
         }
         Ok(Some(Self {
+            dtypes: packed.iter().map(cache_dtype).collect(),
             groups: packed,
             blocks,
             heads,
@@ -102,14 +122,22 @@ impl StackedKv {
         let outputs = map_layers(&self.groups, parallel, |g| g.forward(rows))?;
         let (heads, hd) = (self.heads, self.head_size);
         let layout = |[k, v]: &[Block; 2]| -> Result<Option<LayerKv>> {
-            let keys_t = head_block(
+            let keys_t = head_block_as(
                 &outputs[k.group],
                 k.offset,
                 heads,
                 hd,
                 HeadLayout::Transposed,
+                self.dtypes[k.group],
             )?;
-            let values = head_block(&outputs[v.group], v.offset, heads, hd, HeadLayout::Rows)?;
+            let values = head_block_as(
+                &outputs[v.group],
+                v.offset,
+                heads,
+                hd,
+                HeadLayout::Rows,
+                self.dtypes[v.group],
+            )?;
             Ok(keys_t
                 .zip(values)
                 .map(|(keys_t, values)| LayerKv { keys_t, values }))

@@ -139,6 +139,11 @@ impl Linear {
         self.packed.is_some()
     }
 
+    /// True when it is packed for a bf16 kernel (inputs and weights rounded to bf16).
+    pub fn computes_in_bf16(&self) -> bool {
+        self.packed.as_ref().is_some_and(|p| p.is_bf16())
+    }
+
     /// The `[out, in]` weight.
     pub fn weight(&self) -> &Tensor {
         &self.weight

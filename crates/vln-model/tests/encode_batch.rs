@@ -10,7 +10,8 @@ use rand::{Rng, SeedableRng};
 use vln_model::{ModelConfig, ModelError, StateUpdate, StepInput};
 
 fn flat(t: &candle_core::Tensor) -> Vec<f32> {
-    t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+    let t = t.flatten_all().unwrap().to_dtype(candle_core::DType::F32);
+    t.unwrap().to_vec1::<f32>().unwrap()
 }
 
 /// The floats of the storage behind a tensor (all of it, also for a view).
@@ -18,7 +19,8 @@ fn storage_len(t: &candle_core::Tensor) -> usize {
     let (storage, _) = t.storage_and_layout();
     match &*storage {
         candle_core::Storage::Cpu(candle_core::CpuStorage::F32(v)) => v.len(),
-        _ => panic!("expected an f32 CPU tensor"),
+        candle_core::Storage::Cpu(candle_core::CpuStorage::BF16(v)) => v.len(),
+        _ => panic!("expected an f32 or bf16 CPU tensor"),
     }
 }
 

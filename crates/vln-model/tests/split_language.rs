@@ -18,10 +18,11 @@ fn same(packed: bool, a: &Tensor, b: &Tensor, what: &str) {
     if packed {
         assert!(bits(a) == bits(b), "{what} differs");
     } else {
-        let (a, b) = (
-            a.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-            b.flatten_all().unwrap().to_vec1::<f32>().unwrap(),
-        );
+        let f = |t: &Tensor| {
+            let t = t.flatten_all().unwrap().to_dtype(candle_core::DType::F32);
+            t.unwrap().to_vec1::<f32>().unwrap()
+        };
+        let (a, b) = (f(a), f(b));
         let d = a
             .iter()
             .zip(&b)

@@ -43,13 +43,26 @@ fn stacked_caches_equal_each_layers_own_projection_bit_for_bit() {
             let rows = x.narrow(1, 1, tokens - 1).unwrap().contiguous().unwrap();
             assert_eq!(bits(&rows), bits(&cache.language().rows), "{path}: rows");
             assert_eq!(got.len(), model.layers().len());
+            let bf16_path = matches!(path, ComputePath::AmxBf16 | ComputePath::Avx512Bf16);
+            let last = model.layers().len() - 1;
             for (l, (layer, kv)) in model.layers().iter().zip(got).enumerate() {
                 let want = layer.project_kv(&rows).unwrap();
                 let what = format!("{path}, {threads} thread(s), {tokens} tokens, layer {l}");
                 assert_eq!(kv.keys_t.dims(), want.keys_t.dims(), "{what}");
-                assert_eq!(kv.keys_t.dtype(), DType::F32);
-                assert!(bits(&kv.keys_t) == bits(&want.keys_t), "{what}: keys");
-                assert!(bits(&kv.values) == bits(&want.values), "{what}: values");
+                // bf16 products are cached in bf16, rounded once (the last layer's keys come
+                // from its f32 key product and stay f32); f32 products in f32.
+                let key_dtype = if bf16_path && l != last {
+                    DType::BF16
+                } else {
+                    DType::F32
+                };
+                let value_dtype = if bf16_path { DType::BF16 } else { DType::F32 };
+                assert_eq!(kv.keys_t.dtype(), key_dtype, "{what}");
+                assert_eq!(kv.values.dtype(), value_dtype, "{what}");
+                let want_k = want.keys_t.to_dtype(key_dtype).unwrap();
+                let want_v = want.values.to_dtype(value_dtype).unwrap();
+                assert!(bits(&kv.keys_t) == bits(&want_k), "{what}: keys");
+                assert!(bits(&kv.values) == bits(&want_v), "{what}: values");
             }
         }
         // A batch of instructions takes the same stacked product per instruction.

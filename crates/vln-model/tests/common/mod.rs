@@ -108,9 +108,12 @@ pub fn instruction(n: usize) -> Vec<u32> {
     ids
 }
 
-/// The bits of every value of an f32 tensor (for bit-for-bit comparisons).
+/// The bits of every value of an f32 tensor, or of a bf16 tensor's values widened to f32
+/// (exact), for bit-for-bit comparisons.
 pub fn bits(t: &Tensor) -> Vec<u32> {
     t.flatten_all()
+        .unwrap()
+        .to_dtype(candle_core::DType::F32)
         .unwrap()
         .to_vec1::<f32>()
         .unwrap()
