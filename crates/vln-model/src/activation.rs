@@ -87,6 +87,18 @@ unsafe fn gelu_chunk_in_place_avx2(x: &mut [f32]) {
     gelu_chunk_in_place(x)
 }
 
+/// GELU of a few values in place on the calling thread, in AVX-512: a product's epilogue on
+/// the row it just stored (`kernels::Epilogue::BiasGelu`), the same bits as [`gelu_slice`].
+///
+/// # Safety
+/// The CPU must have AVX-512F.
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f")]
+pub(crate) unsafe fn gelu_row_in_place_avx512(x: &mut [f32]) {
+    gelu_chunk_in_place(x)
+}
+
 /// [`gelu_slice`] over `x` itself: no output buffer to allocate, zero and fill.
 pub fn gelu_slice_in_place(x: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]

@@ -240,12 +240,10 @@ impl BertLayer {
         let a = self.attention_output.forward(context)?;
         let a = dropout(&a, self.hidden_dropout, mode)?;
         let a = self.attention_norm.forward_residual(a, residual, mode)?;
-        let i = self.intermediate.forward(&a)?;
         let i = if mode.differentiable {
-            i.gelu_erf()?
+            self.intermediate.forward(&a)?.gelu_erf()?
         } else {
-            // `i` is this product's own output: overwritten in place.
-            crate::activation::gelu_erf_fresh(i)?
+            self.intermediate.forward_gelu(&a)?
         };
         let o = self.output.forward(&i)?;
         let o = dropout(&o, self.hidden_dropout, mode)?;

@@ -167,21 +167,26 @@ impl PackedLinear {
 
     /// `out[m, n] = x[m, k] W^T + b`; `x` row-major `[m, k]`, `out` `[m, n]`.
     pub fn forward(&self, x: &[f32], m: usize, out: &mut [f32]) {
-        assert_eq!(out.len(), m * self.n, "packed linear: output size");
-        // SAFETY: `out` is valid for `m * n` floats (checked above).
-        unsafe { self.forward_raw(x, m, out.as_mut_ptr()) }
+        self.forward_with(x, m, out, Epilogue::Bias)
     }
 
-    /// Like [`Self::forward`] into a new vector, without zero-filling it first (every element
-    /// is written by the kernels before the vector is returned).
-    pub fn forward_vec(&self, x: &[f32], m: usize) -> Vec<f32> {
+    /// [`Self::forward`] with a chosen epilogue.
+    pub fn forward_with(&self, x: &[f32], m: usize, out: &mut [f32], epilogue: Epilogue) {
+        assert_eq!(out.len(), m * self.n, "packed linear: output size");
+        // SAFETY: `out` is valid for `m * n` floats (checked above).
+        unsafe { self.forward_raw(x, m, out.as_mut_ptr(), epilogue) }
+    }
+
+    /// Like [`Self::forward_with`] into a new vector, without zero-filling it first (every
+    /// element is written by the kernels before the vector is returned).
+    pub fn forward_vec(&self, x: &[f32], m: usize, epilogue: Epilogue) -> Vec<f32> {
         let len = m * self.n;
         let mut out = Vec::<f32>::with_capacity(len);
         // SAFETY: the capacity holds `len` floats; `forward_raw` writes every one of them
         // (each (row, column) of the output belongs to exactly one stored tile), and only then
         // is the length set.
         unsafe {
-            self.forward_raw(x, m, out.as_mut_ptr());
+            self.forward_raw(x, m, out.as_mut_ptr(), epilogue);
             out.set_len(len);
         }
         out
@@ -190,10 +195,10 @@ impl PackedLinear {
     /// # Safety
     /// `out` must be valid for writing `m * n` floats, which the call writes all of and never
     /// reads.
-    unsafe fn forward_raw(&self, x: &[f32], m: usize, out: *mut f32) {
+    unsafe fn forward_raw(&self, x: &[f32], m: usize, out: *mut f32, epilogue: Epilogue) {
         assert_eq!(x.len(), m * self.k, "packed linear: input size");
         if let Panels::Bf16(p) = &self.panels {
-            return bf16::forward(p, &self.bias, x, m, self.k, self.n, out);
+            return bf16::forward(p, &self.bias, x, (m, self.k, self.n), out, epilogue);
         }
         let panels_n = self.n.div_ceil(NR);
         let threads = rayon::current_num_threads().max(1);
@@ -227,12 +232,31 @@ impl PackedLinear {
                             let xs = &x[m0 * self.k..(m0 + rows) * self.k];
                             let o = out_ptr.0.add(m0 * self.n + p * NR);
                             run(xs, self.k, rows, panel, bias, o, self.n, cols);
+                            if epilogue == Epilogue::BiasGelu {
+                                for r in 0..rows {
+                                    let row =
+                                        std::slice::from_raw_parts_mut(o.add(r * self.n), cols);
+                                    crate::activation::gelu_row_in_place_avx512(row);
+                                }
+                            }
                         }
                         m0 += rows;
                     }
                 }
             });
     }
+}
+
+/// What a packed product does to its sums as it stores them.
+#[derive(Clone, Copy, Debug, Default, PartialEq, Eq)]
+pub enum Epilogue {
+    /// `+ bias`.
+    #[default]
+    Bias,
+    /// `gelu(+ bias)` (exact-erf GELU, `activation::gelu`): applied to each stored row while it
+    /// is still in L1, instead of a separate pass over the whole output (BERT's intermediate
+    /// product); the same bits as the product followed by `activation::gelu_slice`.
+    BiasGelu,
 }
 
 /// The f32 micro-kernel's signature, for f32 (`kernel::<false>`) or f16 (`kernel::<true>`)
@@ -351,9 +375,9 @@ unsafe fn kernel<const HALF: bool>(
     unreachable!("PackedLinear is only used where PackedLinear::supported() is true")
 }
 
-/// [`PackedLinear`] as a candle op (no backward: inference only). Input `[.., k]` contiguous;
-/// output `[.., n]`.
-pub struct PackedMatmul<'a>(pub &'a PackedLinear);
+/// [`PackedLinear`] and its epilogue as a candle op (no backward: inference only). Input
+/// `[.., k]` contiguous; output `[.., n]`.
+pub struct PackedMatmul<'a>(pub &'a PackedLinear, pub Epilogue);
 
 impl CustomOp1 for PackedMatmul<'_> {
     fn name(&self) -> &'static str {
@@ -375,7 +399,7 @@ impl CustomOp1 for PackedMatmul<'_> {
             Some((a, b)) => &x[a..b],
             None => candle_core::bail!("packed linear: expected a contiguous input"),
         };
-        let out = self.0.forward_vec(xs, m);
+        let out = self.0.forward_vec(xs, m, self.1);
         let mut out_dims = dims.to_vec();
         let last = out_dims.len() - 1;
         out_dims[last] = self.0.n;

@@ -149,13 +149,33 @@ impl Linear {
         &self.weight
     }
 
+    /// No-grad inference: `gelu_erf(self.forward(x))`, the GELU fused into the packed
+    /// product's epilogue when the layer is packed (the same bits either way).
+    pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
+        if let Some(p) = &self.packed {
+            if x.dtype() == candle_core::DType::F32 {
+                return x
+                    .contiguous()?
+                    .apply_op1_no_bwd(&crate::kernels::PackedMatmul(
+                        p,
+                        crate::kernels::Epilogue::BiasGelu,
+                    ));
+            }
+        }
+        // The product's own output: overwritten in place.
+        crate::activation::gelu_erf_fresh(self.forward(x)?)
+    }
+
     /// Applies the layer over the last dimension.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
         if let Some(p) = &self.packed {
             if x.dtype() == candle_core::DType::F32 {
                 return x
                     .contiguous()?
-                    .apply_op1_no_bwd(&crate::kernels::PackedMatmul(p));
+                    .apply_op1_no_bwd(&crate::kernels::PackedMatmul(
+                        p,
+                        crate::kernels::Epilogue::Bias,
+                    ));
             }
         }
         let dims = x.dims().to_vec();

@@ -254,12 +254,10 @@ impl FeedForward {
 
     /// `[.., H]` -> `[.., H]`.
     pub fn forward(&self, x: &Tensor, mode: Mode) -> Result<Tensor> {
-        let i = self.intermediate.forward(x)?;
         let i = if mode.differentiable {
-            i.gelu_erf()?
+            self.intermediate.forward(x)?.gelu_erf()?
         } else {
-            // `i` is this product's own output: overwritten in place.
-            crate::activation::gelu_erf_fresh(i)?
+            self.intermediate.forward_gelu(x)?
         };
         let o = self.output.forward(&i)?;
         let o = dropout(&o, self.dropout, mode)?;

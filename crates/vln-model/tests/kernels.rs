@@ -3,7 +3,7 @@
 //! f32-accumulate reference.
 
 use rand::SeedableRng;
-use vln_model::kernels::{Bf16Kernel, PackedLinear, PackedPrecision};
+use vln_model::kernels::{Bf16Kernel, Epilogue, PackedLinear, PackedPrecision};
 
 #[test]
 fn packed_linear_matches_naive_product() {
@@ -240,6 +240,55 @@ fn bf16_padding_is_zero_even_after_a_product_that_left_infinities_behind() {
                     bf16_bound_holds(got, &x[r * k..(r + 1) * k], &w[c * k..(c + 1) * k], b[c]);
                 assert!(ok, "{kernel:?} [{r}][{c}]: {got}, error {err}");
             }
+        }
+    }
+}
+
+#[test]
+fn the_gelu_epilogue_equals_the_product_then_gelu_bit_for_bit() {
+    if !PackedLinear::supported() {
+        eprintln!("SKIPPED: no AVX-512 on this CPU");
+        return;
+    }
+    let mut precisions = vec![PackedPrecision::F32, PackedPrecision::F16];
+    precisions.extend(bf16_kernels().into_iter().map(PackedPrecision::Bf16));
+    // Partial row tiles and column panels; the last two take row chunks (small weights, many
+    // rows) on the f32 kernel and several row chunks on the bf16 ones.
+    for &(m, k, n) in &[
+        (1, 7, 5),
+        (13, 19, 45),
+        (17, 64, 96),
+        (300, 90, 40),
+        (600, 50, 200),
+    ] {
+        let w: Vec<f32> = (0..n * k)
+            .map(|i| ((i * 31 % 97) as f32 - 48.0) / 9.0)
+            .collect();
+        let b: Vec<f32> = (0..n).map(|i| i as f32 * 0.05 - 1.0).collect();
+        let x: Vec<f32> = (0..m * k)
+            .map(|i| ((i * 17 % 89) as f32 - 44.0) / 30.0)
+            .collect();
+        for &precision in &precisions {
+            let p = PackedLinear::pack_with(&w, Some(&b), n, k, precision);
+            let mut want = vec![f32::NAN; m * n];
+            p.forward(&x, m, &mut want);
+            // Sums well past GELU's clamp at |x / sqrt 2| = 4, on both sides.
+            let (lo, hi) = want
+                .iter()
+                .fold((0f32, 0f32), |(a, b), &v| (a.min(v), b.max(v)));
+            assert!(lo < -6.0 && hi > 6.0, "({m},{k},{n}): sums in {lo}..{hi}");
+            vln_model::activation::gelu_slice_in_place(&mut want);
+            let mut got = vec![f32::NAN; m * n];
+            p.forward_with(&x, m, &mut got, Epilogue::BiasGelu);
+            let same = got
+                .iter()
+                .zip(&want)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            assert!(
+                same,
+                "({m},{k},{n}) {}: fused GELU differs",
+                p.kernel_name()
+            );
         }
     }
 }

@@ -226,10 +226,9 @@ pub(crate) unsafe fn forward(
     p: &Bf16Panels,
     bias: &[f32],
     x: &[f32],
-    m: usize,
-    k: usize,
-    n: usize,
+    (m, k, n): (usize, usize, usize),
     out: *mut f32,
+    epilogue: super::Epilogue,
 ) {
     #[cfg(target_arch = "x86_64")]
     {
@@ -266,6 +265,7 @@ pub(crate) unsafe fn forward(
                     data: &p.data,
                     bias,
                     out: out_ptr.0,
+                    gelu: epilogue == super::Epilogue::BiasGelu,
                 };
                 // SAFETY: the kernel is available (checked when packing); tasks write disjoint
                 // (row chunk, panel chunk) blocks of `out`, which outlives the loop.
@@ -279,7 +279,7 @@ pub(crate) unsafe fn forward(
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
-        let _ = (p, bias, x, m, k, n, out);
+        let _ = (p, bias, x, m, k, n, out, epilogue);
         unreachable!("bf16 panels are only built where a bf16 kernel is available")
     }
 }
@@ -297,11 +297,13 @@ pub(crate) struct Job<'a> {
     /// Bias padded to whole panels.
     pub bias: &'a [f32],
     pub out: *mut f32,
+    /// GELU each stored row (`Epilogue::BiasGelu`).
+    pub gelu: bool,
 }
 
 impl Job<'_> {
     /// Writes a `rows x 32` f32 block (`block` row stride 32) at row `m0` of panel `p`, adding
-    /// the bias and dropping padded rows and columns.
+    /// the bias (then GELU with `gelu`) and dropping padded rows and columns.
     ///
     /// # Safety
     /// `out` must be valid for `m x n` floats and no other task may write this block; the CPU
@@ -342,6 +344,10 @@ impl Job<'_> {
             if hi != 0 {
                 let v1 = _mm512_add_ps(_mm512_loadu_ps(src.add(r * NR + 16)), b1);
                 _mm512_mask_storeu_ps(dst.add(16), hi, v1);
+            }
+            if self.gelu {
+                let row = std::slice::from_raw_parts_mut(dst, cols);
+                crate::activation::gelu_row_in_place_avx512(row);
             }
         }
     }
