@@ -67,6 +67,13 @@ pub enum PackedPrecision {
     /// not available, packing falls back to the next one (AMX -> AVX512-BF16 -> f32); see
     /// [`PackedLinear::kernel_name`].
     Bf16(Bf16Kernel),
+    /// Weights and activations each split in two bf16 parts (`hi = bf16(v)`, `lo = bf16(v -
+    /// hi)`) and three bf16 products summed in f32 (`hi·hi + lo·hi + hi·lo`) on the given
+    /// kernel: within about 2^-16 of f32 per term, exact for f16 weights and f16 inputs up to
+    /// the `lo·lo` term, at a third of the bf16 kernel's rate (several times the f32 kernel's
+    /// on AMX). For the products whose rounding would move the logits. Without a bf16 kernel it
+    /// packs f32.
+    Bf16x3(Bf16Kernel),
 }
 
 impl PackedLinear {
@@ -94,12 +101,17 @@ impl PackedLinear {
         if let Some(bias) = bias {
             b[..n].copy_from_slice(bias);
         }
-        if let PackedPrecision::Bf16(kernel) = precision {
+        if let PackedPrecision::Bf16(kernel) | PackedPrecision::Bf16x3(kernel) = precision {
             if let Some(kernel) = kernel.or_fallback() {
+                let panels = if matches!(precision, PackedPrecision::Bf16x3(_)) {
+                    bf16::Bf16Panels::pack_split(weight, n, k, kernel)
+                } else {
+                    bf16::Bf16Panels::pack(weight, n, k, kernel)
+                };
                 return PackedLinear {
                     k,
                     n,
-                    panels: Panels::Bf16(bf16::Bf16Panels::pack(weight, n, k, kernel)),
+                    panels: Panels::Bf16(panels),
                     bias: b,
                 };
             }
@@ -116,7 +128,7 @@ impl PackedLinear {
             }
         }
         let panels = match precision {
-            PackedPrecision::F32 | PackedPrecision::Bf16(_) => {
+            PackedPrecision::F32 | PackedPrecision::Bf16(_) | PackedPrecision::Bf16x3(_) => {
                 Panels::F32(huge::WeightBuf::copy_of(&panels))
             }
             PackedPrecision::F16 => {
@@ -150,18 +162,23 @@ impl PackedLinear {
         self.panels.bytes()
     }
 
-    /// True when it runs a bf16 kernel (inputs and weights rounded to bf16).
+    /// True when it runs a bf16 kernel on inputs and weights rounded to bf16 (not split).
     pub fn is_bf16(&self) -> bool {
-        matches!(self.panels, Panels::Bf16(_))
+        matches!(&self.panels, Panels::Bf16(p) if !p.split)
     }
 
     /// The kernel this layer runs: `amx-bf16`, `avx512-bf16`, `avx512-f32` or `avx512-f16w`
-    /// (f16 weights, f32 arithmetic).
+    /// (f16 weights, f32 arithmetic); split bf16 (`PackedPrecision::Bf16x3`): `amx-bf16x3`,
+    /// `avx512-bf16x3`.
     pub fn kernel_name(&self) -> &'static str {
         match &self.panels {
             Panels::F32(_) => "avx512-f32",
             Panels::F16(_) => "avx512-f16w",
-            Panels::Bf16(p) => p.kernel.name(),
+            Panels::Bf16(p) => match (p.kernel, p.split) {
+                (Bf16Kernel::Amx, true) => "amx-bf16x3",
+                (Bf16Kernel::Avx512, true) => "avx512-bf16x3",
+                (kernel, false) => kernel.name(),
+            },
         }
     }
 

@@ -284,19 +284,16 @@ impl GrvlnBert {
     /// see later weight updates: call this only for no-grad inference ([`crate::Navigator`]
     /// does).
     ///
-    /// With bf16 packing, the last step layer's query and key projections stay f32: the action
-    /// logits are that layer's attention scores (and the language attention that forms the new
-    /// state is the two-stream layer's cross-attention scores), so rounding them to bf16 would
-    /// move the logits directly (by more than 1e-2 on a trained model), while they are a small
-    /// share of the dense layers. The visual projection stays f32 too: its 2048+ non-negative
-    /// inputs make the largest bf16 rounding error of any layer, and it is a small share of the
-    /// work.
+    /// With bf16 packing, the last step layer's query and key projections stay near f32: the
+    /// action logits are that layer's attention scores (and the language attention that forms
+    /// the new state is the two-stream layer's cross-attention scores), so rounding them to
+    /// bf16 would move the logits directly (by more than 1e-2 on a trained model). The visual
+    /// projection too: its 2048+ non-negative inputs make the largest bf16 rounding error of
+    /// any layer. Both run split bf16 ([`crate::kernels::PackedPrecision::Bf16x3`], within
+    /// about 2^-16 of f32; in f32 with `VLN_MODEL_NO_BF16X3=1`): in f32 they took 10-20% of a
+    /// step for 4-17% of its arithmetic.
     pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
-        use crate::kernels::PackedPrecision;
-        let exact = match precision {
-            PackedPrecision::Bf16(_) => PackedPrecision::F32,
-            p => p,
-        };
+        let exact = exact_precision(precision);
         match &mut self.backbone {
             Backbone::Single {
                 layers,
@@ -757,6 +754,20 @@ impl GrvlnBert {
 
 /// Shortest instruction (tokens) whose batch-1 language pass is split over two threads.
 pub const LANGUAGE_SPLIT_TOKENS: usize = 32;
+
+/// The precision of the products a bf16 model keeps near f32 (the last step layer's query and
+/// key, the visual projection): split bf16 (`PackedPrecision::Bf16x3`, within about 2^-16 of
+/// f32 at several times the f32 kernel's rate), or f32 with `VLN_MODEL_NO_BF16X3` set (to
+/// anything but `0`). Other precisions are kept as they are.
+fn exact_precision(precision: crate::kernels::PackedPrecision) -> crate::kernels::PackedPrecision {
+    use crate::kernels::PackedPrecision;
+    let f32_only = std::env::var("VLN_MODEL_NO_BF16X3").is_ok_and(|v| v != "0");
+    match precision {
+        PackedPrecision::Bf16(_) | PackedPrecision::Bf16x3(_) if f32_only => PackedPrecision::F32,
+        PackedPrecision::Bf16(k) => PackedPrecision::Bf16x3(k),
+        p => p,
+    }
+}
 
 /// `f` of every item (layer, product), in order; on rayon's pool when `parallel`.
 pub(crate) fn map_layers<L: Sync, R: Send>(

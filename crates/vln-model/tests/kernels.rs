@@ -292,3 +292,58 @@ fn the_gelu_epilogue_equals_the_product_then_gelu_bit_for_bit() {
         }
     }
 }
+
+#[test]
+fn split_bf16_products_are_within_two_to_the_minus_fifteen_of_the_exact_sum() {
+    let kernels = bf16_kernels();
+    if kernels.is_empty() {
+        eprintln!("SKIPPED: no bf16 kernel on this CPU");
+        return;
+    }
+    let mut rng = rand::rngs::StdRng::seed_from_u64(5);
+    // Partial panels and row tiles, a k that is not a multiple of 32 (the three parts meet
+    // inside tile rows), and the visual projection's shape.
+    for &(m, k, n) in &[(1, 7, 5), (15, 45, 70), (33, 100, 64), (30, 2176, 192)] {
+        let mut r = |len: usize, scale: f32| -> Vec<f32> {
+            (0..len)
+                .map(|_| rand::Rng::random_range(&mut rng, -scale..scale))
+                .collect()
+        };
+        let (w, x, b) = (r(n * k, 0.2), r(m * k, 3.0), r(n, 0.5));
+        for &kernel in &kernels {
+            let split =
+                PackedLinear::pack_with(&w, Some(&b), n, k, PackedPrecision::Bf16x3(kernel));
+            let plain = PackedLinear::pack_with(&w, Some(&b), n, k, PackedPrecision::Bf16(kernel));
+            assert!(
+                split.kernel_name().ends_with("bf16x3"),
+                "{}",
+                split.kernel_name()
+            );
+            assert!(!split.is_bf16() && plain.is_bf16());
+            let (mut got, mut rounded) = (vec![f32::NAN; m * n], vec![f32::NAN; m * n]);
+            split.forward(&x, m, &mut got);
+            plain.forward(&x, m, &mut rounded);
+            let (mut worst, mut worst_plain) = (0f64, 0f64);
+            for row in 0..m {
+                for col in 0..n {
+                    let terms = (0..k).map(|i| x[row * k + i] as f64 * w[col * k + i] as f64);
+                    let size: f64 = terms.clone().map(f64::abs).sum::<f64>() + b[col].abs() as f64;
+                    let want = terms.sum::<f64>() + b[col] as f64;
+                    let at = row * n + col;
+                    worst = worst.max((got[at] as f64 - want).abs() / size);
+                    worst_plain = worst_plain.max((rounded[at] as f64 - want).abs() / size);
+                }
+            }
+            let what = format!("({m},{k},{n}) {}", kernel.name());
+            eprintln!("{what}: split {worst:.2e}, plain bf16 {worst_plain:.2e}");
+            assert!(worst <= 2f64.powi(-15), "{what}: split error {worst:e}");
+            // Plain bf16 is off by its rounding (2^-9 per input): the split is far closer.
+            if k >= 45 {
+                assert!(
+                    worst * 16.0 < worst_plain,
+                    "{what}: {worst:e} vs {worst_plain:e}"
+                );
+            }
+        }
+    }
+}

@@ -83,6 +83,9 @@ pub(crate) struct Bf16Panels {
     pub data: super::huge::WeightBuf<u16>,
     pub kpad: usize,
     pub kernel: Bf16Kernel,
+    /// Split (`PackedPrecision::Bf16x3`): the panels hold `[hi(W) | hi(W) | lo(W)]` along k
+    /// (3k), and the activations are converted to `[hi(x) | lo(x) | hi(x)]`.
+    pub split: bool,
 }
 
 impl Bf16Panels {
@@ -102,8 +105,32 @@ impl Bf16Panels {
             data: super::huge::WeightBuf::copy_of(&data),
             kpad,
             kernel,
+            split: false,
         }
     }
+
+    /// Packs `weight` `[n, k]` split in two bf16 parts, `hi = bf16(w)` and `lo = bf16(w - hi)`,
+    /// as the `[n, 3k]` weight `[hi | hi | lo]`: against activations `[hi | lo | hi]` one
+    /// product sums `hi·hi + lo·hi + hi·lo`, which leaves out only `lo·lo` (about 2^-16 of each
+    /// term).
+    pub fn pack_split(weight: &[f32], n: usize, k: usize, kernel: Bf16Kernel) -> Self {
+        let mut stacked = Vec::with_capacity(n * 3 * k);
+        for row in weight.chunks_exact(k.max(1)).take(n) {
+            let hi: Vec<f32> = row.iter().map(|&w| bf16_value(w)).collect();
+            stacked.extend_from_slice(&hi);
+            stacked.extend_from_slice(&hi);
+            stacked.extend(row.iter().zip(&hi).map(|(&w, &h)| w - h));
+        }
+        Self {
+            split: true,
+            ..Self::pack(&stacked, n, 3 * k, kernel)
+        }
+    }
+}
+
+/// `w` rounded to bf16 (nearest even), as f32.
+fn bf16_value(w: f32) -> f32 {
+    half::bf16::from_f32(w).to_f32()
 }
 
 struct SendPtr<T>(*mut T);
@@ -124,10 +151,13 @@ unsafe fn convert_activations(
     kpad: usize,
     m_pad: usize,
     blocked: bool,
+    split: bool,
 ) -> Vec<u16> {
     // A reused buffer: every element is written below (values or padding zeros), so its old
     // contents never matter and it needs no zero-fill.
     let mut xb = take_scratch(m_pad * kpad);
+    // Columns of the converted rows: k, or 3k split.
+    let kx = if split { 3 * k } else { k };
     if !blocked {
         xb.par_chunks_mut(kpad)
             .enumerate()
@@ -135,8 +165,8 @@ unsafe fn convert_activations(
             .for_each(|(r, dst)| {
                 if r < m {
                     // SAFETY: the caller checked AVX512-BF16.
-                    unsafe { convert_row(&x[r * k..(r + 1) * k], &mut dst[..k]) }
-                    dst[k..].fill(0);
+                    unsafe { convert_span(&x[r * k..(r + 1) * k], 0, &mut dst[..kx], split) }
+                    dst[kx..].fill(0);
                 } else {
                     dst.fill(0);
                 }
@@ -152,13 +182,14 @@ unsafe fn convert_activations(
                     let at = (kb * 16 + r) * 32;
                     let tile_row = &mut dst[at..at + 32];
                     let k0 = kb * 32;
-                    if row >= m || k0 >= k {
+                    if row >= m || k0 >= kx {
                         tile_row.fill(0);
                         continue;
                     }
-                    let w = 32.min(k - k0);
+                    let w = 32.min(kx - k0);
+                    let src = &x[row * k..(row + 1) * k];
                     // SAFETY: the caller checked AVX512-BF16.
-                    unsafe { convert_row(&x[row * k + k0..row * k + k0 + w], &mut tile_row[..w]) }
+                    unsafe { convert_span(src, k0, &mut tile_row[..w], split) }
                     tile_row[w..].fill(0);
                 }
             }
@@ -194,6 +225,56 @@ impl Drop for ScratchGuard {
                 });
             });
         }
+    }
+}
+
+/// Columns `k0 .. k0 + dst.len()` of the converted row of `src`: `bf16(src)`, or split
+/// (`[hi | lo | hi]`, `3 * src.len()` columns) `hi = bf16(x)`, `lo = bf16(x - hi)`.
+///
+/// # Safety
+/// The CPU must have AVX512-BF16; the columns must lie inside the converted row.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn convert_span(src: &[f32], k0: usize, dst: &mut [u16], split: bool) {
+    if !split {
+        return convert_row(&src[k0..k0 + dst.len()], dst);
+    }
+    let k = src.len();
+    let mut at = k0;
+    let end = k0 + dst.len();
+    while at < end {
+        let (segment, i) = (at / k, at % k);
+        let take = (k - i).min(end - at);
+        let out = &mut dst[at - k0..at - k0 + take];
+        if segment == 1 {
+            convert_row_residual(&src[i..i + take], out);
+        } else {
+            convert_row(&src[i..i + take], out);
+        }
+        at += take;
+    }
+}
+
+/// `dst = bf16(x - bf16(x))`: what rounding `x` to bf16 leaves behind, rounded to bf16.
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f,avx512bf16")]
+unsafe fn convert_row_residual(src: &[f32], dst: &mut [u16]) {
+    use std::arch::x86_64::*;
+    let k = src.len();
+    let mut i = 0;
+    while i < k {
+        let left = k - i;
+        let mask: u16 = if left >= 16 {
+            0xffff
+        } else {
+            ((1u32 << left) - 1) as u16
+        };
+        let v = _mm512_maskz_loadu_ps(mask, src.as_ptr().add(i));
+        let hi: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+        let hi = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(hi)));
+        let lo: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(_mm512_sub_ps(v, hi)));
+        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i).cast(), mask, lo);
+        i += 16;
     }
 }
 
@@ -237,7 +318,7 @@ pub(crate) unsafe fn forward(
         // SAFETY: `Bf16Panels` is only built with an available kernel, and both kernels need
         // AVX512-BF16 (see `CpuFeatures::amx_bf16`).
         let blocked = p.kernel == Bf16Kernel::Amx;
-        let xb = unsafe { convert_activations(x, m, k, kpad, m_pad, blocked) };
+        let xb = unsafe { convert_activations(x, m, k, kpad, m_pad, blocked, p.split) };
         let xb = ScratchGuard(Some(xb));
         let panels_n = n.div_ceil(NR);
         // Row chunks keep a chunk of bf16 activations in L2 while it meets every panel.
