@@ -437,6 +437,10 @@ fn bench_kernels(budget: Duration, only: &[(usize, usize, usize)]) {
             kinds.push(PackedPrecision::Bf16(k));
         }
     }
+    // Split bf16 (what a bf16 model runs its near-f32 products on), on the fastest kernel.
+    if let Some(k) = Bf16Kernel::best() {
+        kinds.push(PackedPrecision::Bf16x3(k));
+    }
     let shapes = [
         (2048, 2048, 2048),
         (16, 768, 3072),

@@ -89,7 +89,12 @@ fn log(f: CpuFeatures) -> CpuFeatures {
 #[cfg(target_arch = "x86_64")]
 fn detect() -> CpuFeatures {
     let avx512f = std::arch::is_x86_feature_detected!("avx512f");
-    let avx512bf16 = avx512f && std::arch::is_x86_feature_detected!("avx512bf16");
+    // The bf16 kernels' conversions store 16-bit lanes under a mask (AVX512-BW/VL), which every
+    // CPU with AVX512-BF16 also has; required so the kernels may be compiled for them.
+    let avx512bf16 = avx512f
+        && std::arch::is_x86_feature_detected!("avx512bf16")
+        && std::arch::is_x86_feature_detected!("avx512bw")
+        && std::arch::is_x86_feature_detected!("avx512vl");
     // `is_x86_feature_detected!("amx-tile")` is not stable yet: read CPUID leaf 7 directly
     // (EDX bit 22 = AMX-BF16, bit 24 = AMX-TILE).
     // CPUID leaf 7 exists on every x86-64 CPU that reports AVX-512.

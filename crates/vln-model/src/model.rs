@@ -289,11 +289,10 @@ impl GrvlnBert {
     /// the new state is the two-stream layer's cross-attention scores), so rounding them to
     /// bf16 would move the logits directly (by more than 1e-2 on a trained model). The visual
     /// projection too: its 2048+ non-negative inputs make the largest bf16 rounding error of
-    /// any layer. Both run split bf16 ([`crate::kernels::PackedPrecision::Bf16x3`], within
-    /// about 2^-16 of f32; in f32 with `VLN_MODEL_NO_BF16X3=1`): in f32 they took 10-20% of a
-    /// step for 4-17% of its arithmetic.
+    /// any layer. Both run in f32, or split bf16 ([`crate::kernels::PackedPrecision::Bf16x3`],
+    /// within about 2^-16 of f32) where that is faster (see [`exact_precision`]).
     pub fn pack_for_inference(&mut self, precision: crate::kernels::PackedPrecision) -> Result<()> {
-        let exact = exact_precision(precision);
+        let exact = exact_precision(precision, self.config.hidden_size);
         match &mut self.backbone {
             Backbone::Single {
                 layers,
@@ -756,15 +755,28 @@ impl GrvlnBert {
 pub const LANGUAGE_SPLIT_TOKENS: usize = 32;
 
 /// The precision of the products a bf16 model keeps near f32 (the last step layer's query and
-/// key, the visual projection): split bf16 (`PackedPrecision::Bf16x3`, within about 2^-16 of
-/// f32 at several times the f32 kernel's rate), or f32 with `VLN_MODEL_NO_BF16X3` set (to
-/// anything but `0`). Other precisions are kept as they are.
-fn exact_precision(precision: crate::kernels::PackedPrecision) -> crate::kernels::PackedPrecision {
+/// key, the visual projection; all `hidden` outputs wide): split bf16 (`PackedPrecision::Bf16x3`,
+/// within about 2^-16 of f32) for outputs of 512 or more, f32 below. The split does three
+/// times the bf16 work and converts three times the activations: on AMX it beats the f32
+/// kernel at 768 outputs (bert-base: 400-442 against 254-264 GFLOP/s at 544x768 @ 768x768)
+/// and not at 192 (the default model's visual projection, 960x2176 @ 2176x192: 232-253 against
+/// 274-279), in the bench's kernel table. `VLN_MODEL_BF16X3=1` takes the split at any width,
+/// `=0` never. Other precisions are kept as they are.
+fn exact_precision(
+    precision: crate::kernels::PackedPrecision,
+    hidden: usize,
+) -> crate::kernels::PackedPrecision {
     use crate::kernels::PackedPrecision;
-    let f32_only = std::env::var("VLN_MODEL_NO_BF16X3").is_ok_and(|v| v != "0");
+    let split = match std::env::var("VLN_MODEL_BF16X3").as_deref() {
+        Ok("0") => false,
+        Ok("1") => true,
+        _ => hidden >= 512,
+    };
     match precision {
-        PackedPrecision::Bf16(_) | PackedPrecision::Bf16x3(_) if f32_only => PackedPrecision::F32,
-        PackedPrecision::Bf16(k) => PackedPrecision::Bf16x3(k),
+        PackedPrecision::Bf16(k) | PackedPrecision::Bf16x3(k) if split => {
+            PackedPrecision::Bf16x3(k)
+        }
+        PackedPrecision::Bf16(_) | PackedPrecision::Bf16x3(_) => PackedPrecision::F32,
         p => p,
     }
 }

@@ -110,22 +110,32 @@ impl Bf16Panels {
     }
 
     /// Packs `weight` `[n, k]` split in two bf16 parts, `hi = bf16(w)` and `lo = bf16(w - hi)`,
-    /// as the `[n, 3k]` weight `[hi | hi | lo]`: against activations `[hi | lo | hi]` one
-    /// product sums `hi·hi + lo·hi + hi·lo`, which leaves out only `lo·lo` (about 2^-16 of each
-    /// term).
+    /// as the `[n, 3 kseg]` weight `[hi | hi | lo]` (each part zero-padded to
+    /// [`split_segment`]`(k)` columns, so no tile row straddles two parts): against activations
+    /// `[hi | lo | hi]` one product sums `hi·hi + lo·hi + hi·lo`, which leaves out only `lo·lo`
+    /// (about 2^-16 of each term).
     pub fn pack_split(weight: &[f32], n: usize, k: usize, kernel: Bf16Kernel) -> Self {
-        let mut stacked = Vec::with_capacity(n * 3 * k);
-        for row in weight.chunks_exact(k.max(1)).take(n) {
-            let hi: Vec<f32> = row.iter().map(|&w| bf16_value(w)).collect();
-            stacked.extend_from_slice(&hi);
-            stacked.extend_from_slice(&hi);
-            stacked.extend(row.iter().zip(&hi).map(|(&w, &h)| w - h));
+        let kseg = split_segment(k);
+        let mut stacked = vec![0f32; n * 3 * kseg];
+        for (row, out) in weight
+            .chunks_exact(k.max(1))
+            .zip(stacked.chunks_exact_mut(3 * kseg))
+        {
+            for (i, &w) in row.iter().enumerate() {
+                let hi = bf16_value(w);
+                (out[i], out[kseg + i], out[2 * kseg + i]) = (hi, hi, w - hi);
+            }
         }
         Self {
             split: true,
-            ..Self::pack(&stacked, n, 3 * k, kernel)
+            ..Self::pack(&stacked, n, 3 * kseg, kernel)
         }
     }
+}
+
+/// Columns of each part of a split product over `k` inputs: `k` rounded up to whole tile rows.
+pub(crate) fn split_segment(k: usize) -> usize {
+    k.div_ceil(K_ALIGN) * K_ALIGN
 }
 
 /// `w` rounded to bf16 (nearest even), as f32.
@@ -156,8 +166,8 @@ unsafe fn convert_activations(
     // A reused buffer: every element is written below (values or padding zeros), so its old
     // contents never matter and it needs no zero-fill.
     let mut xb = take_scratch(m_pad * kpad);
-    // Columns of the converted rows: k, or 3k split.
-    let kx = if split { 3 * k } else { k };
+    // Columns of the converted rows: k, or three padded parts split.
+    let kx = if split { 3 * split_segment(k) } else { k };
     if !blocked {
         xb.par_chunks_mut(kpad)
             .enumerate()
@@ -229,35 +239,41 @@ impl Drop for ScratchGuard {
 }
 
 /// Columns `k0 .. k0 + dst.len()` of the converted row of `src`: `bf16(src)`, or split
-/// (`[hi | lo | hi]`, `3 * src.len()` columns) `hi = bf16(x)`, `lo = bf16(x - hi)`.
+/// `[hi | lo | hi]` (each part [`split_segment`] columns, zero past `src.len()`), `hi =
+/// bf16(x)`, `lo = bf16(x - hi)`.
 ///
 /// # Safety
-/// The CPU must have AVX512-BF16; the columns must lie inside the converted row.
+/// The CPU must have AVX512-BF16 (with BW and VL, as `CpuFeatures` requires); the columns must
+/// lie inside the converted row.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
 unsafe fn convert_span(src: &[f32], k0: usize, dst: &mut [u16], split: bool) {
     if !split {
         return convert_row(&src[k0..k0 + dst.len()], dst);
     }
     let k = src.len();
+    let kseg = split_segment(k);
     let mut at = k0;
     let end = k0 + dst.len();
     while at < end {
-        let (segment, i) = (at / k, at % k);
-        let take = (k - i).min(end - at);
+        let (segment, i) = (at / kseg, at % kseg);
+        let take = (kseg - i).min(end - at);
         let out = &mut dst[at - k0..at - k0 + take];
+        let (values, padding) = out.split_at_mut(take.min(k.saturating_sub(i)));
+        let src = &src[i.min(k)..i.min(k) + values.len()];
         if segment == 1 {
-            convert_row_residual(&src[i..i + take], out);
+            convert_row_residual(src, values);
         } else {
-            convert_row(&src[i..i + take], out);
+            convert_row(src, values);
         }
+        padding.fill(0);
         at += take;
     }
 }
 
 /// `dst = bf16(x - bf16(x))`: what rounding `x` to bf16 leaves behind, rounded to bf16.
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
 unsafe fn convert_row_residual(src: &[f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
     let k = src.len();
@@ -279,7 +295,7 @@ unsafe fn convert_row_residual(src: &[f32], dst: &mut [u16]) {
 }
 
 #[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f,avx512bf16")]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
 unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
     let k = src.len();
