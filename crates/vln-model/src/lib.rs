@@ -30,6 +30,7 @@ mod language_kv;
 pub mod model;
 pub mod navigator;
 pub mod nn;
+mod pooling;
 pub mod precision;
 pub mod state;
 pub mod tokenizer;

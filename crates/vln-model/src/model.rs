@@ -24,6 +24,7 @@ use crate::bert::{
 use crate::config::{Architecture, ModelConfig, StateUpdate};
 use crate::language_kv::StackedKv;
 use crate::nn::{dropout, softmax_last, LayerNorm, Linear, Mode};
+use crate::pooling::attention_pool;
 use crate::state::{Critic, GruCell};
 use crate::two_stream::{CrossModalLayer, VisionEncoder};
 
@@ -712,14 +713,11 @@ impl GrvlnBert {
         let neg_inf = Tensor::full(f32::NEG_INFINITY, (b, c), vis_scores.device())?;
         let logits = valid_u8.where_cond(&vis_scores, &neg_inf)?;
         let probabilities = softmax_last(&logits, mode)?;
-        let language_attention = softmax_last(&lang_scores, mode)?;
-        let vis_attention = softmax_last(&vis_scores, mode)?;
         // direct state: LayerNorm(W_s [pool(state_out) ; LayerNorm(lang_att * vis_att)]).
-        let attended_lang = language_attention
-            .unsqueeze(1)?
-            .matmul(&lang.rows)?
-            .squeeze(1)?;
-        let attended_vis = vis_attention.unsqueeze(1)?.matmul(&cand_emb)?.squeeze(1)?;
+        let (language_attention, attended_lang) =
+            attention_pool(&lang_scores, &lang.rows, &lang.valid, mode)?;
+        let (_, attended_vis) =
+            attention_pool(&vis_scores, &cand_emb, batch.candidate_valid, mode)?;
         let vis_lang = self
             .vis_lang_norm
             .forward(&(attended_lang * attended_vis)?, mode)?;

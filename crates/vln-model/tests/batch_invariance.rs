@@ -1,8 +1,9 @@
 //! An episode's step gives the same action probabilities, bit for bit, alone and in a batch
 //! with other episodes (longer or shorter instructions, more or fewer candidates), on the
 //! bundled model and every compute path this CPU has: the attention's softmax leaves the padding
-//! a batch adds out of a row's sums. The new state agrees to rounding (<= 1e-5): its pooling of
-//! the language rows still runs over the batch's padded length.
+//! a batch adds out of a row's sums. So does the new state: its pooling of the language rows and
+//! the candidates runs over each episode's own positions (`pooling`), bit for bit on the packed
+//! kernels (to rounding, <= 1e-5, on candle's matmul, which blocks its products by their size).
 
 use rand::{Rng, SeedableRng};
 use vln_model::cpu_features::CpuFeatures;
@@ -84,10 +85,11 @@ fn a_step_gives_the_same_bits_alone_and_batched() {
                     // The packed kernels and the fused attention: bit for bit (candle's matmul
                     // blocks its products by their size).
                     assert_eq!(alone.probabilities, batch.probabilities, "{what}");
+                    assert_eq!(alone.state, batch.state, "{what}: the state");
                 } else {
                     assert!(dp <= 1e-6, "{what}: probabilities move by {dp}");
+                    assert!(ds <= 1e-5, "{what}: the state moves by {ds}");
                 }
-                assert!(ds <= 1e-5, "{what}: the state moves by {ds}");
             }
         }
     }
