@@ -1,9 +1,9 @@
 //! A large batched step on a pool of two threads runs as one share of the batch per thread
 //! (`Navigator::splits_step`): every episode gets the probabilities and language attention of
 //! the whole-batch step on one thread, bit for bit, in the batch's order, on the bundled model
-//! and every packed compute path this CPU has; the new state agrees to rounding (<= 1e-5), as
-//! in `batch_invariance.rs` (its pooling of the language rows runs over each call's padded
-//! length). candle's matmul (the fallback) never splits.
+//! and every packed compute path this CPU has, and so does the new state (its pooling runs over
+//! each episode's own positions, as `batch_invariance.rs` checks). candle's matmul (the
+//! fallback) never splits.
 
 use rand::{Rng, SeedableRng};
 use vln_model::{
@@ -95,12 +95,13 @@ fn a_split_step_gives_every_episode_the_whole_batchs_answer() {
                 assert_eq!(w.probabilities, s.probabilities, "{what}");
                 assert_eq!(w.logits, s.logits, "{what}");
                 assert_eq!(w.language_attention, s.language_attention, "{what}");
+                assert_eq!(w.state, s.state, "{what}: the state");
             } else {
                 let dp = worst(&w.probabilities, &s.probabilities);
                 assert!(dp <= 1e-6, "{what}: probabilities move by {dp}");
+                let ds = worst(&w.state, &s.state);
+                assert!(ds <= 1e-5, "{what}: the state moves by {ds}");
             }
-            let ds = worst(&w.state, &s.state);
-            assert!(ds <= 1e-5, "{what}: the state moves by {ds}");
         }
     }
 }
