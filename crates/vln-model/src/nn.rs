@@ -152,31 +152,30 @@ impl Linear {
     /// No-grad inference: `gelu_erf(self.forward(x))`, the GELU fused into the packed
     /// product's epilogue when the layer is packed (the same bits either way).
     pub fn forward_gelu(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(p) = &self.packed {
-            if x.dtype() == candle_core::DType::F32 {
-                return x
-                    .contiguous()?
-                    .apply_op1_no_bwd(&crate::kernels::PackedMatmul(
-                        p,
-                        crate::kernels::Epilogue::BiasGelu,
-                    ));
-            }
+        if let Some(y) = self.forward_packed(x, crate::kernels::Epilogue::BiasGelu) {
+            return y;
         }
         // The product's own output: overwritten in place.
         crate::activation::gelu_erf_fresh(self.forward(x)?)
     }
 
+    /// The packed product with `epilogue`, where the layer is packed and `x` is f32.
+    fn forward_packed(
+        &self,
+        x: &Tensor,
+        epilogue: crate::kernels::Epilogue,
+    ) -> Option<Result<Tensor>> {
+        let p = self.packed.as_ref()?;
+        (x.dtype() == candle_core::DType::F32).then(|| {
+            x.contiguous()?
+                .apply_op1_no_bwd(&crate::kernels::PackedMatmul(p, epilogue))
+        })
+    }
+
     /// Applies the layer over the last dimension.
     pub fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        if let Some(p) = &self.packed {
-            if x.dtype() == candle_core::DType::F32 {
-                return x
-                    .contiguous()?
-                    .apply_op1_no_bwd(&crate::kernels::PackedMatmul(
-                        p,
-                        crate::kernels::Epilogue::Bias,
-                    ));
-            }
+        if let Some(y) = self.forward_packed(x, crate::kernels::Epilogue::Bias) {
+            return y;
         }
         let dims = x.dims().to_vec();
         let in_dim = dims[dims.len() - 1];

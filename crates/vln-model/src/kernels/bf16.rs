@@ -275,28 +275,21 @@ unsafe fn convert_span(src: &[f32], k0: usize, dst: &mut [u16], split: bool) {
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
 unsafe fn convert_row_residual(src: &[f32], dst: &mut [u16]) {
-    use std::arch::x86_64::*;
-    let k = src.len();
-    let mut i = 0;
-    while i < k {
-        let left = k - i;
-        let mask: u16 = if left >= 16 {
-            0xffff
-        } else {
-            ((1u32 << left) - 1) as u16
-        };
-        let v = _mm512_maskz_loadu_ps(mask, src.as_ptr().add(i));
-        let hi: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
-        let hi = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(hi)));
-        let lo: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(_mm512_sub_ps(v, hi)));
-        _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i).cast(), mask, lo);
-        i += 16;
-    }
+    convert_row_as::<true>(src, dst)
 }
 
+/// `dst = bf16(x)`, rounded to nearest even.
 #[cfg(target_arch = "x86_64")]
 #[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
 unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
+    convert_row_as::<false>(src, dst)
+}
+
+/// `bf16(x)`, or with `RESIDUAL` `bf16(x - bf16(x))`, 16 lanes at a time (masked at the end).
+#[cfg(target_arch = "x86_64")]
+#[inline]
+#[target_feature(enable = "avx512f,avx512bf16,avx512bw,avx512vl")]
+unsafe fn convert_row_as<const RESIDUAL: bool>(src: &[f32], dst: &mut [u16]) {
     use std::arch::x86_64::*;
     let k = src.len();
     let mut i = 0;
@@ -308,7 +301,12 @@ unsafe fn convert_row(src: &[f32], dst: &mut [u16]) {
             ((1u32 << left) - 1) as u16
         };
         let v = _mm512_maskz_loadu_ps(mask, src.as_ptr().add(i));
-        let b: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+        let mut b: __m256i = std::mem::transmute(_mm512_cvtneps_pbh(v));
+        if RESIDUAL {
+            let hi = _mm512_castsi512_ps(_mm512_slli_epi32::<16>(_mm512_cvtepu16_epi32(b)));
+            let lo = _mm512_cvtneps_pbh(_mm512_sub_ps(v, hi));
+            b = std::mem::transmute::<__m256bh, __m256i>(lo);
+        }
         _mm256_mask_storeu_epi16(dst.as_mut_ptr().add(i).cast(), mask, b);
         i += 16;
     }
