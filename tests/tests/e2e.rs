@@ -418,11 +418,18 @@ async fn concurrent_episodes_equal_sequential_ones() {
     };
     let sequential = run_all(1).await;
     let concurrent = run_all(episodes.len()).await;
+    // On the packed kernels a step and its new state are the same bits in any batch, so the
+    // walks agree exactly; candle's matmul (no AVX-512) blocks by size: to rounding.
+    let bound = if vln_model::cpu_features::CpuFeatures::get().avx512f {
+        0.0
+    } else {
+        1e-5
+    };
     let mut compared = 0;
     for (s, c) in sequential.iter().zip(&concurrent) {
         for (a, b) in s.steps.iter().zip(&c.steps) {
             let d = max_abs_diff(&a.probabilities, &b.probabilities);
-            assert!(d <= 1e-5, "step {} differs by {d}", a.step);
+            assert!(d <= bound, "step {} differs by {d}", a.step);
             compared += 1;
             if a.action != b.action {
                 break; // a near tie could send the walks apart; stop comparing there
