@@ -559,8 +559,8 @@ mod avx512 {
     /// Asks for (episode, head) `bh`'s language keys and values in L2 while this one computes:
     /// rayon hands each thread a contiguous run of heads, so `bh` is usually this thread's next
     /// task. Each block is contiguous but read in an order (keys column by column, 4-16 times
-    /// over) the hardware prefetchers do not run ahead of, and once the batch's caches outgrow
-    /// the caches every first read waits on memory.
+    /// over) the hardware prefetchers do not run ahead of, and once a batch's language caches
+    /// outgrow L2 every first read of a head's block waits on memory.
     #[inline]
     #[target_feature(enable = "avx512f")]
     unsafe fn prefetch_next_head(x: &CrossInputs<'_>, s: CrossShapes, bh: usize) {
