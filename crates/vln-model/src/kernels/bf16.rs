@@ -119,7 +119,7 @@ impl Bf16Panels {
         let mut stacked = vec![0f32; n * 3 * kseg];
         for (row, out) in weight
             .chunks_exact(k.max(1))
-            .zip(stacked.chunks_exact_mut(3 * kseg))
+            .zip(stacked.chunks_exact_mut((3 * kseg).max(1)))
         {
             for (i, &w) in row.iter().enumerate() {
                 let hi = bf16_value(w);
