@@ -70,9 +70,9 @@ pub enum PackedPrecision {
     /// Weights and activations each split in two bf16 parts (`hi = bf16(v)`, `lo = bf16(v -
     /// hi)`) and three bf16 products summed in f32 (`hi·hi + lo·hi + hi·lo`) on the given
     /// kernel: within about 2^-16 of f32 per term, exact for f16 weights and f16 inputs up to
-    /// the `lo·lo` term, at a third of the bf16 kernel's rate (several times the f32 kernel's
-    /// on AMX). For the products whose rounding would move the logits. Without a bf16 kernel it
-    /// packs f32.
+    /// the `lo·lo` term, at a third of the bf16 kernel's rate (on AMX faster than the f32
+    /// kernel at wide outputs, not at narrow ones: see the model README's kernel table). For
+    /// the products whose rounding would move the logits. Without a bf16 kernel it packs f32.
     Bf16x3(Bf16Kernel),
 }
 

@@ -121,23 +121,13 @@ impl StackedKv {
     pub(crate) fn project(&self, rows: &Tensor, parallel: bool) -> Result<Option<Vec<LayerKv>>> {
         let outputs = map_layers(&self.groups, parallel, |g| g.forward(rows))?;
         let (heads, hd) = (self.heads, self.head_size);
+        let lay = |b: &Block, layout| {
+            let (out, dtype) = (&outputs[b.group], self.dtypes[b.group]);
+            head_block_as(out, b.offset, heads, hd, layout, dtype)
+        };
         let layout = |[k, v]: &[Block; 2]| -> Result<Option<LayerKv>> {
-            let keys_t = head_block_as(
-                &outputs[k.group],
-                k.offset,
-                heads,
-                hd,
-                HeadLayout::Transposed,
-                self.dtypes[k.group],
-            )?;
-            let values = head_block_as(
-                &outputs[v.group],
-                v.offset,
-                heads,
-                hd,
-                HeadLayout::Rows,
-                self.dtypes[v.group],
-            )?;
+            let keys_t = lay(k, HeadLayout::Transposed)?;
+            let values = lay(v, HeadLayout::Rows)?;
             Ok(keys_t
                 .zip(values)
                 .map(|(keys_t, values)| LayerKv { keys_t, values }))
