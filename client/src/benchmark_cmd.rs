@@ -7,8 +7,8 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use vln_env::benchmark::{
-    default_dir, ensure_at, generate, run_baseline, split_file, write_recapture, Baseline,
-    BenchmarkConfig, BenchmarkSummary, Split, SUMMARY_FILE,
+    default_dir, ensure_at, generate, relayout_file, run_baseline, split_file, write_recapture,
+    write_relayout, Baseline, BenchmarkConfig, BenchmarkSummary, Split, SUMMARY_FILE,
 };
 use vln_env::{load_r2r, Connectivity, Summary};
 
@@ -27,8 +27,13 @@ enum BenchmarkCommand {
     /// Score the random-walk, always-forward and shortest-path-oracle agents.
     Baselines(BaselinesArgs),
     /// Render the training scans again through another draw of the sensor noise (a recapture:
-    /// same houses, objects and decor), into a feature store for the trainer's --recaptures.
+    /// same houses, objects and decor), into a feature store (for `vln-train eval --features`).
     Recapture(RecaptureArgs),
+    /// Lay the training houses afresh (variant K: the same graphs, new rooms, objects, doors,
+    /// decor and noise) with new paths and instructions: R2R_train_relayout<K>.json and
+    /// features.train_relayout<K>.f16.store beside the world's files, for the trainer's
+    /// --train-files train,train_relayout<K>.
+    Relayout(RelayoutArgs),
 }
 
 /// Which world: the full one or the small one used by tests and CI, with overrides.
@@ -119,13 +124,71 @@ struct RecaptureArgs {
     store: Option<PathBuf>,
 }
 
+#[derive(Debug, Args)]
+struct RelayoutArgs {
+    #[command(flatten)]
+    world: WorldArgs,
+    /// Which variant (1..=999; 0 is the world's own layout).
+    #[arg(long)]
+    variant: u32,
+    /// Paths to lay (3 instructions each, the generator's full grammar and counting share).
+    #[arg(long, default_value_t = 40_000)]
+    paths: usize,
+    /// The split name of the files (R2R_<NAME>.json, features.<NAME>.f16.store); default
+    /// train_relayout<K>. A held-out variant under another name (e.g. val_relayout) can pick
+    /// checkpoints: `vln-train train --selection-split val_relayout`.
+    #[arg(long)]
+    name: Option<String>,
+}
+
 /// Runs `vln-client benchmark ...`.
 pub fn run(args: BenchmarkArgs) -> Result<()> {
     match args.command {
         BenchmarkCommand::Generate(a) => run_generate(a),
         BenchmarkCommand::Baselines(a) => run_baselines(a),
         BenchmarkCommand::Recapture(a) => run_recapture(a),
+        BenchmarkCommand::Relayout(a) => run_relayout(a),
     }
+}
+
+fn run_relayout(args: RelayoutArgs) -> Result<()> {
+    let config = args.world.config();
+    let dir = args.world.dir(&config);
+    let started = Instant::now();
+    let name = args
+        .name
+        .clone()
+        .unwrap_or_else(|| relayout_file(args.variant));
+    let r = write_relayout(&config, args.variant, args.paths, &name, &dir).with_context(|| {
+        format!(
+            "laying variant {} of '{}' into {}",
+            args.variant,
+            config.name,
+            dir.display()
+        )
+    })?;
+    let st = &r.stats;
+    println!(
+        "variant {} of '{}': {} re-laid training scans ({} viewpoints, {} rooms, {} objects, {} \
+         doors); {} paths, {} instructions ({:.1}% need memory, {} counting paths), {:.2} hops \
+         and {:.1} m on average ({:.1} s)",
+        r.variant,
+        config.name,
+        r.scans.len(),
+        r.viewpoints,
+        r.rooms,
+        r.objects,
+        r.doors,
+        st.paths,
+        st.instructions,
+        100.0 * st.memory_share,
+        st.counting_paths,
+        st.hops_mean,
+        st.length_mean,
+        started.elapsed().as_secs_f64()
+    );
+    println!("  {}\n  {}", r.file.display(), r.store.display());
+    Ok(())
 }
 
 fn run_recapture(args: RecaptureArgs) -> Result<()> {

@@ -169,6 +169,21 @@ impl ScanGraph {
         })
     }
 
+    /// The same graph under another scan id: what a re-laid house (the benchmark's
+    /// [`relayout`](crate::benchmark::relayout_scan_id)) walks on. Shortest-path rows are
+    /// computed afresh.
+    pub fn renamed(&self, scan: &str) -> ScanGraph {
+        ScanGraph {
+            scan: scan.to_string(),
+            viewpoints: self.viewpoints.clone(),
+            index: self.index.clone(),
+            adjacency: self.adjacency.clone(),
+            rows: (0..self.viewpoints.len())
+                .map(|_| OnceLock::new())
+                .collect(),
+        }
+    }
+
     /// The scan id.
     pub fn scan(&self) -> &str {
         &self.scan
@@ -441,6 +456,16 @@ impl Connectivity {
         Connectivity {
             graphs: graphs.into_iter().map(|g| (g.scan.clone(), g)).collect(),
         }
+    }
+
+    /// Adds (or replaces) a graph under its own scan id.
+    pub fn insert(&mut self, graph: ScanGraph) {
+        self.graphs.insert(graph.scan.clone(), graph);
+    }
+
+    /// True when `scan` is loaded.
+    pub fn contains(&self, scan: &str) -> bool {
+        self.graphs.contains_key(scan)
     }
 
     /// The graph of `scan`; the error names the unknown scan.

@@ -7,7 +7,9 @@ use std::path::{Path, PathBuf};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use vln_env::benchmark::{self, BenchmarkConfig, BenchmarkSummary, Split};
-use vln_env::{load_r2r, Connectivity, Episode, FeatureSource, FeatureStore, ScanGraph};
+use vln_env::{
+    load_r2r, ChainedFeatures, Connectivity, Episode, FeatureSource, FeatureStore, ScanGraph,
+};
 
 use vln_model::InstructionTokenizer;
 
@@ -123,10 +125,13 @@ impl Dataset {
         tokenizer: &InstructionTokenizer,
         files: &[String],
     ) -> Result<Self> {
+        // The extra files, and the feature store beside any of them that brings its own
+        // scans (a re-laid house's `features.<name>.f16.store`), whose graphs are registered.
         let extra = |dir: &Path,
-                     connectivity: &Connectivity,
+                     connectivity: &mut Connectivity,
                      splits: &mut BTreeMap<String, Vec<Episode>>|
-         -> Result<()> {
+         -> Result<Vec<FeatureStore>> {
+            let mut stores = Vec::new();
             for name in files {
                 if splits.contains_key(name) {
                     continue;
@@ -139,15 +144,34 @@ impl Dataset {
                         dir.display(),
                         if name == "train_aug" {
                             "; `vln-client benchmark generate` writes it (--aug-paths N)"
+                        } else if name.starts_with("train_relayout") {
+                            "; `vln-client benchmark relayout --variant K` writes it"
                         } else {
                             ""
                         }
                     )));
                 }
+                let store_path = benchmark::relayout_store(dir, name);
+                if store_path.is_file() {
+                    let store = FeatureStore::open(&store_path)?;
+                    let scans: BTreeSet<&str> = store.keys().map(|(scan, _)| scan).collect();
+                    benchmark::add_relayout_graphs(connectivity, scans);
+                    stores.push(store);
+                }
                 splits.insert(name.clone(), load_r2r(&path, connectivity)?);
             }
-            Ok(())
+            Ok(stores)
         };
+        // The source's own store, chained with the extra files' stores when there are any.
+        let chain =
+            |own: FeatureStore, extra: Vec<FeatureStore>| -> Result<Box<dyn FeatureSource>> {
+                if extra.is_empty() {
+                    return Ok(Box::new(own));
+                }
+                let mut stores = vec![own];
+                stores.extend(extra);
+                Ok(Box::new(ChainedFeatures::new(stores)?))
+            };
         match source {
             DataSource::Benchmark { small, dir } => {
                 let config = if *small {
@@ -159,7 +183,7 @@ impl Dataset {
                     Some(d) => benchmark::ensure_at(d, &config)?,
                     None => benchmark::ensure_bundled(&config)?,
                 };
-                let connectivity = if config.scans.is_empty() {
+                let mut connectivity = if config.scans.is_empty() {
                     Connectivity::load_bundled()?
                 } else {
                     let scans: Vec<&str> = config.scans.iter().map(String::as_str).collect();
@@ -171,7 +195,7 @@ impl Dataset {
                     let episodes = load_r2r(&benchmark::split_file(&dir, split), &connectivity)?;
                     splits.insert(split.name().to_string(), episodes);
                 }
-                extra(&dir, &connectivity, &mut splits)?;
+                let extra_stores = extra(&dir, &mut connectivity, &mut splits)?;
                 let summary = BenchmarkSummary::read(&dir.join(benchmark::SUMMARY_FILE))?;
                 let memory_ids = summary
                     .memory_instr_ids
@@ -180,7 +204,7 @@ impl Dataset {
                     .collect();
                 Self::from_parts(
                     connectivity,
-                    Box::new(features),
+                    chain(features, extra_stores)?,
                     splits,
                     memory_ids,
                     tokenizer,
@@ -188,7 +212,7 @@ impl Dataset {
                 )
             }
             DataSource::R2r { dir, features } => {
-                let connectivity = Connectivity::load_bundled()?;
+                let mut connectivity = Connectivity::load_bundled()?;
                 let store = open_features(features)?;
                 let mut splits = BTreeMap::new();
                 for name in SPLITS {
@@ -198,7 +222,7 @@ impl Dataset {
                         splits.insert(name.to_string(), load_r2r(&path, &connectivity)?);
                     }
                 }
-                extra(dir, &connectivity, &mut splits)?;
+                let extra_stores = extra(dir, &mut connectivity, &mut splits)?;
                 if !splits.contains_key("train") {
                     return Err(TrainError::Data(format!(
                         "{}: no R2R_train.json (or .json.gz); expected R2R_<split>.json files \
@@ -209,7 +233,7 @@ impl Dataset {
                 }
                 Self::from_parts(
                     connectivity,
-                    Box::new(store),
+                    chain(store, extra_stores)?,
                     splits,
                     BTreeMap::new(),
                     tokenizer,

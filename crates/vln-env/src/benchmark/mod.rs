@@ -17,6 +17,7 @@ pub mod baselines;
 pub mod concepts;
 pub mod language;
 pub mod layout;
+pub mod relayout;
 pub mod render;
 pub mod rng;
 pub mod splits;
@@ -28,6 +29,10 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use baselines::{run_baseline, Baseline};
+pub use relayout::{
+    add_relayout_graphs, relayout_base, relayout_file, relayout_scan_id, relayout_store,
+    write_relayout, Relayout,
+};
 pub use render::RenderParams;
 pub use splits::Split;
 pub use stats::{BenchmarkSummary, SplitStats};
@@ -163,6 +168,14 @@ impl BenchmarkConfig {
             return bad(format!("name '{}' must be a plain folder name", self.name));
         }
         Ok(())
+    }
+
+    /// What the planner is asked for a split of `paths` paths.
+    pub fn plan_sizes(&self, paths: usize) -> splits::PlanSizes {
+        splits::PlanSizes {
+            paths,
+            counting_share: self.counting_share,
+        }
     }
 
     /// The render parameters of this configuration.

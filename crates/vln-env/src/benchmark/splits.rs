@@ -74,7 +74,7 @@ impl Split {
     }
 
     /// First path id of the sampled paths of this split (real R2R ids are far below).
-    fn sampled_id_base(self) -> i64 {
+    pub fn sampled_id_base(self) -> i64 {
         match self {
             Split::Train => 1_000_000,
             Split::ValSeen => 2_000_000,

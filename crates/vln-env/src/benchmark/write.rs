@@ -12,7 +12,7 @@ use super::layout::SceneLayout;
 use super::render::{RenderParams, SceneRenderer};
 use super::rng::SplitMix64;
 use super::splits::{
-    path_length, plan_split, PathOrigin, PlanSizes, PlannedPath, ScanContext, SourcePath, Split,
+    path_length, plan_split, PathOrigin, PlannedPath, ScanContext, SourcePath, Split,
 };
 use super::stats::{words, BenchmarkSummary, SplitStats};
 use super::{split_file, BenchmarkConfig, FEATURES_FILE, GENERATOR_VERSION, SUMMARY_FILE};
@@ -24,7 +24,7 @@ use crate::graph::Connectivity;
 use crate::panorama::VIEWS;
 
 /// Runs `f` over `items` on all cores (std threads), keeping the order of the results.
-fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
+pub(super) fn par_map<T: Sync, R: Send>(items: &[T], f: impl Fn(&T) -> R + Sync) -> Vec<R> {
     let workers = std::thread::available_parallelism()
         .map(|n| n.get())
         .unwrap_or(1)
@@ -84,11 +84,11 @@ fn read_source(path: &Path, conn: &Connectivity) -> Result<(Vec<SourcePath>, BTr
     Ok((out, scans))
 }
 
-struct SplitOutput {
-    split: Split,
-    entries: Vec<R2rPath>,
-    stats: SplitStats,
-    memory_ids: Vec<String>,
+pub(super) struct SplitOutput {
+    pub(super) split: Split,
+    pub(super) entries: Vec<R2rPath>,
+    pub(super) stats: SplitStats,
+    pub(super) memory_ids: Vec<String>,
 }
 
 /// One path's entry with its instructions, and which of them need memory.
@@ -141,7 +141,7 @@ fn describe_path(
     })
 }
 
-fn write_split(
+pub(super) fn write_split(
     split: Split,
     planned: &[PlannedPath],
     contexts: &BTreeMap<&str, ScanContext<'_>>,
@@ -213,7 +213,7 @@ fn write_split(
 }
 
 /// Renders every viewpoint of every scan (in parallel) into one f16 feature store, in scan order.
-fn write_features(
+pub(super) fn write_features(
     path: &Path,
     contexts: &[ScanContext<'_>],
     config: &BenchmarkConfig,
@@ -267,23 +267,23 @@ fn write_features(
     Ok(written)
 }
 
-fn io_err(path: &Path) -> impl Fn(std::io::Error) -> EnvError + '_ {
+pub(super) fn io_err(path: &Path) -> impl Fn(std::io::Error) -> EnvError + '_ {
     move |e| EnvError::io(path, e)
 }
 
 /// The graphs, layouts and real R2R paths a world is planned on.
-struct Sources {
-    conn: Connectivity,
+pub(super) struct Sources {
+    pub(super) conn: Connectivity,
     scan_ids: Vec<String>,
     layouts: Vec<SceneLayout>,
     train_src: Vec<SourcePath>,
     val_src: Vec<SourcePath>,
-    train_scans: BTreeSet<String>,
+    pub(super) train_scans: BTreeSet<String>,
     val_scans: BTreeSet<String>,
 }
 
 impl Sources {
-    fn load(config: &BenchmarkConfig) -> Result<Self> {
+    pub(super) fn load(config: &BenchmarkConfig) -> Result<Self> {
         config.validate()?;
         let conn = if config.scans.is_empty() {
             Connectivity::load_bundled()?
@@ -312,8 +312,17 @@ impl Sources {
         })
     }
 
+    /// The scans of R2R's training split (which `val_seen` shares) among `contexts`.
+    pub(super) fn seen<'c>(&self, contexts: &[ScanContext<'c>]) -> Vec<ScanContext<'c>> {
+        contexts
+            .iter()
+            .filter(|c| self.train_scans.contains(c.scan))
+            .map(copy_context)
+            .collect()
+    }
+
     /// Every scan with its graph and layout, in scan order.
-    fn contexts(&self) -> Result<Vec<ScanContext<'_>>> {
+    pub(super) fn contexts(&self) -> Result<Vec<ScanContext<'_>>> {
         self.scan_ids
             .iter()
             .zip(&self.layouts)
@@ -328,7 +337,7 @@ impl Sources {
     }
 }
 
-fn copy_context<'a>(c: &ScanContext<'a>) -> ScanContext<'a> {
+pub(super) fn copy_context<'a>(c: &ScanContext<'a>) -> ScanContext<'a> {
     ScanContext {
         scan: c.scan,
         graph: c.graph,
@@ -336,24 +345,25 @@ fn copy_context<'a>(c: &ScanContext<'a>) -> ScanContext<'a> {
     }
 }
 
-/// Plans and phrases every split: the three standard ones first, in their fixed order and with
-/// their own random streams, then the augmented training paths (`config.aug_paths`, training
-/// scans only, no start-goal pair of a standard split), so that the standard splits do not
-/// depend on whether or how many augmented paths there are.
-fn plan_outputs(
+/// The pairs a split's plan holds: (scan, start, goal).
+pub(super) type PairSet = HashSet<(String, usize, usize)>;
+
+/// The planned paths of each split, in order.
+pub(super) type Plans = Vec<(Split, Vec<PlannedPath>)>;
+
+/// Plans the three standard splits, in their fixed order and with their own random streams,
+/// and returns them with every start-goal pair they hold.
+pub(super) fn plan_standard(
     config: &BenchmarkConfig,
     src: &Sources,
     contexts: &[ScanContext<'_>],
-) -> Result<Vec<SplitOutput>> {
-    let pick = |keep: &dyn Fn(&str) -> bool| -> Vec<ScanContext<'_>> {
-        contexts
-            .iter()
-            .filter(|c| keep(c.scan))
-            .map(copy_context)
-            .collect()
-    };
-    let seen = pick(&|s| src.train_scans.contains(s));
-    let unseen = pick(&|s| !src.train_scans.contains(s) && !src.val_scans.contains(s));
+) -> Result<(Plans, PairSet)> {
+    let seen = src.seen(contexts);
+    let unseen: Vec<ScanContext<'_>> = contexts
+        .iter()
+        .filter(|c| !src.train_scans.contains(c.scan) && !src.val_scans.contains(c.scan))
+        .map(copy_context)
+        .collect();
     if seen.is_empty() || unseen.is_empty() {
         return Err(EnvError::Invalid(format!(
             "benchmark config '{}': needs at least one R2R training scan and one scan in neither \
@@ -363,13 +373,9 @@ fn plan_outputs(
             unseen.len()
         )));
     }
-
     let mut exclude = HashSet::new();
-    let sizes = |paths| PlanSizes {
-        paths,
-        counting_share: config.counting_share,
-    };
-    let mut plans = vec![
+    let sizes = |paths| config.plan_sizes(paths);
+    let plans = vec![
         (
             Split::Train,
             plan_split(
@@ -404,15 +410,28 @@ fn plan_outputs(
             ),
         ),
     ];
+    Ok((plans, exclude))
+}
+
+/// Plans and phrases every split: the three standard ones first ([`plan_standard`]), then the
+/// augmented training paths (`config.aug_paths`, training scans only, no start-goal pair of a
+/// standard split), so that the standard splits do not depend on whether or how many
+/// augmented paths there are.
+fn plan_outputs(
+    config: &BenchmarkConfig,
+    src: &Sources,
+    contexts: &[ScanContext<'_>],
+) -> Result<Vec<SplitOutput>> {
+    let (mut plans, mut exclude) = plan_standard(config, src, contexts)?;
     if config.aug_paths > 0 {
         // `exclude` now holds every standard start-goal pair.
         plans.push((
             Split::TrainAug,
             plan_split(
                 Split::TrainAug,
-                &seen,
+                &src.seen(contexts),
                 &[],
-                sizes(config.aug_paths),
+                config.plan_sizes(config.aug_paths),
                 &mut exclude,
                 config.seed,
             ),

@@ -4,12 +4,14 @@
 //! project's memory-mapped binary store (f32 or f16), filled from the standard precomputed
 //! TSV by [`convert_tsv`] or written directly with [`FeatureStoreWriter`].
 
+mod chain;
 mod memory;
 mod store;
 mod tsv;
 
 use std::borrow::Cow;
 
+pub use chain::ChainedFeatures;
 pub use memory::InMemoryFeatures;
 pub use store::{FeatureStore, FeatureStoreWriter, StorePrecision, STORE_MAGIC, STORE_VERSION};
 pub use tsv::{convert_tsv, TsvReader, TsvRecord};

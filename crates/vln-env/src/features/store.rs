@@ -338,6 +338,11 @@ impl FeatureStore {
         self.keys.len()
     }
 
+    /// The file the store was opened from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
     /// True when the store holds no viewpoint.
     pub fn is_empty(&self) -> bool {
         self.keys.is_empty()

@@ -1,0 +1,206 @@
+//! `write_relayout`: the training houses laid afresh on their own graphs. A variant's paths lie
+//! only in re-laid training scans, join no standard start-goal pair, walk the base scan's
+//! graph, and see features that differ from the world's own; the standard files are not
+//! touched, and a variant is a deterministic function of the configuration.
+
+use std::collections::{BTreeSet, HashSet};
+use std::path::Path;
+
+use vln_env::benchmark::{
+    add_relayout_graphs, generate, relayout_base, relayout_file, relayout_scan_id, split_file,
+    write_relayout, BenchmarkConfig, Split, FEATURES_FILE,
+};
+use vln_env::{load_r2r, Connectivity, Episode, FeatureSource, FeatureStore};
+
+fn small() -> BenchmarkConfig {
+    BenchmarkConfig {
+        aug_paths: 0,
+        ..BenchmarkConfig::small()
+    }
+}
+
+fn episodes(dir: &Path, name: &str, conn: &Connectivity) -> Vec<Episode> {
+    load_r2r(&dir.join(format!("R2R_{name}.json")), conn).expect(name)
+}
+
+fn files(dir: &Path) -> Vec<(String, Vec<u8>)> {
+    let mut out: Vec<(String, Vec<u8>)> = std::fs::read_dir(dir)
+        .expect("dir")
+        .map(|e| e.expect("entry").path())
+        .map(|p| {
+            let name = p.file_name().expect("name").to_string_lossy().into_owned();
+            (name, std::fs::read(&p).expect("read"))
+        })
+        .collect();
+    out.sort();
+    out
+}
+
+#[test]
+fn a_variant_lays_new_paths_in_re_laid_training_scans_only() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let config = small();
+    let world = tmp.path().join("world");
+    generate(&config, &world).expect("generate");
+    let before = files(&world);
+
+    let name = relayout_file(2);
+    let r = write_relayout(&config, 2, 150, &name, &world).expect("relayout");
+    assert_eq!(r.stats.split, name);
+    assert_eq!(r.stats.paths, 150);
+    assert_eq!(r.stats.instructions, 450);
+    assert!(
+        r.stats.counting_paths > 0,
+        "the counting clauses are laid too"
+    );
+
+    // the standard files are byte for byte what the world had
+    let after = files(&world);
+    for (file, bytes) in &before {
+        let now = after.iter().find(|(f, _)| f == file).expect("still there");
+        assert_eq!(&now.1, bytes, "{file} changed");
+    }
+    assert_eq!(after.len(), before.len() + 2, "one R2R file and one store");
+
+    let mut conn = Connectivity::load_bundled().expect("graphs");
+    let standard: Vec<Episode> = Split::ALL
+        .iter()
+        .flat_map(|s| load_r2r(&split_file(&world, *s), &conn).expect("split"))
+        .collect();
+    let train_scans: BTreeSet<String> = episodes(&world, "train", &conn)
+        .into_iter()
+        .map(|e| e.scan)
+        .collect();
+    let unseen_scans: BTreeSet<String> = load_r2r(&split_file(&world, Split::ValUnseen), &conn)
+        .expect("unseen")
+        .into_iter()
+        .map(|e| e.scan)
+        .collect();
+    let store = FeatureStore::open(&r.store).expect("store");
+    let store_scans: BTreeSet<&str> = store.keys().map(|(s, _)| s).collect();
+    let added = add_relayout_graphs(&mut conn, store_scans.iter().copied());
+    assert_eq!(added, store_scans.len());
+    assert_eq!(
+        add_relayout_graphs(&mut conn, store_scans.iter().copied()),
+        0
+    );
+
+    let relaid = episodes(&world, &name, &conn);
+    let pairs: HashSet<(String, String, String)> = standard
+        .iter()
+        .map(|e| {
+            let last = e.path.last().expect("goal").clone();
+            (e.scan.clone(), e.path[0].clone(), last)
+        })
+        .collect();
+    for e in &relaid {
+        let (base, k) = relayout_base(&e.scan).expect("a re-laid scan id");
+        assert_eq!(k, 2);
+        assert!(
+            train_scans.contains(base),
+            "{}: not a training scan",
+            e.scan
+        );
+        assert!(!unseen_scans.contains(base), "{}: an unseen scan", e.scan);
+        let key = (
+            base.to_string(),
+            e.path[0].clone(),
+            e.path.last().expect("goal").clone(),
+        );
+        assert!(
+            !pairs.contains(&key),
+            "{}: repeats a standard pair",
+            e.instr_id
+        );
+        // the re-laid graph is the base scan's
+        let (g, b) = (
+            conn.get(&e.scan).expect("re-laid graph"),
+            conn.get(base).expect("base"),
+        );
+        assert_eq!(g.viewpoints(), b.viewpoints());
+        for vp in &e.path {
+            assert!(
+                store.contains(&e.scan, vp),
+                "{}: no features for {vp}",
+                e.scan
+            );
+        }
+    }
+    // the store holds exactly the re-laid training scans, every viewpoint of each
+    let want: BTreeSet<String> = train_scans.iter().map(|s| relayout_scan_id(s, 2)).collect();
+    let got: BTreeSet<String> = store_scans.iter().map(|s| s.to_string()).collect();
+    assert_eq!(got, want);
+    for scan in &store_scans {
+        let g = conn.get(scan).expect("graph");
+        assert_eq!(store.keys().filter(|(s, _)| s == scan).count(), g.len());
+    }
+    assert_eq!(r.viewpoints, store.len());
+
+    // the same viewpoint looks different in its re-laid house
+    let own = FeatureStore::open(&world.join(FEATURES_FILE)).expect("own store");
+    let mut compared = 0;
+    for (scan, vp) in store.keys() {
+        let (base, _) = relayout_base(scan).expect("re-laid id");
+        let a = own.view_features(base, vp).expect("own row");
+        let b = store.view_features(scan, vp).expect("re-laid row");
+        assert_ne!(
+            a.as_ref(),
+            b.as_ref(),
+            "{scan}/{vp}: the same features as its base"
+        );
+        compared += 1;
+    }
+    assert_eq!(compared, store.len());
+}
+
+#[test]
+fn variants_are_reproducible_and_distinct() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let config = small();
+    let (a, b, c) = (
+        tmp.path().join("a"),
+        tmp.path().join("b"),
+        tmp.path().join("c"),
+    );
+    write_relayout(&config, 1, 60, "train_relayout1", &a).expect("1");
+    write_relayout(&config, 1, 60, "train_relayout1", &b).expect("1 again");
+    write_relayout(&config, 2, 60, "train_relayout1", &c).expect("2 under 1's name");
+    assert_eq!(
+        files(&a),
+        files(&b),
+        "a variant is a function of the configuration"
+    );
+    let (fa, fc) = (files(&a), files(&c));
+    for ((name, x), (_, y)) in fa.iter().zip(&fc) {
+        assert_ne!(x, y, "{name}: variants 1 and 2 are the same");
+    }
+}
+
+#[test]
+fn bad_variants_and_names_are_refused_by_field() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let config = small();
+    let e = write_relayout(&config, 0, 10, "train_relayout0", tmp.path()).expect_err("variant 0");
+    assert!(e.to_string().contains("variant"), "{e}");
+    let e = write_relayout(&config, 1000, 10, "x", tmp.path()).expect_err("variant 1000");
+    assert!(e.to_string().contains("variant"), "{e}");
+    let e = write_relayout(&config, 1, 0, "x", tmp.path()).expect_err("no paths");
+    assert!(e.to_string().contains("paths"), "{e}");
+    for name in [
+        "train",
+        "val_seen",
+        "val_unseen",
+        "train_aug",
+        "",
+        "../x",
+        "A",
+    ] {
+        let e = write_relayout(&config, 1, 10, name, tmp.path()).expect_err(name);
+        assert!(e.to_string().contains("name"), "{name:?}: {e}");
+    }
+    assert_eq!(
+        std::fs::read_dir(tmp.path()).expect("dir").count(),
+        0,
+        "nothing written"
+    );
+}
