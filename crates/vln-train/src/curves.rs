@@ -4,7 +4,8 @@
 //! The PNG is drawn without text (the pure-Rust bitmap backend has no font); x is the
 //! iteration. Top panel, from 0 to the largest loss: total loss black, IL loss blue, RL loss
 //! red. Bottom panel, 0 to 1 with grey lines every 0.2: val_seen SR green, val_seen SPL light
-//! green, val_unseen SR orange, val_unseen SPL brown, train SR grey.
+//! green, another selection split's (e.g. `val_relayout`) SR blue and SPL light blue,
+//! val_unseen SR orange, val_unseen SPL brown, train SR grey.
 
 use std::io::Write;
 use std::path::Path;
@@ -44,9 +45,16 @@ pub struct CurvePoint {
     pub val_unseen_sr: Option<f64>,
     /// val_unseen SPL.
     pub val_unseen_spl: Option<f64>,
+    /// SR on the selection split when it is not val_seen (e.g. a held-out re-laid variant,
+    /// `val_relayout`); absent from curves written before it existed.
+    #[serde(default)]
+    pub selection_sr: Option<f64>,
+    /// SPL on that selection split.
+    #[serde(default)]
+    pub selection_spl: Option<f64>,
 }
 
-const CSV_HEADER: &str = "iteration,episodes,learning_rate,loss,il_loss,rl_loss,train_sr,episodes_per_second,grad_norm,val_seen_sr,val_seen_spl,val_unseen_sr,val_unseen_spl";
+const CSV_HEADER: &str = "iteration,episodes,learning_rate,loss,il_loss,rl_loss,train_sr,episodes_per_second,grad_norm,val_seen_sr,val_seen_spl,val_unseen_sr,val_unseen_spl,selection_sr,selection_spl";
 
 fn opt(v: Option<f64>) -> String {
     v.map(|x| format!("{x}")).unwrap_or_default()
@@ -56,7 +64,7 @@ impl CurvePoint {
     /// The point as a CSV row (empty cells for missing values).
     pub fn csv_row(&self) -> String {
         format!(
-            "{},{},{},{},{},{},{},{},{},{},{},{},{}",
+            "{},{},{},{},{},{},{},{},{},{},{},{},{},{},{}",
             self.iteration,
             self.episodes,
             self.learning_rate,
@@ -69,7 +77,9 @@ impl CurvePoint {
             opt(self.val_seen_sr),
             opt(self.val_seen_spl),
             opt(self.val_unseen_sr),
-            opt(self.val_unseen_spl)
+            opt(self.val_unseen_spl),
+            opt(self.selection_sr),
+            opt(self.selection_spl)
         )
     }
 }
@@ -185,6 +195,8 @@ pub fn plot_png(path: &Path, points: &[CurvePoint]) -> Result<()> {
     let metrics = [
         (series(points, |p| p.val_seen_sr), RGBColor(0, 150, 0)),
         (series(points, |p| p.val_seen_spl), RGBColor(120, 210, 120)),
+        (series(points, |p| p.selection_sr), RGBColor(0, 90, 200)),
+        (series(points, |p| p.selection_spl), RGBColor(120, 170, 240)),
         (series(points, |p| p.val_unseen_sr), RGBColor(240, 140, 0)),
         (series(points, |p| p.val_unseen_spl), RGBColor(140, 80, 20)),
         (series(points, |p| p.train_sr), RGBColor(150, 150, 150)),
@@ -226,13 +238,24 @@ mod tests {
             iteration: 2,
             loss: 1.5,
             val_unseen_sr: Some(0.5),
+            selection_spl: Some(0.25),
             ..CurvePoint::default()
         };
         append_jsonl(&path, &a).unwrap();
         append_jsonl(&path, &b).unwrap();
         let back = read_jsonl(&path).unwrap();
-        assert_eq!(back, vec![a.clone(), b]);
-        assert_eq!(a.csv_row(), "1,0,0,2.5,2.5,,,0,,,,,");
+        assert_eq!(back, vec![a.clone(), b.clone()]);
+        assert_eq!(a.csv_row(), "1,0,0,2.5,2.5,,,0,,,,,,,");
+        assert!(b.csv_row().ends_with(",0.5,,,0.25"), "{}", b.csv_row());
+        // a line written before the selection fields existed still reads
+        let old = r#"{"iteration":3,"episodes":0,"learning_rate":0.0,"loss":1.0,"il_loss":null,"rl_loss":null,"train_sr":null,"episodes_per_second":0.0,"val_seen_sr":0.5,"val_seen_spl":null,"val_unseen_sr":null,"val_unseen_spl":null}"#;
+        let old_path = dir.path().join("old.jsonl");
+        std::fs::write(&old_path, old).unwrap();
+        let read = read_jsonl(&old_path).unwrap();
+        assert_eq!(
+            (read[0].val_seen_sr, read[0].selection_sr),
+            (Some(0.5), None)
+        );
         let png = dir.path().join("c.png");
         plot_png(&png, &back).unwrap();
         assert!(std::fs::metadata(&png).unwrap().len() > 1000);

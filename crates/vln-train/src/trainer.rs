@@ -495,8 +495,12 @@ fn selection_spl(evals: &[Evaluation], split: Option<&str>) -> f64 {
         .unwrap_or(f64::NAN)
 }
 
-fn eval_point(point: &mut CurvePoint, evals: &[Evaluation]) {
+fn eval_point(point: &mut CurvePoint, evals: &[Evaluation], selection: Option<&str>) {
     for e in evals {
+        if selection == Some(e.split.as_str()) && e.split != "val_seen" {
+            point.selection_sr = Some(e.summary.sr);
+            point.selection_spl = Some(e.summary.spl);
+        }
         match e.split.as_str() {
             "val_seen" => {
                 point.val_seen_sr = Some(e.summary.sr);
@@ -1067,7 +1071,7 @@ pub fn train(
                     cfg.eval_episodes,
                     workers.as_ref(),
                 )?;
-                eval_point(&mut point, &evals);
+                eval_point(&mut point, &evals, selection);
                 let spl = selection_spl(&evals, selection);
                 let line: Vec<String> = evals
                     .iter()

@@ -71,6 +71,16 @@ fn re_laid_files_load_read_their_own_features_and_train() {
         .best_evaluations
         .iter()
         .any(|ev| ev.split == "val_relayout"));
+    // the curves carry the selection split's evaluations
+    let curves = vln_train::curves::read_jsonl(&out.path().join("run").join("curves.jsonl"))
+        .expect("curves");
+    let evals: Vec<usize> = curves
+        .iter()
+        .filter(|p| p.selection_sr.is_some() && p.selection_spl.is_some())
+        .map(|p| p.iteration)
+        .collect();
+    assert_eq!(evals, vec![2, 4]);
+    assert!(curves.iter().all(|p| p.val_seen_sr.is_none()));
 }
 
 #[test]
