@@ -4,15 +4,16 @@
 # CPU thread (about four hours on one core), phases 6-8 on train + the augmented paths, two
 # threads (about four more hours on a shared 2-core machine), phase 9 on train + a file of
 # 231 180 augmented paths, two threads (about 1.5 hours), phase 10 on the same file at 70%
-# augmented (about 1.4 hours).
+# augmented (about 1.4 hours), phase 11 on eight re-laid variants of the training houses as
+# well (about 1.2 hours).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6, 9 and 10: the best model
+# Every phase resumes the previous one's last/ checkpoint (phases 6, 9, 10 and 11: the best model
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
-# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL ends up
-# in OUT (the trainer state carries the best score across resumes; when phases 1-5 were first
+# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phase 11:
+# val_relayout SPL) ends up in OUT (the trainer state carries the best score across resumes; when phases 1-5 were first
 # run the trainer picked on val_unseen, which chose the same iteration 10000 checkpoint).
 set -euo pipefail
 cd "$(dirname "$0")/../../.."
@@ -72,5 +73,25 @@ phase 9 --resume "$OUT" --fresh-optimizer --train-files train,train_aug240k --au
 phase 10 --resume "$OUT" --fresh-optimizer --train-files train,train_aug240k --aug-ratio 0.7 \
   --threads 2 --iterations 5000 --batch-size 16 --lr 2e-4 --warmup 50 --schedule cosine \
   --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+# 11: re-laid houses (vln-client benchmark relayout: the 61 training scans' graphs with new
+# rooms, objects, doors, decor and noise): eight variants of 45 000 paths pooled with the
+# 231 180 augmented paths, 13 of each 16 from the pool, a fifth cosine, and the checkpoint
+# picked on a held-out variant (val_relayout: variant 999, 300 paths) instead of val_seen.
+BENCH=${VLN_BENCHMARK_DIR:-.cache}/benchmark
+cargo build --release -p vln-client >/dev/null
+for k in 1 2 3 4 5 6 7 8; do
+  [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
+    target/release/vln-client benchmark relayout --variant "$k" --paths 45000 --out "$BENCH" >&2
+done
+[ -f "$BENCH/R2R_val_relayout.json" ] ||
+  target/release/vln-client benchmark relayout --variant 999 --paths 300 --name val_relayout \
+    --out "$BENCH" >&2
+RELAID=train_relayout1,train_relayout2,train_relayout3,train_relayout4,train_relayout5
+RELAID=$RELAID,train_relayout6,train_relayout7,train_relayout8
+phase 11 --resume "$OUT" --fresh-optimizer --train-files "train,train_aug240k,$RELAID" \
+  --aug-ratio 0.8 --selection-split val_relayout --threads 2 --iterations 5500 --batch-size 16 \
+  --lr 2.5e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
+  --il-feedback mixed
 "$BIN" eval --model "$OUT" --split val_seen
+"$BIN" eval --model "$OUT" --split val_relayout
 "$BIN" eval --model "$OUT" --split val_unseen
