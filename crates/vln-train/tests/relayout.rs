@@ -8,22 +8,28 @@ mod common;
 use common::*;
 use vln_env::benchmark::{relayout_base, write_relayout, BenchmarkConfig};
 use vln_env::{FeatureSource, FeatureStore};
-use vln_model::StateUpdate;
+use vln_model::{InstructionTokenizer, StateUpdate};
 use vln_train::data::{default_tokenizer, DataSource, Dataset};
 use vln_train::trainer::{prepare, train, Init};
 use vln_train::TrainConfig;
+
+/// The small world generated into `dir`, its data source and the bundled tokenizer.
+fn small_world_at(dir: &std::path::Path) -> (DataSource, InstructionTokenizer) {
+    let source = DataSource::Benchmark {
+        small: true,
+        dir: Some(dir.to_path_buf()),
+    };
+    let tok = default_tokenizer(80).expect("vocabulary");
+    Dataset::load(&source, &tok).expect("world");
+    (source, tok)
+}
 
 #[test]
 fn re_laid_files_load_read_their_own_features_and_train() {
     let tmp = tempfile::tempdir().expect("tmp");
     let world = tmp.path().join("world");
-    let source = DataSource::Benchmark {
-        small: true,
-        dir: Some(world.clone()),
-    };
-    let tok = default_tokenizer(80).expect("vocabulary");
     // the world first, then two variants beside it: one to train on, one held out
-    Dataset::load(&source, &tok).expect("world");
+    let (source, tok) = small_world_at(&world);
     let config = BenchmarkConfig::small();
     let r1 = write_relayout(&config, 1, 80, "train_relayout1", &world).expect("variant 1");
     write_relayout(&config, 7, 20, "val_relayout", &world).expect("variant 7");
@@ -87,12 +93,7 @@ fn re_laid_files_load_read_their_own_features_and_train() {
 fn a_re_laid_file_without_its_store_names_the_unknown_scan() {
     let tmp = tempfile::tempdir().expect("tmp");
     let world = tmp.path().join("world");
-    let source = DataSource::Benchmark {
-        small: true,
-        dir: Some(world.clone()),
-    };
-    let tok = default_tokenizer(80).expect("vocabulary");
-    Dataset::load(&source, &tok).expect("world");
+    let (source, tok) = small_world_at(&world);
     let r = write_relayout(&BenchmarkConfig::small(), 3, 10, "train_relayout3", &world)
         .expect("variant 3");
     std::fs::remove_file(&r.store).expect("remove the store");
