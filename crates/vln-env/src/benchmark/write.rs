@@ -85,10 +85,10 @@ fn read_source(path: &Path, conn: &Connectivity) -> Result<(Vec<SourcePath>, BTr
 }
 
 pub(super) struct SplitOutput {
-    pub(super) split: Split,
+    split: Split,
     pub(super) entries: Vec<R2rPath>,
     pub(super) stats: SplitStats,
-    pub(super) memory_ids: Vec<String>,
+    memory_ids: Vec<String>,
 }
 
 /// One path's entry with its instructions, and which of them need memory.
@@ -273,12 +273,12 @@ pub(super) fn io_err(path: &Path) -> impl Fn(std::io::Error) -> EnvError + '_ {
 
 /// The graphs, layouts and real R2R paths a world is planned on.
 pub(super) struct Sources {
-    pub(super) conn: Connectivity,
+    conn: Connectivity,
     scan_ids: Vec<String>,
     layouts: Vec<SceneLayout>,
     train_src: Vec<SourcePath>,
     val_src: Vec<SourcePath>,
-    pub(super) train_scans: BTreeSet<String>,
+    train_scans: BTreeSet<String>,
     val_scans: BTreeSet<String>,
 }
 
