@@ -5,14 +5,14 @@
 # threads (about four more hours on a shared 2-core machine), phase 9 on train + a file of
 # 231 180 augmented paths, two threads (about 1.5 hours), phase 10 on the same file at 70%
 # augmented (about 1.4 hours), phase 11 on eight re-laid variants of the training houses as
-# well (about 1.2 hours).
+# well (about 1.2 hours), phase 12 on those alone (about 15 minutes).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6, 9, 10 and 11: the best model
+# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-12: the best model
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
-# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phase 11:
+# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phases 11-12:
 # val_relayout SPL) ends up in OUT (the trainer state carries the best score across resumes; when phases 1-5 were first
 # run the trainer picked on val_unseen, which chose the same iteration 10000 checkpoint).
 set -euo pipefail
@@ -92,6 +92,11 @@ phase 11 --resume "$OUT" --fresh-optimizer --train-files "train,train_aug240k,$R
   --aug-ratio 0.8 --selection-split val_relayout --threads 2 --iterations 5500 --batch-size 16 \
   --lr 2.5e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
   --il-feedback mixed
+# 12: the best model so far on the eight re-laid files alone (all 16 of each batch), a short
+# cosine from a low peak, fresh optimizer, the same selection.
+phase 12 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID" --aug-ratio 1.0 \
+  --selection-split val_relayout --threads 2 --iterations 1200 --batch-size 16 --lr 5e-5 \
+  --warmup 20 --schedule cosine --eval-every 300 --feature-dropout 0.4 --il-feedback mixed
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_relayout
 "$BIN" eval --model "$OUT" --split val_unseen
