@@ -154,8 +154,7 @@ impl Dataset {
                 let store_path = benchmark::relayout_store(dir, name);
                 if store_path.is_file() {
                     let store = FeatureStore::open(&store_path)?;
-                    let scans: BTreeSet<&str> = store.keys().map(|(scan, _)| scan).collect();
-                    benchmark::add_relayout_graphs(connectivity, scans);
+                    benchmark::add_relayout_graphs(connectivity, store.scans());
                     stores.push(store);
                 }
                 splits.insert(name.clone(), load_r2r(&path, connectivity)?);

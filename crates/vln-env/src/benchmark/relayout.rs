@@ -13,13 +13,12 @@
 //! `R2R_train_relayout<k>.json` and `features.train_relayout<k>.f16.store`. Loaders register the
 //! renamed graphs with [`add_relayout_graphs`].
 
-use std::collections::HashSet;
 use std::path::{Path, PathBuf};
 
 use super::layout::SceneLayout;
 use super::splits::{plan_split, ScanContext, Split};
 use super::stats::SplitStats;
-use super::write::{io_err, par_map, plan_standard, write_features, write_split, Sources};
+use super::write::{io_err, par_map, plan_standard, write_features, write_split, PairSet, Sources};
 use super::BenchmarkConfig;
 use crate::episodes::write_r2r;
 use crate::error::{EnvError, Result};
@@ -166,7 +165,7 @@ pub fn write_relayout(
         })
         .collect();
     // a standard pair of a base scan is excluded in each of its variants
-    let mut exclude: HashSet<(String, usize, usize)> = standard
+    let mut exclude: PairSet = standard
         .into_iter()
         .map(|(scan, a, b)| (relayout_scan_id(&scan, variant), a, b))
         .collect();

@@ -33,19 +33,13 @@ impl ChainedFeatures {
                     stores[0].path().display()
                 )));
             }
-            for (scan, _) in store.keys() {
-                match by_scan.get(scan) {
-                    Some(&j) if j != i => {
-                        return Err(EnvError::Features(format!(
+            for scan in store.scans() {
+                if let Some(j) = by_scan.insert(scan.to_string(), i) {
+                    return Err(EnvError::Features(format!(
                         "scan '{scan}' is in both {} and {}; a chained scan must live in one store",
                         stores[j].path().display(),
                         store.path().display()
-                    )))
-                    }
-                    Some(_) => {}
-                    None => {
-                        by_scan.insert(scan.to_string(), i);
-                    }
+                    )));
                 }
             }
         }

@@ -358,6 +358,11 @@ impl FeatureStore {
         self.keys.iter().map(|(s, v)| (s.as_str(), v.as_str()))
     }
 
+    /// The scans the store holds (each once, in no particular order).
+    pub fn scans(&self) -> impl Iterator<Item = &str> {
+        self.index.keys().map(String::as_str)
+    }
+
     /// True when the store has features for the viewpoint.
     pub fn contains(&self, scan: &str, viewpoint: &str) -> bool {
         self.row_of(scan, viewpoint).is_some()
