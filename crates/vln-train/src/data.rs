@@ -6,6 +6,7 @@ use std::path::{Path, PathBuf};
 
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use rayon::prelude::*;
 use vln_env::benchmark::{self, BenchmarkConfig, BenchmarkSummary, Split};
 use vln_env::{
     load_r2r, ChainedFeatures, Connectivity, Episode, FeatureSource, FeatureStore, ScanGraph,
@@ -254,34 +255,13 @@ impl Dataset {
     ) -> Result<Self> {
         let mut splits = BTreeMap::new();
         for (name, eps) in episodes {
-            let mut out = Vec::with_capacity(eps.len());
-            for episode in eps {
-                let graph = connectivity.get(&episode.scan)?;
-                let reference = episode.path_indices(graph).ok_or_else(|| {
-                    TrainError::Data(format!(
-                        "{name}: episode {}: a path viewpoint is not in scan {}",
-                        episode.instr_id, episode.scan
-                    ))
-                })?;
-                if reference.len() < 2 {
-                    return Err(TrainError::Data(format!(
-                        "{name}: episode {} has no goal (test-style file); training and \
-                         offline evaluation need the full reference path",
-                        episode.instr_id
-                    )));
-                }
-                let tokens = tokenizer
-                    .encode(&episode.instruction)
-                    .map_err(|e| {
-                        TrainError::Data(format!("{name}: episode {}: {e}", episode.instr_id))
-                    })?
-                    .ids;
-                out.push(EpisodeData {
-                    episode,
-                    tokens,
-                    reference,
-                });
-            }
+            // Tokenizing is most of a large load (1.8 M episodes): spread it over rayon's
+            // threads. The order is kept, and the first bad episode in file order is reported.
+            let mapped: Vec<Result<EpisodeData>> = eps
+                .into_par_iter()
+                .map(|episode| map_episode(&name, &connectivity, tokenizer, episode))
+                .collect();
+            let out = mapped.into_iter().collect::<Result<Vec<_>>>()?;
             splits.insert(name, out);
         }
         if splits.get("train").is_none_or(|t| t.is_empty()) {
@@ -334,6 +314,38 @@ impl Dataset {
         (preferred != "val_unseen" && self.splits.get(preferred).is_some_and(|v| !v.is_empty()))
             .then(|| preferred.to_string())
     }
+}
+
+/// One episode of split `name` tokenized and mapped onto its graph.
+fn map_episode(
+    name: &str,
+    connectivity: &Connectivity,
+    tokenizer: &InstructionTokenizer,
+    episode: Episode,
+) -> Result<EpisodeData> {
+    let graph = connectivity.get(&episode.scan)?;
+    let reference = episode.path_indices(graph).ok_or_else(|| {
+        TrainError::Data(format!(
+            "{name}: episode {}: a path viewpoint is not in scan {}",
+            episode.instr_id, episode.scan
+        ))
+    })?;
+    if reference.len() < 2 {
+        return Err(TrainError::Data(format!(
+            "{name}: episode {} has no goal (test-style file); training and \
+             offline evaluation need the full reference path",
+            episode.instr_id
+        )));
+    }
+    let tokens = tokenizer
+        .encode(&episode.instruction)
+        .map_err(|e| TrainError::Data(format!("{name}: episode {}: {e}", episode.instr_id)))?
+        .ids;
+    Ok(EpisodeData {
+        episode,
+        tokens,
+        reference,
+    })
 }
 
 /// Indices of the training episodes kept for a share of the data, chosen by path (all of a
