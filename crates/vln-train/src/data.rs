@@ -253,14 +253,20 @@ impl Dataset {
         tokenizer: &InstructionTokenizer,
         description: String,
     ) -> Result<Self> {
+        let pool = loader_pool();
         let mut splits = BTreeMap::new();
         for (name, eps) in episodes {
-            // Tokenizing is most of a large load (1.8 M episodes): spread it over rayon's
-            // threads. The order is kept, and the first bad episode in file order is reported.
-            let mapped: Vec<Result<EpisodeData>> = eps
-                .into_par_iter()
-                .map(|episode| map_episode(&name, &connectivity, tokenizer, episode))
-                .collect();
+            // Tokenizing is most of a large load (1.8 M episodes): spread it over every core.
+            // The order is kept, and the first bad episode in file order is reported.
+            let map_all = || -> Vec<Result<EpisodeData>> {
+                eps.into_par_iter()
+                    .map(|episode| map_episode(&name, &connectivity, tokenizer, episode))
+                    .collect()
+            };
+            let mapped = match &pool {
+                Some(pool) => pool.install(map_all),
+                None => map_all(),
+            };
             let out = mapped.into_iter().collect::<Result<Vec<_>>>()?;
             splits.insert(name, out);
         }
@@ -314,6 +320,18 @@ impl Dataset {
         (preferred != "val_unseen" && self.splits.get(preferred).is_some_and(|v| !v.is_empty()))
             .then(|| preferred.to_string())
     }
+}
+
+/// A pool of one thread per core for loading: the trainer's global pool has one thread (its
+/// parallelism is the data-parallel workers'), which would make the load serial. `None` (the
+/// global pool) when the system refuses the threads.
+fn loader_pool() -> Option<rayon::ThreadPool> {
+    let cores = std::thread::available_parallelism().map_or(1, |n| n.get());
+    rayon::ThreadPoolBuilder::new()
+        .num_threads(cores)
+        .thread_name(|i| format!("vln-load-{i}"))
+        .build()
+        .ok()
 }
 
 /// One episode of split `name` tokenized and mapped onto its graph.
