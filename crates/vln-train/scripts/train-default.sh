@@ -5,10 +5,11 @@
 # threads (about four more hours on a shared 2-core machine), phase 9 on train + a file of
 # 231 180 augmented paths, two threads (about 1.5 hours), phase 10 on the same file at 70%
 # augmented (about 1.4 hours), phase 11 on eight re-laid variants of the training houses as
-# well (about 1.2 hours), phase 12 on those alone (about 15 minutes).
+# well (about 1.2 hours), phase 12 on those alone (about 15 minutes), phase 13 on 24 new
+# re-laid variants alone (about 1.7 hours).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-12: the best model
+# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-13: the best model
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
@@ -97,6 +98,18 @@ phase 11 --resume "$OUT" --fresh-optimizer --train-files "train,train_aug240k,$R
 phase 12 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID" --aug-ratio 1.0 \
   --selection-split val_relayout --threads 2 --iterations 1200 --batch-size 16 --lr 5e-5 \
   --warmup 20 --schedule cosine --eval-every 300 --feature-dropout 0.4 --il-feedback mixed
+# 13: the best model so far on 24 new re-laid variants (K = 9..32, 10 000 paths each: more
+# layouts, fewer paths per layout) alone, a sixth cosine from a middle peak, fresh optimizer,
+# the same selection.
+RELAID13=train
+for k in $(seq 9 32); do
+  [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
+    target/release/vln-client benchmark relayout --variant "$k" --paths 10000 --out "$BENCH" >&2
+  RELAID13=$RELAID13,train_relayout$k
+done
+phase 13 --resume "$OUT" --fresh-optimizer --train-files "$RELAID13" --aug-ratio 1.0 \
+  --selection-split val_relayout --threads 2 --iterations 5000 --batch-size 16 --lr 1.5e-4 \
+  --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_relayout
 "$BIN" eval --model "$OUT" --split val_unseen
