@@ -13,7 +13,7 @@
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
-# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phases 11-12:
+# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phases 11-13:
 # val_relayout SPL) ends up in OUT (the trainer state carries the best score across resumes; when phases 1-5 were first
 # run the trainer picked on val_unseen, which chose the same iteration 10000 checkpoint).
 set -euo pipefail
@@ -110,6 +110,12 @@ done
 phase 13 --resume "$OUT" --fresh-optimizer --train-files "$RELAID13" --aug-ratio 1.0 \
   --selection-split val_relayout --threads 2 --iterations 5000 --batch-size 16 --lr 1.5e-4 \
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+# A second held-out variant, never picked on, compared phase 13's pick with phase 12's (the
+# README's phase 13 section): it shipped because it was ahead there.
+[ -f "$BENCH/R2R_val_relayout2.json" ] ||
+  target/release/vln-client benchmark relayout --variant 998 --paths 300 --name val_relayout2 \
+    --out "$BENCH" >&2
+"$BIN" eval --model "$OUT" --split val_relayout2
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_relayout
 "$BIN" eval --model "$OUT" --split val_unseen
