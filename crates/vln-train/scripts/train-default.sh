@@ -6,14 +6,14 @@
 # 231 180 augmented paths, two threads (about 1.5 hours), phase 10 on the same file at 70%
 # augmented (about 1.4 hours), phase 11 on eight re-laid variants of the training houses as
 # well (about 1.2 hours), phase 12 on those alone (about 15 minutes), phase 13 on 24 new
-# re-laid variants alone (about 1.7 hours).
+# re-laid variants alone (about 1.7 hours), phase 14 on 16 more (about 1.3 hours).
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-13: the best model
+# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-14: the best model
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
-# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phases 11-13:
+# (the checkpoints of the time did not keep them). The best checkpoint by val_seen SPL (phases 11-14:
 # val_relayout SPL) ends up in OUT (the trainer state carries the best score across resumes; when phases 1-5 were first
 # run the trainer picked on val_unseen, which chose the same iteration 10000 checkpoint).
 set -euo pipefail
@@ -115,6 +115,24 @@ phase 13 --resume "$OUT" --fresh-optimizer --train-files "$RELAID13" --aug-ratio
 [ -f "$BENCH/R2R_val_relayout2.json" ] ||
   target/release/vln-client benchmark relayout --variant 998 --paths 300 --name val_relayout2 \
     --out "$BENCH" >&2
+# 14: the best model so far on 16 more new variants (K = 33..48, 10 000 paths each; 18 GB of
+# stores), a seventh, shorter cosine from a slightly lower peak, fresh optimizer, the same
+# selection.
+# A third held-out variant (val_relayout3), made before phase 14 ended and never picked on,
+# decided between phase 14's pick and phase 13's (the README's phase 14 section).
+RELAID14=train
+for k in $(seq 33 48); do
+  [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
+    target/release/vln-client benchmark relayout --variant "$k" --paths 10000 --out "$BENCH" >&2
+  RELAID14=$RELAID14,train_relayout$k
+done
+[ -f "$BENCH/R2R_val_relayout3.json" ] ||
+  target/release/vln-client benchmark relayout --variant 997 --paths 300 --name val_relayout3 \
+    --out "$BENCH" >&2
+phase 14 --resume "$OUT" --fresh-optimizer --train-files "$RELAID14" --aug-ratio 1.0 \
+  --selection-split val_relayout --threads 2 --iterations 4000 --batch-size 16 --lr 1.2e-4 \
+  --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+"$BIN" eval --model "$OUT" --split val_relayout3
 "$BIN" eval --model "$OUT" --split val_relayout2
 "$BIN" eval --model "$OUT" --split val_seen
 "$BIN" eval --model "$OUT" --split val_relayout
