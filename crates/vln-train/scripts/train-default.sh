@@ -80,15 +80,22 @@ phase 10 --resume "$OUT" --fresh-optimizer --train-files train,train_aug240k --a
 # picked on a held-out variant (val_relayout: variant 999, 300 paths) instead of val_seen.
 BENCH=${VLN_BENCHMARK_DIR:-.cache}/benchmark
 cargo build --release -p vln-client >/dev/null
-for k in 1 2 3 4 5 6 7 8; do
-  [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
-    target/release/vln-client benchmark relayout --variant "$k" --paths 45000 --out "$BENCH" >&2
-done
-[ -f "$BENCH/R2R_val_relayout.json" ] ||
-  target/release/vln-client benchmark relayout --variant 999 --paths 300 --name val_relayout \
-    --out "$BENCH" >&2
-RELAID=train_relayout1,train_relayout2,train_relayout3,train_relayout4,train_relayout5
-RELAID=$RELAID,train_relayout6,train_relayout7,train_relayout8
+relaid() { # first last paths: lays the missing variants, prints their split names joined by ','
+  local k names=()
+  for k in $(seq "$1" "$2"); do
+    [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
+      target/release/vln-client benchmark relayout --variant "$k" --paths "$3" --out "$BENCH" >&2
+    names+=("train_relayout$k")
+  done
+  (IFS=,; echo "${names[*]}")
+}
+heldout() { # variant name: lays a 300-path held-out split once
+  [ -f "$BENCH/R2R_$2.json" ] ||
+    target/release/vln-client benchmark relayout --variant "$1" --paths 300 --name "$2" \
+      --out "$BENCH" >&2
+}
+RELAID=$(relaid 1 8 45000)
+heldout 999 val_relayout
 phase 11 --resume "$OUT" --fresh-optimizer --train-files "train,train_aug240k,$RELAID" \
   --aug-ratio 0.8 --selection-split val_relayout --threads 2 --iterations 5500 --batch-size 16 \
   --lr 2.5e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
@@ -101,35 +108,21 @@ phase 12 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID" --aug-r
 # 13: the best model so far on 24 new re-laid variants (K = 9..32, 10 000 paths each: more
 # layouts, fewer paths per layout) alone, a sixth cosine from a middle peak, fresh optimizer,
 # the same selection.
-RELAID13=train
-for k in $(seq 9 32); do
-  [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
-    target/release/vln-client benchmark relayout --variant "$k" --paths 10000 --out "$BENCH" >&2
-  RELAID13=$RELAID13,train_relayout$k
-done
-phase 13 --resume "$OUT" --fresh-optimizer --train-files "$RELAID13" --aug-ratio 1.0 \
+RELAID13=$(relaid 9 32 10000)
+phase 13 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID13" --aug-ratio 1.0 \
   --selection-split val_relayout --threads 2 --iterations 5000 --batch-size 16 --lr 1.5e-4 \
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
 # A second held-out variant, never picked on, compared phase 13's pick with phase 12's (the
 # README's phase 13 section): it shipped because it was ahead there.
-[ -f "$BENCH/R2R_val_relayout2.json" ] ||
-  target/release/vln-client benchmark relayout --variant 998 --paths 300 --name val_relayout2 \
-    --out "$BENCH" >&2
+heldout 998 val_relayout2
 # 14: the best model so far on 16 more new variants (K = 33..48, 10 000 paths each; 18 GB of
 # stores), a seventh, shorter cosine from a slightly lower peak, fresh optimizer, the same
 # selection.
 # A third held-out variant (val_relayout3), made before phase 14 ended and never picked on,
 # decided between phase 14's pick and phase 13's (the README's phase 14 section).
-RELAID14=train
-for k in $(seq 33 48); do
-  [ -f "$BENCH/R2R_train_relayout$k.json" ] ||
-    target/release/vln-client benchmark relayout --variant "$k" --paths 10000 --out "$BENCH" >&2
-  RELAID14=$RELAID14,train_relayout$k
-done
-[ -f "$BENCH/R2R_val_relayout3.json" ] ||
-  target/release/vln-client benchmark relayout --variant 997 --paths 300 --name val_relayout3 \
-    --out "$BENCH" >&2
-phase 14 --resume "$OUT" --fresh-optimizer --train-files "$RELAID14" --aug-ratio 1.0 \
+RELAID14=$(relaid 33 48 10000)
+heldout 997 val_relayout3
+phase 14 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID14" --aug-ratio 1.0 \
   --selection-split val_relayout --threads 2 --iterations 4000 --batch-size 16 --lr 1.2e-4 \
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
 "$BIN" eval --model "$OUT" --split val_relayout3
