@@ -125,6 +125,16 @@ heldout 997 val_relayout3
 phase 14 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID14" --aug-ratio 1.0 \
   --selection-split val_relayout --threads 2 --iterations 4000 --batch-size 16 --lr 1.2e-4 \
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+# 15: the best model so far on 16 more new variants (K = 49..64, 10 000 paths each), an eighth,
+# shorter cosine from a lower peak, fresh optimizer, the same selection. The rule, written
+# before it ran: phase 15's pick ships if its SPL on a fifth held-out variant (val_relayout5,
+# made before the run, never picked on) is at least phase 14's; val_unseen plays no part.
+RELAID15=$(relaid 49 64 10000)
+heldout 995 val_relayout5
+phase 15 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID15" --aug-ratio 1.0 \
+  --selection-split val_relayout --threads 2 --iterations 3500 --batch-size 16 --lr 1e-4 \
+  --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+"$BIN" eval --model "$OUT" --split val_relayout5
 "$BIN" eval --model "$OUT" --split val_relayout3
 "$BIN" eval --model "$OUT" --split val_relayout2
 "$BIN" eval --model "$OUT" --split val_seen
