@@ -126,14 +126,27 @@ phase 14 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID14" --aug
   --selection-split val_relayout --threads 2 --iterations 4000 --batch-size 16 --lr 1.2e-4 \
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
 # 15: the best model so far on 16 more new variants (K = 49..64, 10 000 paths each), an eighth,
-# shorter cosine from a lower peak, fresh optimizer, the same selection. The rule, written
-# before it ran: phase 15's pick ships if its SPL on a fifth held-out variant (val_relayout5,
-# made before the run, never picked on) is at least phase 14's; val_unseen plays no part.
+# shorter cosine from a lower peak, fresh optimizer, the same selection, into its own folder.
+# The rule, written before it ran: phase 15's pick ships if its SPL on a fifth held-out variant
+# (val_relayout5, made before the run, never picked on) is at least phase 14's; val_unseen
+# plays no part. It was not (the README's phase 15 section), so OUT keeps phase 14's model.
 RELAID15=$(relaid 49 64 10000)
 heldout 995 val_relayout5
-phase 15 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID15" --aug-ratio 1.0 \
-  --selection-split val_relayout --threads 2 --iterations 3500 --batch-size 16 --lr 1e-4 \
-  --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+P15=$RUNS/phase15/model-out
+echo "== phase 15 (into $P15)" >&2
+"$BIN" train --run-dir "$RUNS/phase15" --out "$P15" --seed 0 --name grvln-bert-default \
+  --no-progress --log-every 100 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID15" \
+  --aug-ratio 1.0 --selection-split val_relayout --threads 2 --iterations 3500 --batch-size 16 \
+  --lr 1e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
+  --il-feedback mixed 2> >(tee "$RUNS/phase15.log" >&2)
+# A soup: the uniform weight average of phase 14's model, phase 15's pick and phase 15's last
+# checkpoint (one start, one lineage). The rule, written before the soup was evaluated on
+# anything: it ships if its SPL on a sixth held-out variant (val_relayout6, made after phase 15
+# and used for nothing else) is at least phase 14's; val_unseen plays no part.
+heldout 994 val_relayout6
+SOUP=$RUNS/soup
+"$BIN" average --model "$OUT" --model "$P15" --model "$RUNS/phase15/last" --out "$SOUP"
+"$BIN" compare --model "$SOUP" --against "$OUT" --split val_relayout6
 "$BIN" eval --model "$OUT" --split val_relayout5
 "$BIN" eval --model "$OUT" --split val_relayout3
 "$BIN" eval --model "$OUT" --split val_relayout2

@@ -11,6 +11,7 @@
 //!   it splits every batch over the workers of [`parallel`].
 
 pub mod adamw;
+pub mod average;
 pub mod checkpoint;
 pub mod compare;
 pub mod config;

@@ -39,6 +39,10 @@ enum Command {
     /// Compare two model directories on the same episodes of a split: each metric's mean for
     /// both, the mean of the per-episode differences and its paired standard error.
     Compare(CompareArgs),
+    /// Average the weights of model directories of one configuration (uniform mean, in the
+    /// order given) into a new model directory: stochastic weight averaging over a run's
+    /// checkpoints, or a soup of fine-tunes from one start.
+    Average(AverageArgs),
     /// Print a Markdown table of finished runs (their evaluations.json and speed.json): the
     /// training cost per 1000 episodes, SR/SPL on val_seen, TL/NE/OSR/SR/SPL on val_unseen and SR
     /// on the history-dependent episodes, each as mean ± standard error.
@@ -403,6 +407,33 @@ struct CompareArgs {
     /// Print the comparison as JSON.
     #[arg(long)]
     json: bool,
+}
+
+#[derive(Debug, Args)]
+struct AverageArgs {
+    /// A model directory to average (give two or more: --model A --model B ...).
+    #[arg(long = "model", required = true)]
+    models: Vec<PathBuf>,
+    /// The model directory to write.
+    #[arg(long)]
+    out: PathBuf,
+    /// Storage precision of the averaged weights: f16 (as models/default) or f32.
+    #[arg(long, default_value = "f16", value_parser = ["f16", "f32"])]
+    precision: String,
+}
+
+fn run_average(a: &AverageArgs) -> Result<()> {
+    let precision = match a.precision.as_str() {
+        "f32" => vln_model::StoragePrecision::F32,
+        _ => vln_model::StoragePrecision::F16,
+    };
+    let sha = vln_train::average::average_model_dirs(&a.models, &a.out, precision)?;
+    println!(
+        "averaged {} models into {} (model.safetensors sha256 {sha})",
+        a.models.len(),
+        a.out.display()
+    );
+    Ok(())
 }
 
 fn parse<T: std::str::FromStr<Err = vln_train::TrainError>>(s: &str) -> Result<T> {
@@ -792,6 +823,7 @@ fn main() -> Result<()> {
         Command::Train(a) => run_train(a, threads),
         Command::Eval(a) => run_eval(a, threads),
         Command::Compare(a) => run_compare(a, threads),
+        Command::Average(a) => run_average(a),
         Command::Table { run_dirs } => print_table(run_dirs),
         Command::Plot { run_dir } => {
             let points = read_jsonl(&run_dir.join("curves.jsonl"))?;

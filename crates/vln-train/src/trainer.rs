@@ -338,7 +338,7 @@ pub fn mix(seed: u64, counter: u64, tag: u64) -> u64 {
 
 /// The revision the trainer was built from (`build.rs`; `-modified` when tracked files had
 /// uncommitted changes).
-fn git_revision() -> String {
+pub(crate) fn git_revision() -> String {
     env!("VLN_TRAIN_BUILD_REVISION").to_string()
 }
 
