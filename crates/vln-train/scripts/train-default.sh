@@ -6,10 +6,12 @@
 # 231 180 augmented paths, two threads (about 1.5 hours), phase 10 on the same file at 70%
 # augmented (about 1.4 hours), phase 11 on eight re-laid variants of the training houses as
 # well (about 1.2 hours), phase 12 on those alone (about 15 minutes), phase 13 on 24 new
-# re-laid variants alone (about 1.7 hours), phase 14 on 16 more (about 1.3 hours).
+# re-laid variants alone (about 1.7 hours), phase 14 on 16 more (about 1.3 hours), phase 15 on
+# 16 more again (about 35 minutes on a faster machine), then the weight average of phase 14's
+# model and phase 15's pick and last checkpoint, which ships.
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-14: the best model
+# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-15: the best model
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
@@ -147,6 +149,9 @@ heldout 994 val_relayout6
 SOUP=$RUNS/soup
 "$BIN" average --model "$OUT" --model "$P15" --model "$RUNS/phase15/last" --out "$SOUP"
 "$BIN" compare --model "$SOUP" --against "$OUT" --split val_relayout6
+# It was ahead there (the README's phase 15 section), so the soup is the default model.
+cp "$SOUP"/config.json "$SOUP"/model.safetensors "$SOUP"/tokenizer.json "$SOUP"/metadata.json "$OUT"/
+"$BIN" eval --model "$OUT" --split val_relayout6
 "$BIN" eval --model "$OUT" --split val_relayout5
 "$BIN" eval --model "$OUT" --split val_relayout3
 "$BIN" eval --model "$OUT" --split val_relayout2
