@@ -152,6 +152,23 @@ SOUP=$RUNS/soup
 # It was ahead there (the README's phase 15 section), so the soup is the default model.
 cp "$SOUP"/config.json "$SOUP"/model.safetensors "$SOUP"/tokenizer.json "$SOUP"/metadata.json "$OUT"/
 "$BIN" eval --model "$OUT" --split val_relayout6
+# 16: the soup on 16 more new variants (K = 65..80), phase 15's settings, into its own folder;
+# the candidate is the average of the soup, phase 16's pick and phase 16's last checkpoint (phase
+# 16's pick alone is not one). The rule, written before phase 16 ran: that average ships if its
+# SPL on a seventh held-out variant (val_relayout7, made before the run, used for nothing else)
+# is at least the soup's; val_unseen plays no part.
+RELAID16=$(relaid 65 80 10000)
+heldout 993 val_relayout7
+P16=$RUNS/phase16/model-out
+echo "== phase 16 (into $P16)" >&2
+"$BIN" train --run-dir "$RUNS/phase16" --out "$P16" --seed 0 --name grvln-bert-default \
+  --no-progress --log-every 100 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID16" \
+  --aug-ratio 1.0 --selection-split val_relayout --threads 2 --iterations 3500 --batch-size 16 \
+  --lr 1e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
+  --il-feedback mixed 2> >(tee "$RUNS/phase16.log" >&2)
+SOUP2=$RUNS/soup2
+"$BIN" average --model "$OUT" --model "$P16" --model "$RUNS/phase16/last" --out "$SOUP2"
+"$BIN" compare --model "$SOUP2" --against "$OUT" --split val_relayout7
 "$BIN" eval --model "$OUT" --split val_relayout5
 "$BIN" eval --model "$OUT" --split val_relayout3
 "$BIN" eval --model "$OUT" --split val_relayout2
