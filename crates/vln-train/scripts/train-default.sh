@@ -8,10 +8,11 @@
 # well (about 1.2 hours), phase 12 on those alone (about 15 minutes), phase 13 on 24 new
 # re-laid variants alone (about 1.7 hours), phase 14 on 16 more (about 1.3 hours), phase 15 on
 # 16 more again (about 35 minutes on a faster machine), then the weight average of phase 14's
-# model and phase 15's pick and last checkpoint, which ships.
+# model and phase 15's pick and last checkpoint; phase 16 on that average and 16 more variants
+# (about 35 minutes), then the average of it and phase 16's pick and last checkpoint, which ships.
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
-# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-15: the best model
+# Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-16: the best model
 # so far, OUT). --stop-after ends a phase where the
 # original run was stopped (the schedule still spans its --iterations); --fresh-optimizer
 # starts AdamW's moments from zero on resume, as they did when the shipped model was trained
@@ -149,7 +150,7 @@ heldout 994 val_relayout6
 SOUP=$RUNS/soup
 "$BIN" average --model "$OUT" --model "$P15" --model "$RUNS/phase15/last" --out "$SOUP"
 "$BIN" compare --model "$SOUP" --against "$OUT" --split val_relayout6
-# It was ahead there (the README's phase 15 section), so the soup is the default model.
+# It was ahead there (the README's phase 15 section), so the soup became the default model.
 cp "$SOUP"/config.json "$SOUP"/model.safetensors "$SOUP"/tokenizer.json "$SOUP"/metadata.json "$OUT"/
 "$BIN" eval --model "$OUT" --split val_relayout6
 # 16: the soup on 16 more new variants (K = 65..80), phase 15's settings, into its own folder;
@@ -169,6 +170,11 @@ echo "== phase 16 (into $P16)" >&2
 SOUP2=$RUNS/soup2
 "$BIN" average --model "$OUT" --model "$P16" --model "$RUNS/phase16/last" --out "$SOUP2"
 "$BIN" compare --model "$SOUP2" --against "$OUT" --split val_relayout7
+# It was not behind there (SPL 0.784 against 0.782: the README's phase 16 section), so it is the
+# default model.
+cp "$SOUP2"/config.json "$SOUP2"/model.safetensors "$SOUP2"/tokenizer.json "$SOUP2"/metadata.json "$OUT"/
+"$BIN" eval --model "$OUT" --split val_relayout7
+"$BIN" eval --model "$OUT" --split val_relayout6
 "$BIN" eval --model "$OUT" --split val_relayout5
 "$BIN" eval --model "$OUT" --split val_relayout3
 "$BIN" eval --model "$OUT" --split val_relayout2
