@@ -57,8 +57,8 @@ pub fn average_tensors(sets: &[HashMap<String, Tensor>]) -> Result<HashMap<Strin
 }
 
 /// Averages the weights of model directories and writes the result as a model directory:
-/// the first model's configuration and tokenizer, metadata that lists the sources (their paths
-/// and weights' sha256). The models must share the configuration (dropout rates aside) and the
+/// the first model's configuration and tokenizer, metadata that lists the sources (their paths,
+/// weights' sha256 and own metadata). The models must share the configuration (dropout rates aside) and the
 /// tokenizer. Returns the new weights' sha256.
 pub fn average_model_dirs(
     models: &[PathBuf],
@@ -105,10 +105,13 @@ pub fn average_model_dirs(
         .map(|c| {
             let path = c.dir.join(weights::WEIGHTS_FILE);
             let bytes = std::fs::read(&path).map_err(|e| TrainError::io(&path, e))?;
+            // The source's own metadata (its training run, selection, or its own sources)
+            // keeps the lineage readable once the source folders are gone.
             Ok(json!({
                 "path": c.dir.display().to_string(),
                 "weights_sha256": weights::sha256_hex(&bytes),
                 "step": c.metadata.extra.get("step").cloned().unwrap_or(serde_json::Value::Null),
+                "metadata": c.metadata.extra,
             }))
         })
         .collect::<Result<Vec<_>>>()?;

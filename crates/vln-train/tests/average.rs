@@ -71,6 +71,18 @@ fn averaged_weights_are_the_mean_of_the_sources() {
     let from = avg.metadata.extra["averaged_from"].as_array().unwrap();
     assert_eq!(from.len(), 3);
     assert_eq!(from[1]["step"], serde_json::json!(11));
+    assert_eq!(from[2]["metadata"]["step"], serde_json::json!(12));
+    // An average of averages keeps the whole lineage.
+    let out2 = tmp.path().join("avg2");
+    average_model_dirs(
+        &[out.clone(), dirs[0].clone()],
+        &out2,
+        StoragePrecision::F32,
+    )
+    .unwrap();
+    let avg2 = load_checkpoint(&out2, None).unwrap();
+    let inner = &avg2.metadata.extra["averaged_from"][0]["metadata"]["averaged_from"];
+    assert_eq!(inner.as_array().map(Vec::len), Some(3));
     // The result loads as a network.
     vln_model::weights::model_from_tensors(&out, &avg.tensors, &config, &candle_core::Device::Cpu)
         .unwrap();
