@@ -25,7 +25,8 @@ BIN=target/release/vln-train
 cargo build --release -p vln-train >/dev/null
 OUT=${1:-.cache/default-model}
 RUNS=${DEFAULT_RUNS_DIR:-.cache/runs/default}
-COMMON=(--out "$OUT" --seed 0 --name grvln-bert-default --no-progress --log-every 100)
+TAGS=(--seed 0 --name grvln-bert-default --no-progress --log-every 100)
+COMMON=(--out "$OUT" "${TAGS[@]}")
 phase() { # number, flags...
   local n=$1; shift
   echo "== phase $n: $BIN train $* ${COMMON[*]}" >&2
@@ -128,56 +129,52 @@ heldout 997 val_relayout3
 phase 14 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID14" --aug-ratio 1.0 \
   --selection-split val_relayout --threads 2 --iterations 4000 --batch-size 16 --lr 1.2e-4 \
   --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 --il-feedback mixed
+# Phases 15-16 train beside OUT (into $RUNS/phaseN/model-out, last/ beside it) from the model in
+# OUT, with the same flags; average_into_out() then makes the mean of OUT and the phase's pick
+# and last checkpoint, compares it with OUT on a held-out split, and copies it into OUT (the
+# step the rules below kept; the README's phase 15 and 16 sections).
+RELAID_FLAGS=(--resume "$OUT" --fresh-optimizer --aug-ratio 1.0 --selection-split val_relayout
+  --threads 2 --iterations 3500 --batch-size 16 --lr 1e-4 --warmup 50 --schedule cosine
+  --eval-every 500 --feature-dropout 0.4 --il-feedback mixed)
+aside() { # number, flags...
+  local n=$1; shift
+  echo "== phase $n (into $RUNS/phase$n/model-out): $BIN train $*" >&2
+  "$BIN" train --run-dir "$RUNS/phase$n" --out "$RUNS/phase$n/model-out" "${TAGS[@]}" "$@" \
+    2> >(tee "$RUNS/phase$n.log" >&2)
+}
+average_into_out() { # phase number, held-out split
+  local dir=$RUNS/phase$1-average
+  "$BIN" average --model "$OUT" --model "$RUNS/phase$1/model-out" --model "$RUNS/phase$1/last" \
+    --out "$dir"
+  "$BIN" compare --model "$dir" --against "$OUT" --split "$2"
+  cp "$dir"/config.json "$dir"/model.safetensors "$dir"/tokenizer.json "$dir"/metadata.json "$OUT"/
+}
 # 15: the best model so far on 16 more new variants (K = 49..64, 10 000 paths each), an eighth,
 # shorter cosine from a lower peak, fresh optimizer, the same selection, into its own folder.
 # The rule, written before it ran: phase 15's pick ships if its SPL on a fifth held-out variant
 # (val_relayout5, made before the run, never picked on) is at least phase 14's; val_unseen
 # plays no part. It was not (the README's phase 15 section), so OUT keeps phase 14's model.
-RELAID15=$(relaid 49 64 10000)
 heldout 995 val_relayout5
-P15=$RUNS/phase15/model-out
-echo "== phase 15 (into $P15)" >&2
-"$BIN" train --run-dir "$RUNS/phase15" --out "$P15" --seed 0 --name grvln-bert-default \
-  --no-progress --log-every 100 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID15" \
-  --aug-ratio 1.0 --selection-split val_relayout --threads 2 --iterations 3500 --batch-size 16 \
-  --lr 1e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
-  --il-feedback mixed 2> >(tee "$RUNS/phase15.log" >&2)
-# A soup: the uniform weight average of phase 14's model, phase 15's pick and phase 15's last
+RELAID15=$(relaid 49 64 10000)
+aside 15 --train-files "train,$RELAID15" "${RELAID_FLAGS[@]}"
+# The soup: the uniform weight average of phase 14's model, phase 15's pick and phase 15's last
 # checkpoint (one start, one lineage). The rule, written before the soup was evaluated on
 # anything: it ships if its SPL on a sixth held-out variant (val_relayout6, made after phase 15
-# and used for nothing else) is at least phase 14's; val_unseen plays no part.
+# and used for nothing else) is at least phase 14's; val_unseen plays no part. It was ahead
+# there, so the soup became the default model.
 heldout 994 val_relayout6
-SOUP=$RUNS/soup
-"$BIN" average --model "$OUT" --model "$P15" --model "$RUNS/phase15/last" --out "$SOUP"
-"$BIN" compare --model "$SOUP" --against "$OUT" --split val_relayout6
-# It was ahead there (the README's phase 15 section), so the soup became the default model.
-cp "$SOUP"/config.json "$SOUP"/model.safetensors "$SOUP"/tokenizer.json "$SOUP"/metadata.json "$OUT"/
-"$BIN" eval --model "$OUT" --split val_relayout6
+average_into_out 15 val_relayout6
 # 16: the soup on 16 more new variants (K = 65..80), phase 15's settings, into its own folder;
 # the candidate is the average of the soup, phase 16's pick and phase 16's last checkpoint (phase
 # 16's pick alone is not one). The rule, written before phase 16 ran: that average ships if its
 # SPL on a seventh held-out variant (val_relayout7, made before the run, used for nothing else)
-# is at least the soup's; val_unseen plays no part.
-RELAID16=$(relaid 65 80 10000)
+# is at least the soup's; val_unseen plays no part. It was not behind there (SPL 0.784 against
+# 0.782), so it is the default model.
 heldout 993 val_relayout7
-P16=$RUNS/phase16/model-out
-echo "== phase 16 (into $P16)" >&2
-"$BIN" train --run-dir "$RUNS/phase16" --out "$P16" --seed 0 --name grvln-bert-default \
-  --no-progress --log-every 100 --resume "$OUT" --fresh-optimizer --train-files "train,$RELAID16" \
-  --aug-ratio 1.0 --selection-split val_relayout --threads 2 --iterations 3500 --batch-size 16 \
-  --lr 1e-4 --warmup 50 --schedule cosine --eval-every 500 --feature-dropout 0.4 \
-  --il-feedback mixed 2> >(tee "$RUNS/phase16.log" >&2)
-SOUP2=$RUNS/soup2
-"$BIN" average --model "$OUT" --model "$P16" --model "$RUNS/phase16/last" --out "$SOUP2"
-"$BIN" compare --model "$SOUP2" --against "$OUT" --split val_relayout7
-# It was not behind there (SPL 0.784 against 0.782: the README's phase 16 section), so it is the
-# default model.
-cp "$SOUP2"/config.json "$SOUP2"/model.safetensors "$SOUP2"/tokenizer.json "$SOUP2"/metadata.json "$OUT"/
-"$BIN" eval --model "$OUT" --split val_relayout7
-"$BIN" eval --model "$OUT" --split val_relayout6
-"$BIN" eval --model "$OUT" --split val_relayout5
-"$BIN" eval --model "$OUT" --split val_relayout3
-"$BIN" eval --model "$OUT" --split val_relayout2
-"$BIN" eval --model "$OUT" --split val_seen
-"$BIN" eval --model "$OUT" --split val_relayout
-"$BIN" eval --model "$OUT" --split val_unseen
+RELAID16=$(relaid 65 80 10000)
+aside 16 --train-files "train,$RELAID16" "${RELAID_FLAGS[@]}"
+average_into_out 16 val_relayout7
+for split in val_relayout7 val_relayout6 val_relayout5 val_relayout3 val_relayout2 val_seen \
+  val_relayout val_unseen; do
+  "$BIN" eval --model "$OUT" --split "$split"
+done
