@@ -7,8 +7,9 @@ use std::time::Instant;
 use anyhow::{bail, Context, Result};
 use clap::{Args, Subcommand};
 use vln_env::benchmark::{
-    default_dir, ensure_at, generate, relayout_file, run_baseline, split_file, write_recapture,
-    write_relayout, Baseline, BenchmarkConfig, BenchmarkSummary, Split, SUMMARY_FILE,
+    default_dir, ensure_at, generate, mirrored_file, relayout_file, run_baseline, split_file,
+    write_mirrored_relayout, write_recapture, write_relayout, Baseline, BenchmarkConfig,
+    BenchmarkSummary, Split, SUMMARY_FILE,
 };
 use vln_env::{load_r2r, Connectivity, Summary};
 
@@ -136,9 +137,15 @@ struct RelayoutArgs {
     paths: usize,
     /// The split name of the files (R2R_<NAME>.json, features.<NAME>.f16.store); default
     /// train_relayout<K>. A held-out variant under another name (e.g. val_relayout) can pick
-    /// checkpoints: `vln-train train --selection-split val_relayout`.
+    /// checkpoints: `vln-train train --selection-split val_relayout`. With --mirror the default
+    /// is train_mirror<K>.
     #[arg(long)]
     name: Option<String>,
+    /// Lay the mirror images of the training graphs (x negated: left and right swap, lengths
+    /// stay; scan ids <scan>~m<K>): floor plans that no training house has. Mirrored variant K
+    /// is a different house from plain variant K.
+    #[arg(long)]
+    mirror: bool,
 }
 
 /// Runs `vln-client benchmark ...`.
@@ -155,13 +162,22 @@ fn run_relayout(args: RelayoutArgs) -> Result<()> {
     let config = args.world.config();
     let dir = args.world.dir(&config);
     let started = Instant::now();
-    let name = args
-        .name
-        .clone()
-        .unwrap_or_else(|| relayout_file(args.variant));
-    let r = write_relayout(&config, args.variant, args.paths, &name, &dir).with_context(|| {
+    let name = args.name.clone().unwrap_or_else(|| {
+        if args.mirror {
+            mirrored_file(args.variant)
+        } else {
+            relayout_file(args.variant)
+        }
+    });
+    let write = if args.mirror {
+        write_mirrored_relayout
+    } else {
+        write_relayout
+    };
+    let r = write(&config, args.variant, args.paths, &name, &dir).with_context(|| {
         format!(
-            "laying variant {} of '{}' into {}",
+            "laying {}variant {} of '{}' into {}",
+            if args.mirror { "mirrored " } else { "" },
             args.variant,
             config.name,
             dir.display()
@@ -169,9 +185,10 @@ fn run_relayout(args: RelayoutArgs) -> Result<()> {
     })?;
     let st = &r.stats;
     println!(
-        "variant {} of '{}': {} re-laid training scans ({} viewpoints, {} rooms, {} objects, {} \
+        "{}variant {} of '{}': {} re-laid training scans ({} viewpoints, {} rooms, {} objects, {} \
          doors); {} paths, {} instructions ({:.1}% need memory, {} counting paths), {:.2} hops \
          and {:.1} m on average ({:.1} s)",
+        if r.mirrored { "mirrored " } else { "" },
         r.variant,
         config.name,
         r.scans.len(),

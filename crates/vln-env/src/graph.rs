@@ -184,6 +184,19 @@ impl ScanGraph {
         }
     }
 
+    /// The mirror image of the graph under another scan id: every position's x negated, so
+    /// every heading `h` becomes `2 pi - h` (left and right swap) while the viewpoints, edges
+    /// and edge lengths stay. What a mirrored re-laid house (the benchmark's
+    /// [`mirrored_scan_id`](crate::benchmark::mirrored_scan_id)) walks on: a floor plan no
+    /// training house has.
+    pub fn mirrored(&self, scan: &str) -> ScanGraph {
+        let mut g = self.renamed(scan);
+        for v in &mut g.viewpoints {
+            v.position[0] = -v.position[0];
+        }
+        g
+    }
+
     /// The scan id.
     pub fn scan(&self) -> &str {
         &self.scan
@@ -569,6 +582,34 @@ mod tests {
         assert_eq!(g.next_hop(e, a), None);
         assert_eq!(g.index_of("c"), Some(c));
         assert_eq!(g.index_of("zz"), None);
+    }
+
+    #[test]
+    fn a_mirrored_graph_swaps_left_and_right_and_keeps_lengths() {
+        // a at the origin, b 1 m east (+x), c 2 m north (+y) and 1 m up; a-b, a-c
+        let json = connectivity_json(
+            &["a", "b", "c"],
+            &[[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 2.0, 1.0]],
+            &[(0, 1), (0, 2)],
+        );
+        let g = ScanGraph::from_connectivity_json("s", &json).unwrap();
+        let m = g.mirrored("s~m1");
+        assert_eq!(m.scan(), "s~m1");
+        assert_eq!(m.viewpoint(1).position, [-1.0, 0.0, 0.0]);
+        assert_eq!(m.viewpoint(2).position, [0.0, 2.0, 1.0]);
+        assert_eq!(m.edge_count(), 2);
+        assert_eq!(m.edge_length(0, 1), Some(1.0));
+        assert!((m.distance(1, 2) - g.distance(1, 2)).abs() < 1e-12);
+        // b was at heading pi/2 (to the right of north); mirrored it is at 3 pi / 2 (left)
+        let (h, _) = heading_elevation(g.viewpoint(0).position, g.viewpoint(1).position);
+        let (hm, _) = heading_elevation(m.viewpoint(0).position, m.viewpoint(1).position);
+        assert!((h - PI / 2.0).abs() < 1e-12 && (hm - 3.0 * PI / 2.0).abs() < 1e-12);
+        // straight ahead stays straight ahead, and elevations stay
+        let (h, e) = heading_elevation(g.viewpoint(0).position, g.viewpoint(2).position);
+        let (hm, em) = heading_elevation(m.viewpoint(0).position, m.viewpoint(2).position);
+        assert_eq!((h, e), (hm, em));
+        // the original is untouched
+        assert_eq!(g.viewpoint(1).position, [1.0, 0.0, 0.0]);
     }
 
     #[test]

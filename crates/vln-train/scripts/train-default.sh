@@ -174,7 +174,27 @@ heldout 993 val_relayout7
 RELAID16=$(relaid 65 80 10000)
 aside 16 --train-files "train,$RELAID16" "${RELAID_FLAGS[@]}"
 average_into_out 16 val_relayout7
-for split in val_relayout7 val_relayout6 val_relayout5 val_relayout3 val_relayout2 val_seen \
+# 17: the same step on new floor plans: 8 new plain variants (K = 81..88) and 8 mirrored ones
+# (`benchmark relayout --mirror`: the training graphs' mirror images, left and right swapped,
+# scan ids <scan>~m<K>, K = 81..88), phase 16's settings, into its own folder; the candidate is
+# the average of OUT, phase 17's pick and its last checkpoint. The rule, written before phase
+# 17 ran: that average ships if its SPL on an eighth held-out variant (val_relayout8, plain,
+# made before the run, used for nothing else) is at least OUT's; val_unseen plays no part.
+mirrored() { # first last paths: lays the missing mirrored variants, prints their split names
+  local k names=()
+  for k in $(seq "$1" "$2"); do
+    [ -f "$BENCH/R2R_train_mirror$k.json" ] ||
+      target/release/vln-client benchmark relayout --mirror --variant "$k" --paths "$3" \
+        --out "$BENCH" >&2
+    names+=("train_mirror$k")
+  done
+  (IFS=,; echo "${names[*]}")
+}
+heldout 992 val_relayout8
+RELAID17="$(relaid 81 88 10000),$(mirrored 81 88 10000)"
+aside 17 --train-files "train,$RELAID17" "${RELAID_FLAGS[@]}"
+average_into_out 17 val_relayout8
+for split in val_relayout8 val_relayout7 val_relayout6 val_relayout5 val_relayout3 val_relayout2 val_seen \
   val_relayout val_unseen; do
   "$BIN" eval --model "$OUT" --split "$split"
 done

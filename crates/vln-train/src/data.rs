@@ -147,6 +147,8 @@ impl Dataset {
                             "; `vln-client benchmark generate` writes it (--aug-paths N)"
                         } else if name.starts_with("train_relayout") {
                             "; `vln-client benchmark relayout --variant K` writes it"
+                        } else if name.starts_with("train_mirror") {
+                            "; `vln-client benchmark relayout --mirror --variant K` writes it"
                         } else {
                             ""
                         }

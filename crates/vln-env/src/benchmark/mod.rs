@@ -30,8 +30,9 @@ use serde::{Deserialize, Serialize};
 
 pub use baselines::{run_baseline, Baseline};
 pub use relayout::{
-    add_relayout_graphs, relayout_base, relayout_file, relayout_scan_id, relayout_store,
-    write_relayout, Relayout,
+    add_relayout_graphs, mirrored_file, mirrored_scan_id, relaid_scan, relayout_base,
+    relayout_file, relayout_scan_id, relayout_store, write_mirrored_relayout, write_relayout,
+    RelaidScan, Relayout, MIRROR_ID_BASE,
 };
 pub use render::RenderParams;
 pub use splits::Split;

@@ -12,6 +12,10 @@
 //! [`write_relayout`] writes variant `k` beside a world's standard files:
 //! `R2R_train_relayout<k>.json` and `features.train_relayout<k>.f16.store`. Loaders register the
 //! renamed graphs with [`add_relayout_graphs`].
+//!
+//! A mirrored variant ([`write_mirrored_relayout`], scan ids `<scan>~m<k>`) lays the mirror
+//! image of each training graph instead (x negated: left and right swap, lengths stay), so the
+//! model also walks floor plans that no training house has, still touching no unseen scan.
 
 use std::path::{Path, PathBuf};
 
@@ -33,27 +37,69 @@ pub const RELAYOUT_ID_BASE: i64 = 10_000_000;
 pub const RELAYOUT_ID_STRIDE: i64 = 1_000_000;
 /// The largest variant number.
 pub const MAX_RELAYOUT: u32 = 999;
+/// Marks a mirrored variant in a scan id: `<scan>~m<k>`.
+pub const MIRROR_MARK: char = 'm';
+/// Path ids of mirrored variant `k` start at `MIRROR_ID_BASE + k * RELAYOUT_ID_STRIDE`, above
+/// every plain variant's.
+pub const MIRROR_ID_BASE: i64 = RELAYOUT_ID_BASE + (MAX_RELAYOUT as i64 + 1) * RELAYOUT_ID_STRIDE;
 
 /// The scan id of variant `variant` of `scan`: `<scan>~<variant>`.
 pub fn relayout_scan_id(scan: &str, variant: u32) -> String {
     format!("{scan}{RELAYOUT_SEPARATOR}{variant}")
 }
 
+/// The scan id of mirrored variant `variant` of `scan`: `<scan>~m<variant>`.
+pub fn mirrored_scan_id(scan: &str, variant: u32) -> String {
+    format!("{scan}{RELAYOUT_SEPARATOR}{MIRROR_MARK}{variant}")
+}
+
 /// The base scan and variant of a re-laid scan id (`<scan>~<k>`, `k` in 1..=999); `None` for
-/// any other id.
+/// any other id (a mirrored one included: see [`relaid_scan`]).
 pub fn relayout_base(id: &str) -> Option<(&str, u32)> {
-    let (base, k) = id.rsplit_once(RELAYOUT_SEPARATOR)?;
+    relaid_scan(id)
+        .filter(|r| !r.mirrored)
+        .map(|r| (r.base, r.variant))
+}
+
+/// What a re-laid scan id names.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct RelaidScan<'a> {
+    /// The training scan whose graph it is laid on.
+    pub base: &'a str,
+    /// The variant number, 1..=999.
+    pub variant: u32,
+    /// Whether the graph is the base's mirror image.
+    pub mirrored: bool,
+}
+
+/// Parses a plain (`<scan>~<k>`) or mirrored (`<scan>~m<k>`) re-laid scan id, `k` in 1..=999;
+/// `None` for any other id.
+pub fn relaid_scan(id: &str) -> Option<RelaidScan<'_>> {
+    let (base, tail) = id.rsplit_once(RELAYOUT_SEPARATOR)?;
+    let (k, mirrored) = match tail.strip_prefix(MIRROR_MARK) {
+        Some(k) => (k, true),
+        None => (tail, false),
+    };
     if base.is_empty() || k.is_empty() || !k.bytes().all(|b| b.is_ascii_digit()) {
         return None;
     }
-    let k: u32 = k.parse().ok()?;
-    (1..=MAX_RELAYOUT).contains(&k).then_some((base, k))
+    let variant: u32 = k.parse().ok()?;
+    (1..=MAX_RELAYOUT).contains(&variant).then_some(RelaidScan {
+        base,
+        variant,
+        mirrored,
+    })
 }
 
 /// The split name of variant `variant`'s R2R file: `train_relayout<k>` (trained on with
 /// `--train-files train,train_relayout<k>`).
 pub fn relayout_file(variant: u32) -> String {
     format!("train_relayout{variant}")
+}
+
+/// The split name of mirrored variant `variant`'s R2R file: `train_mirror<k>`.
+pub fn mirrored_file(variant: u32) -> String {
+    format!("train_mirror{variant}")
 }
 
 /// The feature store that goes with the extra training file `R2R_<name>.json` in `dir`:
@@ -63,8 +109,8 @@ pub fn relayout_store(dir: &Path, name: &str) -> PathBuf {
 }
 
 /// Adds to `conn` the graph of every re-laid scan id in `scans` whose base scan is loaded (a
-/// renamed copy); ids already loaded, and any other id, are left alone (a loader then names
-/// an unknown one). Returns how many were added.
+/// renamed copy, or the mirror image for a mirrored id); ids already loaded, and any other id,
+/// are left alone (a loader then names an unknown one). Returns how many were added.
 pub fn add_relayout_graphs<'a>(
     conn: &mut Connectivity,
     scans: impl IntoIterator<Item = &'a str>,
@@ -74,14 +120,18 @@ pub fn add_relayout_graphs<'a>(
         if conn.contains(id) {
             continue;
         }
-        let Some((base, _)) = relayout_base(id) else {
+        let Some(relaid) = relaid_scan(id) else {
             continue;
         };
-        let Ok(graph) = conn.get(base) else {
+        let Ok(graph) = conn.get(relaid.base) else {
             continue;
         };
-        let renamed = graph.renamed(id);
-        conn.insert(renamed);
+        let graph = if relaid.mirrored {
+            graph.mirrored(id)
+        } else {
+            graph.renamed(id)
+        };
+        conn.insert(graph);
         added += 1;
     }
     added
@@ -92,6 +142,8 @@ pub fn add_relayout_graphs<'a>(
 pub struct Relayout {
     /// The variant number.
     pub variant: u32,
+    /// Whether the graphs are the training scans' mirror images.
+    pub mirrored: bool,
     /// The R2R file.
     pub file: PathBuf,
     /// The feature store.
@@ -126,6 +178,37 @@ pub fn write_relayout(
     name: &str,
     dir: &Path,
 ) -> Result<Relayout> {
+    write_relaid(config, variant, paths, name, dir, false)
+}
+
+/// As [`write_relayout`], on the mirror images of the training scans' graphs (scan ids
+/// `<scan>~m<k>`, path ids from [`MIRROR_ID_BASE`]): floor plans no training house has, laid,
+/// walked and described afresh. Mirrored variant `k` is a different house from plain variant `k`.
+pub fn write_mirrored_relayout(
+    config: &BenchmarkConfig,
+    variant: u32,
+    paths: usize,
+    name: &str,
+    dir: &Path,
+) -> Result<Relayout> {
+    write_relaid(config, variant, paths, name, dir, true)
+}
+
+fn write_relaid(
+    config: &BenchmarkConfig,
+    variant: u32,
+    paths: usize,
+    name: &str,
+    dir: &Path,
+    mirrored: bool,
+) -> Result<Relayout> {
+    let scan_id = |scan: &str| {
+        if mirrored {
+            mirrored_scan_id(scan, variant)
+        } else {
+            relayout_scan_id(scan, variant)
+        }
+    };
     let plain = !name.is_empty()
         && name
             .bytes()
@@ -152,7 +235,13 @@ pub fn write_relayout(
     let graphs: Vec<ScanGraph> = src
         .seen(&contexts)
         .iter()
-        .map(|c| c.graph.renamed(&relayout_scan_id(c.scan, variant)))
+        .map(|c| {
+            if mirrored {
+                c.graph.mirrored(&scan_id(c.scan))
+            } else {
+                c.graph.renamed(&scan_id(c.scan))
+            }
+        })
         .collect();
     let layouts: Vec<SceneLayout> = par_map(&graphs, |g| SceneLayout::build(g, config.seed));
     let relaid: Vec<ScanContext<'_>> = graphs
@@ -167,11 +256,18 @@ pub fn write_relayout(
     // a standard pair of a base scan is excluded in each of its variants
     let mut exclude: PairSet = standard
         .into_iter()
-        .map(|(scan, a, b)| (relayout_scan_id(&scan, variant), a, b))
+        .map(|(scan, a, b)| (scan_id(&scan), a, b))
         .collect();
+    // a mirrored variant plans from its own stream, not plain variant k's
+    let stream = u64::from(variant)
+        + if mirrored {
+            1 + u64::from(MAX_RELAYOUT)
+        } else {
+            0
+        };
     let plan_seed = config
         .seed
-        .wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(u64::from(variant)));
+        .wrapping_add(0x9E37_79B9_7F4A_7C15u64.wrapping_mul(stream));
     let mut planned = plan_split(
         Split::TrainAug,
         &relaid,
@@ -180,7 +276,12 @@ pub fn write_relayout(
         &mut exclude,
         plan_seed,
     );
-    let first_id = RELAYOUT_ID_BASE + i64::from(variant) * RELAYOUT_ID_STRIDE;
+    let id_base = if mirrored {
+        MIRROR_ID_BASE
+    } else {
+        RELAYOUT_ID_BASE
+    };
+    let first_id = id_base + i64::from(variant) * RELAYOUT_ID_STRIDE;
     for p in &mut planned {
         p.path_id = first_id + (p.path_id - Split::TrainAug.sampled_id_base());
     }
@@ -198,6 +299,7 @@ pub fn write_relayout(
     let viewpoints = write_features(&store, &relaid, config, config.render_params())?;
     Ok(Relayout {
         variant,
+        mirrored,
         file,
         store,
         scans: relaid.iter().map(|c| c.scan.to_string()).collect(),
@@ -218,6 +320,33 @@ mod tests {
         assert_eq!(relayout_scan_id("17DRP5sb8fy", 3), "17DRP5sb8fy~3");
         assert_eq!(relayout_base("17DRP5sb8fy~3"), Some(("17DRP5sb8fy", 3)));
         assert_eq!(relayout_base("17DRP5sb8fy~999"), Some(("17DRP5sb8fy", 999)));
+        assert_eq!(mirrored_scan_id("17DRP5sb8fy", 3), "17DRP5sb8fy~m3");
+        assert_eq!(
+            relayout_base("17DRP5sb8fy~m3"),
+            None,
+            "a mirrored id is not a plain one"
+        );
+        assert_eq!(
+            relaid_scan("17DRP5sb8fy~m3"),
+            Some(RelaidScan {
+                base: "17DRP5sb8fy",
+                variant: 3,
+                mirrored: true
+            })
+        );
+        assert_eq!(
+            relaid_scan("17DRP5sb8fy~3").map(|r| r.mirrored),
+            Some(false)
+        );
+        for bad in [
+            "17DRP5sb8fy~m",
+            "17DRP5sb8fy~m0",
+            "17DRP5sb8fy~m1000",
+            "17DRP5sb8fy~mm2",
+            "~m2",
+        ] {
+            assert_eq!(relaid_scan(bad), None, "{bad}");
+        }
         for bad in [
             "17DRP5sb8fy",
             "17DRP5sb8fy~0",
