@@ -9,7 +9,9 @@
 # re-laid variants alone (about 1.7 hours), phase 14 on 16 more (about 1.3 hours), phase 15 on
 # 16 more again (about 35 minutes on a faster machine), then the weight average of phase 14's
 # model and phase 15's pick and last checkpoint; phase 16 on that average and 16 more variants
-# (about 35 minutes), then the average of it and phase 16's pick and last checkpoint, which ships.
+# (about 35 minutes), then the average of it and phase 16's pick and last checkpoint; phase 17 on
+# that and 8 more variants and 8 mirrored ones (about 36 minutes), then the average of it and
+# phase 17's pick and last checkpoint, which ships.
 # Usage: crates/vln-train/scripts/train-default.sh [OUT]   (default OUT: .cache/default-model)
 #
 # Every phase resumes the previous one's last/ checkpoint (phases 6 and 9-16: the best model
@@ -179,7 +181,8 @@ average_into_out 16 val_relayout7
 # scan ids <scan>~m<K>, K = 81..88), phase 16's settings, into its own folder; the candidate is
 # the average of OUT, phase 17's pick and its last checkpoint. The rule, written before phase
 # 17 ran: that average ships if its SPL on an eighth held-out variant (val_relayout8, plain,
-# made before the run, used for nothing else) is at least OUT's; val_unseen plays no part.
+# made before the run, used for nothing else) is at least OUT's; val_unseen plays no part. It
+# was ahead there (SPL 0.774 against 0.761), so it is the default model.
 mirrored() { # first last paths: lays the missing mirrored variants, prints their split names
   local k names=()
   for k in $(seq "$1" "$2"); do
