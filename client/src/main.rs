@@ -45,6 +45,7 @@ fn block_on<F: std::future::Future<Output = vln_client::Result<()>>>(f: F) -> an
 }
 
 fn main() -> anyhow::Result<()> {
+    vln_env::cli::exit_quietly_on_closed_stdout();
     let cli = Cli::parse();
     match cli.command {
         Command::Score(args) => score::run(&args),

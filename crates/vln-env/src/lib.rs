@@ -3,6 +3,7 @@
 //! metrics and submission format, and a synthetic benchmark laid on the real graphs.
 
 pub mod benchmark;
+pub mod cli;
 pub mod data;
 pub mod episodes;
 pub mod error;

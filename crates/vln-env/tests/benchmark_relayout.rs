@@ -1,16 +1,22 @@
 //! `write_relayout`: the training houses laid afresh on their own graphs. A variant's paths lie
 //! only in re-laid training scans, join no standard start-goal pair, walk the base scan's
 //! graph, and see features that differ from the world's own; the standard files are not
-//! touched, and a variant is a deterministic function of the configuration.
+//! touched, and a variant is a deterministic function of the configuration. A mirrored variant
+//! walks the mirror images of the training graphs.
 
 use std::collections::{BTreeSet, HashSet};
+use std::f64::consts::PI;
 use std::path::Path;
 
 use vln_env::benchmark::{
-    add_relayout_graphs, generate, relayout_base, relayout_file, relayout_scan_id, split_file,
-    write_relayout, BenchmarkConfig, Split, FEATURES_FILE,
+    add_relayout_graphs, generate, mirrored_file, mirrored_scan_id, relaid_scan, relayout_base,
+    relayout_file, relayout_scan_id, split_file, write_mirrored_relayout, write_relayout,
+    BenchmarkConfig, Split, FEATURES_FILE, MIRROR_ID_BASE,
 };
-use vln_env::{load_r2r, Connectivity, Episode, FeatureSource, FeatureStore};
+use vln_env::{
+    heading_elevation, load_r2r, normalize_angle, Connectivity, Episode, FeatureSource,
+    FeatureStore,
+};
 
 fn small() -> BenchmarkConfig {
     BenchmarkConfig {
@@ -203,4 +209,126 @@ fn bad_variants_and_names_are_refused_by_field() {
         0,
         "nothing written"
     );
+}
+
+#[test]
+fn a_mirrored_variant_walks_the_training_graphs_mirror_images() {
+    let tmp = tempfile::tempdir().expect("tmp");
+    let config = small();
+    let world = tmp.path().join("world");
+    generate(&config, &world).expect("generate");
+    let r = write_mirrored_relayout(&config, 2, 90, &mirrored_file(2), &world).expect("mirror");
+    assert!(r.mirrored);
+    assert_eq!(
+        (r.stats.split.as_str(), r.stats.paths),
+        ("train_mirror2", 90)
+    );
+    let plain = write_relayout(&config, 2, 90, &relayout_file(2), &world).expect("plain");
+    assert!(!plain.mirrored);
+
+    let mut conn = Connectivity::load_bundled().expect("graphs");
+    let train_scans: BTreeSet<String> = episodes(&world, "train", &conn)
+        .into_iter()
+        .map(|e| e.scan)
+        .collect();
+    let store = FeatureStore::open(&r.store).expect("store");
+    let plain_store = FeatureStore::open(&plain.store).expect("plain store");
+    let scans: BTreeSet<&str> = store.keys().map(|(s, _)| s).collect();
+    let want: BTreeSet<String> = train_scans.iter().map(|s| mirrored_scan_id(s, 2)).collect();
+    assert_eq!(
+        scans.iter().map(|s| s.to_string()).collect::<BTreeSet<_>>(),
+        want
+    );
+    assert_eq!(
+        add_relayout_graphs(&mut conn, scans.iter().copied()),
+        scans.len()
+    );
+
+    // each mirrored graph is its base with x negated: the same viewpoints, edges and lengths
+    for scan in &scans {
+        let relaid = relaid_scan(scan).expect("a mirrored id");
+        assert!(relaid.mirrored && relaid.variant == 2, "{scan}");
+        let (m, b) = (
+            conn.get(scan).expect("mirrored"),
+            conn.get(relaid.base).expect("base"),
+        );
+        assert_eq!(m.len(), b.len());
+        assert_eq!(m.edge_count(), b.edge_count());
+        for (vm, vb) in m.viewpoints().iter().zip(b.viewpoints()) {
+            assert_eq!(vm.id, vb.id);
+            assert_eq!(
+                vm.position,
+                [-vb.position[0], vb.position[1], vb.position[2]]
+            );
+        }
+    }
+
+    let first_id = MIRROR_ID_BASE + 2 * 1_000_000;
+    let relaid = episodes(&world, "train_mirror2", &conn);
+    assert_eq!(relaid.len(), 270);
+    let mut turned = 0;
+    for e in &relaid {
+        assert!(
+            (first_id..first_id + 1_000_000).contains(&e.path_id),
+            "{}: path id {} outside mirrored variant 2's range",
+            e.instr_id,
+            e.path_id
+        );
+        let base = relaid_scan(&e.scan).expect("mirrored id").base;
+        assert!(
+            train_scans.contains(base),
+            "{}: not a training scan",
+            e.scan
+        );
+        let (m, b) = (
+            conn.get(&e.scan).expect("mirrored"),
+            conn.get(base).expect("base"),
+        );
+        for w in e.path.windows(2) {
+            let (i, j) = (
+                m.index_of(&w[0]).expect("viewpoint"),
+                m.index_of(&w[1]).expect("viewpoint"),
+            );
+            assert!(
+                m.has_edge(i, j),
+                "{}: {} -> {} is no edge",
+                e.instr_id,
+                w[0],
+                w[1]
+            );
+            // every hop's heading is the base graph's mirrored: h -> 2 pi - h
+            let (hm, _) = heading_elevation(m.viewpoint(i).position, m.viewpoint(j).position);
+            let (hb, _) = heading_elevation(b.viewpoint(i).position, b.viewpoint(j).position);
+            let d = normalize_angle(hm + hb);
+            assert!(
+                d.abs() < 1e-9,
+                "{}: heading {hm} is not the mirror of {hb}",
+                e.instr_id
+            );
+            turned += usize::from((hb - PI).abs() > 1e-6 && hb.abs() > 1e-6);
+        }
+        for vp in &e.path {
+            // a mirrored house is not plain variant 2's: it looks different there
+            let a = store.view_features(&e.scan, vp).expect("mirrored row");
+            let p = plain_store
+                .view_features(&relayout_scan_id(base, 2), vp)
+                .expect("plain row");
+            assert_ne!(
+                a.as_ref(),
+                p.as_ref(),
+                "{}/{vp}: plain variant 2's row",
+                e.scan
+            );
+        }
+    }
+    assert!(turned > 0, "some hop turns, so mirroring changed a heading");
+
+    // reproducible: the same variant again is byte for byte the same files
+    let again = tmp.path().join("again");
+    write_mirrored_relayout(&config, 2, 90, &mirrored_file(2), &again).expect("again");
+    let (a, b) = (files(&world), files(&again));
+    for (name, bytes) in &b {
+        let (_, first) = a.iter().find(|(n, _)| n == name).expect("same file names");
+        assert_eq!(first, bytes, "{name} differs between two runs");
+    }
 }

@@ -809,6 +809,7 @@ fn table_cell(
 }
 
 fn main() -> Result<()> {
+    vln_env::cli::exit_quietly_on_closed_stdout();
     let cli = Cli::parse();
     // Freed step buffers stay in the heap for the next step (see vln_model::allocator).
     vln_model::allocator::keep_freed_buffers();

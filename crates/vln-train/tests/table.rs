@@ -226,3 +226,34 @@ fn a_trained_run_folder_gives_a_row_with_errors_and_its_cost() {
     assert_eq!(c["paired_standard_error"]["spl"], 0.0);
     assert_eq!(c["success_only_a"], 0);
 }
+
+/// `vln-train table DIR | head` with the reader gone: the process ends on SIGPIPE like other
+/// Unix tools, not with `println!`'s panic on the broken pipe.
+#[cfg(unix)]
+#[test]
+fn a_closed_stdout_ends_the_process_quietly() {
+    use std::os::unix::process::ExitStatusExt;
+    let root = tempfile::tempdir().unwrap();
+    let run = root.path().join("run");
+    write(
+        &run,
+        "evaluations.json",
+        &format!(
+            r#"{{"val_seen": {{"summary": {}}}}}"#,
+            summary(0.5, 0.4, 10.0)
+        ),
+    );
+    let (reader, writer) = std::io::pipe().unwrap();
+    drop(reader);
+    let out = Command::new(env!("CARGO_BIN_EXE_vln-train"))
+        .arg("table")
+        .arg(&run)
+        .stdout(writer)
+        .stderr(std::process::Stdio::piped())
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!err.contains("panicked"), "{err}");
+    // 13: SIGPIPE on Linux and macOS
+    assert_eq!(out.status.signal(), Some(13), "{:?}: {err}", out.status);
+}
