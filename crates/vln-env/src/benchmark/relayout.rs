@@ -126,15 +126,19 @@ pub fn add_relayout_graphs<'a>(
         let Ok(graph) = conn.get(relaid.base) else {
             continue;
         };
-        let graph = if relaid.mirrored {
-            graph.mirrored(id)
-        } else {
-            graph.renamed(id)
-        };
-        conn.insert(graph);
+        conn.insert(relaid_graph(graph, id, relaid.mirrored));
         added += 1;
     }
     added
+}
+
+/// `base` under the re-laid scan id `id`: a renamed copy, or its mirror image.
+fn relaid_graph(base: &ScanGraph, id: &str, mirrored: bool) -> ScanGraph {
+    if mirrored {
+        base.mirrored(id)
+    } else {
+        base.renamed(id)
+    }
 }
 
 /// What [`write_relayout`] wrote.
@@ -235,13 +239,7 @@ fn write_relaid(
     let graphs: Vec<ScanGraph> = src
         .seen(&contexts)
         .iter()
-        .map(|c| {
-            if mirrored {
-                c.graph.mirrored(&scan_id(c.scan))
-            } else {
-                c.graph.renamed(&scan_id(c.scan))
-            }
-        })
+        .map(|c| relaid_graph(c.graph, &scan_id(c.scan), mirrored))
         .collect();
     let layouts: Vec<SceneLayout> = par_map(&graphs, |g| SceneLayout::build(g, config.seed));
     let relaid: Vec<ScanContext<'_>> = graphs
