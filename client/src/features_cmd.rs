@@ -1,11 +1,11 @@
 //! `vln-client features`: convert the standard precomputed-feature TSV into the project's
-//! memory-mapped store, and describe a store.
+//! memory-mapped store, export a store back to that TSV, and describe a store.
 
 use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Args, Subcommand, ValueEnum};
-use vln_env::{convert_tsv, FeatureStore, StorePrecision};
+use vln_env::{convert_tsv, export_tsv, FeatureStore, StorePrecision};
 
 /// Arguments of `vln-client features`.
 #[derive(Debug, Args)]
@@ -19,6 +19,9 @@ enum FeaturesCommand {
     /// Convert a TSV (`scanId, viewpointId, image_w, image_h, vfov, features` with base64
     /// 36 x D float32 features, e.g. ResNet-152 D = 2048) into a binary feature store.
     Convert(ConvertArgs),
+    /// Write a feature store as the standard TSV (the inverse of `convert`), for tools that
+    /// read the TSV (the Python package's `grvln.r2r.FeatureTsv`, upstream agents).
+    Export(ExportArgs),
     /// Print what a feature store holds (rows, dimension, precision).
     Info {
         /// The feature store to describe.
@@ -38,6 +41,20 @@ struct ConvertArgs {
     /// Storage precision: f32 is exact, f16 halves the size.
     #[arg(long, value_enum, default_value_t = Precision::F32)]
     precision: Precision,
+}
+
+/// Arguments of `vln-client features export`.
+#[derive(Debug, Args)]
+struct ExportArgs {
+    /// The feature store to export.
+    #[arg(long)]
+    store: PathBuf,
+    /// Output TSV (.gz compresses).
+    #[arg(long)]
+    out: PathBuf,
+    /// Only these scans (comma-separated) [default: every scan of the store].
+    #[arg(long, value_delimiter = ',')]
+    scans: Vec<String>,
 }
 
 /// Storage precision of a converted store.
@@ -67,6 +84,10 @@ pub fn run(args: &FeaturesArgs) -> anyhow::Result<()> {
                 c.precision
             );
         }
+        FeaturesCommand::Export(e) => {
+            let rows = export(e)?;
+            println!("wrote {rows} viewpoints to {}", e.out.display());
+        }
         FeaturesCommand::Info { store } => println!("{}", describe(store)?),
     }
     Ok(())
@@ -75,6 +96,21 @@ pub fn run(args: &FeaturesArgs) -> anyhow::Result<()> {
 fn convert(c: &ConvertArgs) -> anyhow::Result<usize> {
     convert_tsv(&c.tsv, &c.out, c.precision.into())
         .with_context(|| format!("converting {} into {}", c.tsv.display(), c.out.display()))
+}
+
+fn export(e: &ExportArgs) -> anyhow::Result<usize> {
+    let store = FeatureStore::open(&e.store)
+        .with_context(|| format!("opening feature store {}", e.store.display()))?;
+    let rows = export_tsv(&store, &e.out, &e.scans)
+        .with_context(|| format!("exporting {} into {}", e.store.display(), e.out.display()))?;
+    if rows == 0 && !e.scans.is_empty() {
+        anyhow::bail!(
+            "--scans: none of {} is in {}",
+            e.scans.join(","),
+            e.store.display()
+        );
+    }
+    Ok(rows)
 }
 
 fn describe(path: &std::path::Path) -> anyhow::Result<String> {
@@ -129,6 +165,37 @@ mod tests {
             assert_eq!(b[143], 143.0 * 0.5 + 1.0);
             assert!(describe(&out).unwrap().contains("2 viewpoints"));
         }
+    }
+
+    #[test]
+    fn export_then_convert_gives_the_store_back() {
+        let dir = tempfile::tempdir().unwrap();
+        let tsv = dir.path().join("feat.tsv");
+        write_tsv(&tsv, 4);
+        let store = dir.path().join("a.store");
+        convert(&ConvertArgs {
+            tsv: tsv.clone(),
+            out: store.clone(),
+            precision: Precision::F32,
+        })
+        .unwrap();
+        let exported = dir.path().join("back.tsv");
+        let args = ExportArgs {
+            store: store.clone(),
+            out: exported.clone(),
+            scans: vec![],
+        };
+        assert_eq!(export(&args).unwrap(), 2);
+        assert_eq!(
+            std::fs::read_to_string(&exported).unwrap(),
+            std::fs::read_to_string(&tsv).unwrap()
+        );
+        let none = ExportArgs {
+            scans: vec!["nope".into()],
+            ..args
+        };
+        let err = format!("{:#}", export(&none).unwrap_err());
+        assert!(err.contains("--scans") && err.contains("nope"), "{err}");
     }
 
     #[test]

@@ -29,7 +29,7 @@ enum Command {
     Load(vln_client::load::LoadArgs),
     /// Generate the learnable benchmark world, or score the reference agents on it.
     Benchmark(benchmark_cmd::BenchmarkArgs),
-    /// Convert a precomputed-feature TSV into a feature store, or describe a store.
+    /// Convert a precomputed-feature TSV into a feature store and back, or describe a store.
     Features(features_cmd::FeaturesArgs),
     /// Ask a server's grpc.health.v1 service; exit status 0 only when SERVING.
     Health(vln_client::health::HealthArgs),

@@ -18,7 +18,7 @@ pub use data::{bundled_connectivity_dir, read_maybe_gz, repo_data_dir};
 pub use episodes::{load_r2r, parse_r2r, write_r2r, Episode, R2rPath};
 pub use error::{EnvError, Result};
 pub use features::{
-    convert_tsv, ChainedFeatures, FeatureSource, FeatureStore, FeatureStoreWriter,
+    convert_tsv, export_tsv, ChainedFeatures, FeatureSource, FeatureStore, FeatureStoreWriter,
     InMemoryFeatures, StorePrecision,
 };
 pub use graph::{heading_elevation, normalize_angle, Connectivity, ScanGraph, Viewpoint};

@@ -14,7 +14,7 @@ use std::borrow::Cow;
 pub use chain::ChainedFeatures;
 pub use memory::InMemoryFeatures;
 pub use store::{FeatureStore, FeatureStoreWriter, StorePrecision, STORE_MAGIC, STORE_VERSION};
-pub use tsv::{convert_tsv, TsvReader, TsvRecord};
+pub use tsv::{convert_tsv, export_tsv, tsv_line, TsvReader, TsvRecord};
 
 use crate::error::Result;
 use crate::panorama::VIEWS;

@@ -185,6 +185,51 @@ pub fn convert_tsv(tsv: &Path, out: &Path, precision: StorePrecision) -> Result<
     Ok(n)
 }
 
+/// The standard camera values written with every exported line: the Matterport3D simulator's
+/// 640 x 480 views with a 60-degree vertical field of view.
+const EXPORT_CAMERA: (u32, u32, f64) = (640, 480, 60.0);
+
+/// One line of the standard TSV (`scanId, viewpointId, image_w, image_h, vfov, features`,
+/// tab separated, newline terminated) for `36 x D` floats, the inverse of [`TsvReader`].
+pub fn tsv_line(scan: &str, viewpoint: &str, features: &[f32]) -> String {
+    let bytes: Vec<u8> = features.iter().flat_map(|f| f.to_le_bytes()).collect();
+    let b64 = base64::engine::general_purpose::STANDARD.encode(bytes);
+    let (w, h, vfov) = EXPORT_CAMERA;
+    format!("{scan}\t{viewpoint}\t{w}\t{h}\t{vfov}\t{b64}\n")
+}
+
+/// Writes the viewpoints of `store` as a standard feature TSV (`.gz` compresses), only those
+/// of `scans` when it is not empty, in the store's order; returns the number of lines.
+/// Stored f16 values are written as the f32 they read back as, so converting the TSV again
+/// gives the same features.
+pub fn export_tsv(store: &super::FeatureStore, out: &Path, scans: &[String]) -> Result<usize> {
+    use super::FeatureSource;
+    use std::io::Write;
+    let file = std::fs::File::create(out).map_err(|e| EnvError::io(out, e))?;
+    let mut sink: Box<dyn Write> = if out.extension().is_some_and(|e| e == "gz") {
+        Box::new(flate2::write::GzEncoder::new(
+            file,
+            flate2::Compression::default(),
+        ))
+    } else {
+        Box::new(std::io::BufWriter::new(file))
+    };
+    let keys: Vec<(String, String)> = store
+        .keys()
+        .filter(|(s, _)| scans.is_empty() || scans.iter().any(|w| w == s))
+        .map(|(s, v)| (s.to_string(), v.to_string()))
+        .collect();
+    let write = |e: std::io::Error| EnvError::io(out, e);
+    for (scan, viewpoint) in &keys {
+        let features = store.view_features(scan, viewpoint)?;
+        sink.write_all(tsv_line(scan, viewpoint, &features).as_bytes())
+            .map_err(write)?;
+    }
+    sink.flush().map_err(write)?;
+    drop(sink);
+    Ok(keys.len())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -200,6 +245,37 @@ mod tests {
         (0..36 * dim)
             .map(|i| seed * 100.0 + i as f32 / 7.0)
             .collect()
+    }
+
+    #[test]
+    fn exported_lines_read_back_exactly() {
+        let dir = tempfile::tempdir().unwrap();
+        let store_path = dir.path().join("f.store");
+        let mut w = FeatureStoreWriter::create(&store_path, 3, StorePrecision::F16).unwrap();
+        w.add("s1", "a", &floats(0.25, 3)).unwrap();
+        w.add("s2", "b", &floats(0.5, 3)).unwrap();
+        w.add("s1", "c", &floats(0.75, 3)).unwrap();
+        w.finish().unwrap();
+        let store = FeatureStore::open(&store_path).unwrap();
+        for name in ["all.tsv", "all.tsv.gz"] {
+            let out = dir.path().join(name);
+            assert_eq!(export_tsv(&store, &out, &[]).unwrap(), 3);
+            let recs: Vec<TsvRecord> = TsvReader::open(&out, Some(3))
+                .unwrap()
+                .collect::<Result<_>>()
+                .unwrap();
+            assert_eq!(recs.len(), 3);
+            for r in &recs {
+                // the f16 store's values, widened, bit for bit
+                let stored = store.view_features(&r.scan, &r.viewpoint).unwrap();
+                assert_eq!(r.features, stored.as_ref());
+                assert_eq!((r.image_w, r.image_h, r.vfov), (640, 480, 60.0));
+            }
+        }
+        let out = dir.path().join("s1.tsv");
+        assert_eq!(export_tsv(&store, &out, &["s1".to_string()]).unwrap(), 2);
+        let text = std::fs::read_to_string(&out).unwrap();
+        assert!(text.lines().all(|l| l.starts_with("s1\t")), "{text}");
     }
 
     #[test]
