@@ -223,7 +223,8 @@ pub struct ServerConfig {
     /// mirrored there (tokens at StartEpisode, s_t and the step count after every Step, with
     /// the idle TTL as expiry) so any replica can continue an episode whose replica was lost.
     /// Unset: sessions live in this process only. A store outage degrades to memory with a
-    /// warning (metric `vln_session_store_errors_total`), never to wrong answers.
+    /// warning (metric `vln_session_store_errors_total`), never to wrong answers; a call for
+    /// an episode this replica does not hold is then UNAVAILABLE (retry), not NOT_FOUND.
     #[arg(long, env = "VLN_SESSION_STORE")]
     pub session_store: Option<String>,
 
@@ -231,7 +232,8 @@ pub struct ServerConfig {
     #[arg(long, env = "VLN_SESSION_STORE_PREFIX", default_value = DEFAULT_STORE_PREFIX)]
     pub session_store_prefix: String,
 
-    /// Longest one session-store call may take, milliseconds; slower calls count as an outage.
+    /// Longest one session-store call may take, milliseconds, retries on a re-made connection
+    /// included; slower calls count as an outage.
     #[arg(long, env = "VLN_SESSION_STORE_TIMEOUT_MS", default_value_t = 250)]
     pub session_store_timeout_ms: u64,
 

@@ -56,6 +56,19 @@ pub enum ServiceError {
         /// What does not match and what to do.
         message: String,
     },
+    /// The episode is not open on this replica and the session store, which may hold it,
+    /// could not be asked within `--session-store-timeout-ms` (retries included). Not "not
+    /// found": the episode may well exist, and a retry may be answered.
+    #[error(
+        "episode {episode_id:?}: it is not open on this replica and the session store could \
+         not be asked ({cause}); retry"
+    )]
+    StoreUnavailable {
+        /// The episode asked for.
+        episode_id: String,
+        /// The store error, e.g. `session store load: broken pipe`.
+        cause: String,
+    },
     /// A capacity limit is reached (sessions, queue, message size).
     #[error("{0}")]
     ResourceExhausted(String),
@@ -84,7 +97,7 @@ impl ServiceError {
             Self::EpisodeExists { .. } => "already_exists",
             Self::FailedPrecondition { .. } | Self::Incompatible { .. } => "failed_precondition",
             Self::ResourceExhausted(_) => "resource_exhausted",
-            Self::Unavailable(_) => "unavailable",
+            Self::Unavailable(_) | Self::StoreUnavailable { .. } => "unavailable",
             Self::Internal(_) => "internal",
         }
     }

@@ -74,6 +74,28 @@ fn store_warning(e: &StoreError, episode_id: &str) {
     );
 }
 
+/// The error for a store call that a request depends on and that failed (after the retries in
+/// [`RemoteStore`]): UNAVAILABLE when the store could not be asked, so the client retries;
+/// FAILED_PRECONDITION when it answered with a record this replica cannot read. Never
+/// NOT_FOUND, which says the store answered that the episode is not there.
+fn refused_for_store(e: &StoreError, episode_id: &str) -> ServiceError {
+    metrics::session_store_error(e.op());
+    tracing::warn!(episode_id, error = %e, "session store call failed: the request is refused");
+    if e.is_unreachable() {
+        return ServiceError::StoreUnavailable {
+            episode_id: episode_id.to_string(),
+            cause: e.to_string(),
+        };
+    }
+    ServiceError::Incompatible {
+        field: "session store record".into(),
+        message: format!(
+            "episode {episode_id:?}: {e}; this replica cannot continue it from that record: \
+             continue it on a replica that reads it, or start it again"
+        ),
+    }
+}
+
 /// Mirroring, rebuilding and resume tokens: everything that lets an episode outlive its
 /// replica. Without a session store and resume secret it only passes steps through to the
 /// sessions.
@@ -273,22 +295,36 @@ impl Failover {
     }
 
     /// Ends an episode that this replica does not hold but the store does (it moved here only
-    /// to be ended). Returns its step count, or the local NOT_FOUND.
+    /// to be ended). Returns its step count; the local NOT_FOUND when the store answered that
+    /// it is not there; UNAVAILABLE when the store could not be asked, or could not record the
+    /// end (the store is then the only copy, and an end it missed would let the episode go on).
     pub async fn end_remote(&self, episode_id: &str, not_found: ServiceError) -> Result<u32> {
         let Some(remote) = &self.remote else {
             return Err(not_found);
         };
-        match remote.load(episode_id).await {
-            Ok(Some(record)) => {
-                self.forget(episode_id).await;
-                Ok(record.steps)
-            }
-            Ok(None) => Err(not_found),
-            Err(e) => {
-                store_warning(&e, episode_id);
-                Err(not_found)
-            }
+        // Ended here (a retried EndEpisode whose reply was lost): the answer needs no store.
+        if self.ended_here(episode_id) {
+            return Err(not_found);
         }
+        let record = match remote.load(episode_id).await {
+            Ok(Some(record)) => record,
+            Ok(None) => return Err(not_found),
+            Err(e) => return Err(refused_for_store(&e, episode_id)),
+        };
+        remote
+            .delete(episode_id)
+            .await
+            .map_err(|e| refused_for_store(&e, episode_id))?;
+        Ok(record.steps)
+    }
+
+    /// True when this replica recently ended the episode on purpose (not evicted for memory
+    /// or idleness), so the store need not be asked about it.
+    fn ended_here(&self, episode_id: &str) -> bool {
+        matches!(
+            self.sessions.recently_ended(episode_id),
+            Some(EndReason::Ended | EndReason::StreamClosed | EndReason::Lifetime)
+        )
     }
 
     /// Checks that a record can continue here: same model, sane state and tokens, within
@@ -394,7 +430,9 @@ impl Failover {
 
     /// Checks out a session for step number `step` (0: unchecked; see
     /// [`crate::sessions::SessionStore::checkout_step`]); on a miss, rebuilds it from the
-    /// session store when there is one.
+    /// session store when there is one. NOT_FOUND only when the store answered that the
+    /// episode is not there (or ended); UNAVAILABLE when it could not be asked, before
+    /// anything was computed, so the client's retry of the same step number is safe.
     pub async fn checkout_or_restore(
         &self,
         episode_id: &str,
@@ -409,10 +447,7 @@ impl Failover {
             return Err(not_found);
         };
         // Ended here on purpose: never bring it back.
-        if matches!(
-            self.sessions.recently_ended(episode_id),
-            Some(EndReason::Ended | EndReason::StreamClosed | EndReason::Lifetime)
-        ) {
+        if self.ended_here(episode_id) {
             return Err(not_found);
         }
         match remote.load(episode_id).await {
@@ -421,16 +456,7 @@ impl Failover {
                 self.sessions.checkout_step(episode_id, step)
             }
             Ok(None) => Err(not_found),
-            Err(e) => {
-                store_warning(&e, episode_id);
-                Err(ServiceError::EpisodeNotFound {
-                    episode_id: episode_id.to_string(),
-                    reason: format!(
-                        "it is not open on this replica and the session store could not be \
-                         asked ({e}); retry"
-                    ),
-                })
-            }
+            Err(e) => Err(refused_for_store(&e, episode_id)),
         }
     }
 

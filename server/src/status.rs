@@ -16,7 +16,7 @@ pub fn code(error: &ServiceError) -> Code {
             Code::FailedPrecondition
         }
         ServiceError::ResourceExhausted(_) => Code::ResourceExhausted,
-        ServiceError::Unavailable(_) => Code::Unavailable,
+        ServiceError::Unavailable(_) | ServiceError::StoreUnavailable { .. } => Code::Unavailable,
         ServiceError::Internal(_) => Code::Internal,
     }
 }
@@ -103,6 +103,13 @@ mod tests {
                 },
                 Code::NotFound,
             ),
+            (
+                ServiceError::StoreUnavailable {
+                    episode_id: "e".into(),
+                    cause: "session store load: broken pipe".into(),
+                },
+                Code::Unavailable,
+            ),
             (ServiceError::Internal("bug".into()), Code::Internal),
         ];
         for (error, expected) in cases {
@@ -121,6 +128,32 @@ mod tests {
         assert_eq!(
             status.message(),
             "observation.features: expected 73728 floats (36 x 2048), got 73727"
+        );
+    }
+
+    /// A store that could not be asked is never NOT_FOUND: the episode may exist, and the
+    /// client retries UNAVAILABLE. The message names the episode and the store's error.
+    #[test]
+    fn a_store_that_could_not_be_asked_is_unavailable_not_not_found() {
+        let status = Status::from(ServiceError::StoreUnavailable {
+            episode_id: "ep-7".into(),
+            cause: "session store load: broken pipe".into(),
+        });
+        assert_eq!(status.code(), Code::Unavailable);
+        assert!(
+            status.message().contains("\"ep-7\""),
+            "{}",
+            status.message()
+        );
+        assert!(
+            status.message().contains("session store load: broken pipe"),
+            "{}",
+            status.message()
+        );
+        assert!(
+            !status.message().contains("not found"),
+            "{}",
+            status.message()
         );
     }
 }

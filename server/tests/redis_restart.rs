@@ -8,11 +8,14 @@
 //! - **Failover works again from each episode's first step after the store is back**: that
 //!   step writes the episode's record afresh, so if its replica is lost later, another replica
 //!   rebuilds the episode and answers exactly as the lost one would have.
-//! - **A replica's first store call after the restart may fail once**: its connection to the
-//!   old Redis is broken, and the call that finds out is refused (today NOT_FOUND, "the session
-//!   store could not be asked (...); retry"); the connection is then re-made and the retry is
-//!   answered exactly. Only a call that must read the store (a failover) is refused; a write
-//!   that fails is a warning.
+//! - **A store error is never NOT_FOUND**: a replica's connection to the old Redis is broken
+//!   after the restart; the call that finds out re-makes it and sends the command again within
+//!   `--session-store-timeout-ms`, so B's first store read after the restart is answered (or,
+//!   if the store still cannot be asked, UNAVAILABLE naming the episode and the store error,
+//!   and the client's retry of the same step number is answered, taken once). NOT_FOUND only
+//!   when the store answered that the episode is not there; while the store is down, a replica
+//!   asked for an episode it does not hold answers UNAVAILABLE (Step and EndEpisode). A write
+//!   that fails is a warning, as during the outage.
 //! - **The clear error**: an episode whose replica is lost after the restart but before the
 //!   episode's next step has no record anywhere; another replica answers its steps NOT_FOUND,
 //!   naming the episode. Ride through that with resume tokens (`--resume-secret`), which do
@@ -32,7 +35,7 @@ use std::time::{Duration, Instant};
 
 use tonic::Code;
 use vln_client::rpc::{self, Client};
-use vln_test_support::rpc::{end, start_text as start, step};
+use vln_test_support::rpc::{end, send_step, start_text as start, step, step_request};
 use vln_test_support::{first_candidate_walk, max_abs_diff, val_seen};
 
 use common::Replica;
@@ -282,29 +285,43 @@ async fn a_redis_restart_mid_run_loses_no_episode_and_failover_resumes() {
     assert_eq!(redis.stored_steps(&prefix, "quiet"), None);
 
     // A is lost: B rebuilds every episode that stepped since the restart and goes on exactly.
-    // B has not used the store since the restart, so its first call may find the broken
-    // connection (refused once, "could not be asked ... retry"); the retry is answered.
+    // B has not used the store since the restart: its first read finds the broken connection,
+    // re-makes it and is answered. Were the store still unreachable it would be UNAVAILABLE
+    // (never NOT_FOUND) and the retry of the same step number answered; at most once here.
     a.kill();
-    let mut refused_once = 0;
+    let mut unavailable = 0;
     for (k, (_, obs)) in work.iter().enumerate() {
         let id = format!("run-{k}");
         for (t, o) in obs.iter().enumerate().skip(4) {
-            let r = match step(&mut cb, &id, o).await {
+            let number = t as u32 + 1;
+            let request = step_request(&id, number, o);
+            let r = match send_step(&mut cb, request.clone()).await {
                 Ok(r) => r,
-                Err(s)
-                    if refused_once == 0
-                        && matches!(s.code(), Code::NotFound | Code::Unavailable)
-                        && s.message().contains("could not be asked") =>
-                {
-                    refused_once += 1;
-                    step(&mut cb, &id, o)
+                Err(s) if s.code() == Code::Unavailable => {
+                    assert!(
+                        s.message().contains(&format!("{id:?}"))
+                            && s.message().contains("session store"),
+                        "UNAVAILABLE names the episode and the store error: {}",
+                        s.message()
+                    );
+                    unavailable += 1;
+                    send_step(&mut cb, request.clone())
                         .await
                         .expect("the retry on B is answered")
                 }
-                Err(s) => panic!("step {} of {id} on B after failover: {s:?}", t + 1),
+                Err(s) => panic!(
+                    "step {number} of {id} on B after failover (the episode is in the store, \
+                     so never NOT_FOUND): {s:?}"
+                ),
             };
-            assert_eq!(r.step as usize, t + 1);
+            assert_eq!(r.step, number, "a retried step is taken once");
             check(k, t, &r.probabilities, "on B");
+            if k == 0 && t == 4 {
+                // The same step number again is the recorded reply, nothing advanced.
+                let again = send_step(&mut cb, request).await.expect("a retry");
+                assert_eq!(again.step, number);
+                assert_eq!(again.probabilities, r.probabilities);
+            }
         }
         assert_eq!(end(&mut cb, &id).await.expect("end on B") as usize, STEPS);
     }
@@ -330,8 +347,48 @@ async fn a_redis_restart_mid_run_loses_no_episode_and_failover_resumes() {
         "B reaches the store by now: {}",
         lost.message()
     );
-    assert!(
-        refused_once <= 1,
-        "more than one call found the broken connection"
+    assert_eq!(
+        unavailable, 0,
+        "B's first read after the restart re-makes the connection and is answered"
     );
+
+    // The store is down: B cannot know whether "quiet" exists elsewhere, so it says
+    // UNAVAILABLE (retry), not NOT_FOUND, on Step and on EndEpisode, within the store timeout.
+    redis.kill();
+    let t = Instant::now();
+    let down = step(&mut cb, "quiet", &work[0].1[1])
+        .await
+        .expect_err("no answer without the store");
+    assert_eq!(down.code(), Code::Unavailable, "{down:?}");
+    assert!(
+        down.message().contains("\"quiet\"") && down.message().contains("session store load"),
+        "{}",
+        down.message()
+    );
+    assert!(
+        t.elapsed() < Duration::from_secs(5),
+        "bounded by the store timeout (2 s): {:?}",
+        t.elapsed()
+    );
+    let down = end(&mut cb, "quiet")
+        .await
+        .expect_err("no answer without the store");
+    assert_eq!(down.code(), Code::Unavailable, "{down:?}");
+    assert!(down.message().contains("\"quiet\""), "{}", down.message());
+    // Episodes B holds are answered from memory all the same.
+    let fourth = step(&mut cb, "during", &work[1].1[3])
+        .await
+        .expect("a held episode steps without the store");
+    check(
+        1,
+        3,
+        &fourth.probabilities,
+        "of an episode held on B, store down",
+    );
+    // Back (empty): the store answers, and "quiet" is NOT_FOUND again.
+    redis.restart();
+    let lost = step(&mut cb, "quiet", &work[0].1[1])
+        .await
+        .expect_err("gone");
+    assert_eq!(lost.code(), Code::NotFound, "{lost:?}");
 }

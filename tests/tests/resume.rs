@@ -279,9 +279,11 @@ async fn an_unreachable_session_store_changes_no_answer() {
         assert_eq!(r.step as usize, t + 1);
         assert!(max_abs_diff(&r.probabilities, &expected[t]) <= 1e-6);
     }
-    // An unknown episode is still NOT_FOUND (the store could not be asked, and says so).
+    // An episode this replica does not hold is UNAVAILABLE, not NOT_FOUND: the store that
+    // may hold it could not be asked (the message says so), and a client retries.
     let s = step(&mut cd, "unknown", &obs[0]).await.unwrap_err();
-    assert_eq!(s.code(), Code::NotFound);
+    assert_eq!(s.code(), Code::Unavailable, "{s:?}");
+    assert!(s.message().contains("\"unknown\""), "{}", s.message());
     assert!(s.message().contains("session store"), "{}", s.message());
     degraded.stop().await;
     plain.stop().await;
