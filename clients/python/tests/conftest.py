@@ -20,15 +20,17 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Optional
 
-import grvln
 import pytest
+
+import grvln
 
 REPO = Path(__file__).resolve().parents[3]
 SOURCE = REPO / "clients" / "python" / "src"
 
 if Path(grvln.__file__).resolve().is_relative_to(SOURCE):
     raise RuntimeError(
-        f"grvln was imported from the source tree ({grvln.__file__}); install it into a venv: pip install ./clients/python"
+        f"grvln was imported from the source tree ({grvln.__file__}); "
+        "install it into a venv: pip install ./clients/python"
     )
 
 
@@ -142,7 +144,9 @@ def benchmark_dir() -> Path:
 def server(benchmark_dir: Path) -> Iterator[Server]:
     """The bundled model with the benchmark's feature store (observations by reference too)
     and a resume secret."""
-    s = Server("--features", str(benchmark_dir / "features.f16.store"), "--resume-secret", "a-test-resume-secret-of-32-bytes")
+    s = Server(
+        "--features", str(benchmark_dir / "features.f16.store"), "--resume-secret", "a-test-resume-secret-of-32-bytes"
+    )
     yield s
     s.stop()
 

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import asyncio
 
-import grvln
-import grvln.aio
 import numpy as np
 import pytest
+
+import grvln
+import grvln.aio
 from grvln.r2r import Connectivity, Walker, load_r2r
 
 from conftest import CONNECTIVITY
@@ -70,7 +71,11 @@ def test_aio_errors_and_validation(server):
                     candidates=[{"view_index": 99, "heading": 0.0, "elevation": 0.0}],
                 )
             r = await ep.step(
-                np.zeros((36, info.feature_size), np.float32), heading=0.0, elevation=0.0, candidates=[], return_attention=True
+                np.zeros((36, info.feature_size), np.float32),
+                heading=0.0,
+                elevation=0.0,
+                candidates=[],
+                return_attention=True,
             )
             assert r.step == 1 and r.stop and r.language_attention is not None
             assert len(r.language_attention) == len(ep.token_ids)

@@ -5,9 +5,10 @@ from __future__ import annotations
 
 import socket
 
-import grvln
 import numpy as np
 import pytest
+
+import grvln
 from grvln._proto import navigator_pb2 as pb
 from grvln._proto import navigator_pb2_grpc as pb_grpc
 
@@ -24,7 +25,7 @@ def test_bad_input_is_refused_before_any_call_and_leaves_the_episode_as_it_was(s
         good = panorama(dim)
         with nav.start_episode(INSTRUCTION) as ep:
             bad_inputs = [
-                (dict(features=good[:, :-1]), "features: expected shape (36, %d)" % dim),
+                (dict(features=good[:, :-1]), f"features: expected shape (36, {dim})"),
                 (dict(features=good.reshape(-1)[:-1]), "features: expected shape"),
                 (dict(features=np.where(np.arange(36 * dim).reshape(36, dim) == 5, np.nan, good)), "NaN or infinite"),
                 (dict(features=np.full((36, dim), np.inf)), "NaN or infinite"),

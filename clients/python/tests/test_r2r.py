@@ -8,6 +8,7 @@ import math
 
 import numpy as np
 import pytest
+
 from grvln.r2r import (
     Connectivity,
     FeatureTsv,
@@ -123,8 +124,11 @@ def test_candidates_relative_to_the_agent():
 
 def test_walker_moves_and_keeps_the_trajectory(tmp_path):
     (tmp_path / "line_connectivity.json").write_text(
-        connectivity_json(["a", "b", "c", "d", "e"], [(0, 0, 0), (2, 0, 0), (4, 0, 0), (6, 0, 0), (2, 3, 0)],
-                          [(0, 1), (1, 2), (2, 3), (1, 4)])
+        connectivity_json(
+            ["a", "b", "c", "d", "e"],
+            [(0, 0, 0), (2, 0, 0), (4, 0, 0), (6, 0, 0), (2, 3, 0)],
+            [(0, 1), (1, 2), (2, 3), (1, 4)],
+        )
     )
     conn = Connectivity.load_dir(tmp_path)
     (episode,) = parse_r2r(

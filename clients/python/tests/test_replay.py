@@ -61,8 +61,14 @@ def test_by_value_from_a_standard_tsv(server, val_unseen, benchmark_dir, tmp_pat
     subset.write_text(json.dumps(paths))
     tsv, store = tmp_path / "features.tsv", tmp_path / "features.store"
     run_vln_client(
-        "features", "export", "--store", str(benchmark_dir / "features.f16.store"), "--out", str(tsv),
-        "--scans", ",".join(scans),
+        "features",
+        "export",
+        "--store",
+        str(benchmark_dir / "features.f16.store"),
+        "--out",
+        str(tsv),
+        "--scans",
+        ",".join(scans),
     )
     run_vln_client("features", "convert", "--tsv", str(tsv), "--out", str(store))
     py_out, rs_out = tmp_path / "py.json", tmp_path / "rs.json"
@@ -96,7 +102,14 @@ def test_scoring_a_submission_in_python(val_unseen, tmp_path):
     s, _ = score_trajectories(episodes, conn, walks)
     rs = json.loads(
         run_vln_client(
-            "score", "--episodes", str(subset), "--connectivity", str(CONNECTIVITY), "--trajectories", str(sub), "--json"
+            "score",
+            "--episodes",
+            str(subset),
+            "--connectivity",
+            str(CONNECTIVITY),
+            "--trajectories",
+            str(sub),
+            "--json",
         ).stdout
     )
     assert s.tl > 0

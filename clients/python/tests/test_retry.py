@@ -6,8 +6,9 @@ from __future__ import annotations
 import threading
 import time
 
-import grvln
 import numpy as np
+
+import grvln
 from grvln.r2r import Connectivity, Walker, load_r2r
 
 from conftest import CONNECTIVITY
@@ -69,7 +70,9 @@ def test_a_lost_replica_resumes_from_the_token(start_server, val_unseen, benchma
 
         def restart():
             time.sleep(0.5)
-            replacement["b"] = start_server("--features", store, "--resume-secret", "another-resume-secret-0123456789", listen=a.addr)
+            replacement["b"] = start_server(
+                "--features", store, "--resume-secret", "another-resume-secret-0123456789", listen=a.addr
+            )
 
         t = threading.Thread(target=restart)
         t.start()

@@ -5,12 +5,13 @@ from __future__ import annotations
 import datetime
 import ipaddress
 
-import grvln
 import pytest
 from cryptography import x509
 from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import NameOID
+
+import grvln
 
 from helpers import panorama
 
@@ -20,7 +21,9 @@ def _key():
 
 
 def _pem_key(key) -> bytes:
-    return key.private_bytes(serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption())
+    return key.private_bytes(
+        serialization.Encoding.PEM, serialization.PrivateFormat.PKCS8, serialization.NoEncryption()
+    )
 
 
 def _cert(subject: str, key, issuer=None, issuer_key=None, ca=False, server=False):
@@ -75,18 +78,29 @@ def _one_step(nav):
 
 
 def test_tls_with_api_key(start_server, pki):
-    s = start_server("--tls-cert", str(pki / "server.pem"), "--tls-key", str(pki / "server_key.pem"), "--api-key", "tls-test-api-key-0123")
+    s = start_server(
+        "--tls-cert",
+        str(pki / "server.pem"),
+        "--tls-key",
+        str(pki / "server_key.pem"),
+        "--api-key",
+        "tls-test-api-key-0123",
+    )
     # the CA as a path, the https:// scheme
     with grvln.Navigator(f"https://{s.addr}", tls_ca=pki / "ca.pem", api_key="tls-test-api-key-0123") as nav:
         assert _one_step(nav).step == 1
     # the CA as bytes, TLS chosen by tls_ca alone, the DNS name of the certificate
-    with grvln.Navigator(f"localhost:{s.port}", tls_ca=(pki / "ca.pem").read_bytes(), api_key="tls-test-api-key-0123") as nav:
+    with grvln.Navigator(
+        f"localhost:{s.port}", tls_ca=(pki / "ca.pem").read_bytes(), api_key="tls-test-api-key-0123"
+    ) as nav:
         assert _one_step(nav).step == 1
     with grvln.Navigator(f"https://{s.addr}", tls_ca=pki / "ca.pem", api_key="wrong") as nav:
         with pytest.raises(grvln.Unauthenticated):
             nav.model_info()
     # another CA's certificate is not trusted; plaintext to the TLS port fails
-    with grvln.Navigator(f"https://{s.addr}", tls_ca=pki / "other_ca.pem", api_key="tls-test-api-key-0123", retries=0) as nav:
+    with grvln.Navigator(
+        f"https://{s.addr}", tls_ca=pki / "other_ca.pem", api_key="tls-test-api-key-0123", retries=0
+    ) as nav:
         with pytest.raises(grvln.Unavailable):
             nav.model_info()
     with grvln.Navigator(s.addr, api_key="tls-test-api-key-0123", retries=0) as nav:

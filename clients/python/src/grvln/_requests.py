@@ -37,6 +37,8 @@ def new_episode_id(prefix: str = "grvln") -> str:
 
 
 def _finite(name: str, value: Any) -> float:
+    if type(value) is float and math.isfinite(value):  # the common case, checked first
+        return value
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise InvalidArgument(f"{name}: expected a number (radians), got {type(value).__name__}")
     v = float(value)
@@ -45,7 +47,7 @@ def _finite(name: str, value: Any) -> float:
     return v
 
 
-def _candidate(i: int, c: CandidateLike) -> pb.Candidate:
+def _add_candidate(out: Any, i: int, c: CandidateLike) -> None:
     name = f"candidates[{i}]"
     if isinstance(c, Candidate):
         view, heading, elevation, vp = c.view_index, c.heading, c.elevation, c.viewpoint_id
@@ -57,11 +59,11 @@ def _candidate(i: int, c: CandidateLike) -> pb.Candidate:
         vp = c.get("viewpoint_id", "") or ""
     else:
         raise InvalidArgument(f"{name}: expected a grvln.Candidate or a dict, got {type(c).__name__}")
-    if isinstance(view, bool) or not isinstance(view, (int, np.integer)) or not 0 <= int(view) < VIEWS:
+    if isinstance(view, bool) or not isinstance(view, (int, np.integer)) or not 0 <= view < VIEWS:
         raise InvalidArgument(f"{name}.view_index: expected a whole number in 0..{VIEWS - 1}, got {view!r}")
     if not isinstance(vp, str):
         raise InvalidArgument(f"{name}.viewpoint_id: expected a string, got {type(vp).__name__}")
-    return pb.Candidate(
+    out.add(
         view_index=int(view),
         heading=_finite(f"{name}.heading", heading),
         elevation=_finite(f"{name}.elevation", elevation),
@@ -69,14 +71,17 @@ def _candidate(i: int, c: CandidateLike) -> pb.Candidate:
     )
 
 
-def candidates_proto(candidates: Any) -> list[pb.Candidate]:
-    """The candidates as messages; refuses a missing list and malformed entries."""
+def add_candidates(out: Any, candidates: Any) -> None:
+    """Appends the candidates to a repeated ``Candidate`` field; refuses a missing list and
+    malformed entries (naming the entry and its field).
+    """
     if candidates is None or isinstance(candidates, (str, bytes, Mapping)) or not isinstance(candidates, Sequence):
         raise InvalidArgument(
             "candidates: expected a list of grvln.Candidate (or dicts with view_index, heading, "
             "elevation, viewpoint_id); [] when STOP is the only choice"
         )
-    return [_candidate(i, c) for i, c in enumerate(candidates)]
+    for i, c in enumerate(candidates):
+        _add_candidate(out, i, c)
 
 
 def _varint(n: int) -> bytes:
@@ -152,7 +157,7 @@ def step_request(
         obs.viewpoint.CopyFrom(viewpoint_proto(viewpoint))
     obs.heading = _finite("heading", heading)
     obs.elevation = _finite("elevation", elevation)
-    obs.candidates.extend(candidates_proto(candidates))
+    add_candidates(obs.candidates, candidates)
     return pb.StepRequest(episode_id=episode_id, observation=obs, return_attention=bool(return_attention), step=number)
 
 

@@ -122,7 +122,7 @@ class Navigator:
 
     async def close(self) -> None:
         """Closes the channel."""
-        await self._channel.close()
+        await self._channel.close(None)
 
     async def __aenter__(self) -> Navigator:
         return self

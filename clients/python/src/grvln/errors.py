@@ -109,5 +109,9 @@ def error_for(code: grpc.StatusCode, message: str, call: str = "") -> NavigatorE
 def from_rpc_error(error: grpc.RpcError, call: str = "") -> NavigatorError:
     """The exception for a failed gRPC call (`call` names it in the message)."""
     code = error.code() if hasattr(error, "code") else grpc.StatusCode.UNKNOWN
-    details = error.details() if hasattr(error, "details") else str(error)
-    return error_for(code or grpc.StatusCode.UNKNOWN, details or "", call)
+    details = (error.details() if hasattr(error, "details") else str(error)) or ""
+    # A server that enforces the call's grpc-timeout itself (tonic) answers CANCELLED "Timeout
+    # expired" when it gets there before the client's own deadline fires: the same deadline.
+    if code == grpc.StatusCode.CANCELLED and "Timeout expired" in details:
+        code = grpc.StatusCode.DEADLINE_EXCEEDED
+    return error_for(code or grpc.StatusCode.UNKNOWN, details, call)

@@ -52,6 +52,8 @@ class ScanGraph:
         self.index = {v.id: i for i, v in enumerate(viewpoints)}
         self.adjacency = adjacency
         self._rows: dict[int, tuple[list[float], list[int]]] = {}
+        # per viewpoint, its neighbours' directions (filled by grvln.r2r.sim)
+        self._directions: dict[int, list[tuple[int, str, float, float, int, float]]] = {}
 
     @classmethod
     def from_json(cls, scan: str, text: str) -> ScanGraph:
@@ -97,10 +99,9 @@ class ScanGraph:
                 adjacency[a].append((b, d))
                 adjacency[b].append((a, d))
         for k, edges in enumerate(adjacency):
-            # sorted by neighbour, first entry of each kept (as Rust's stable sort + dedup)
+            # sorted by neighbour, the first entry of each kept (as Rust's stable sort + dedup)
             edges.sort(key=lambda e: e[0])
-            seen: set[int] = set()
-            adjacency[k] = [e for e in edges if not (e[0] in seen or seen.add(e[0]))]
+            adjacency[k] = [e for i, e in enumerate(edges) if i == 0 or edges[i - 1][0] != e[0]]
         return cls(scan, viewpoints, adjacency)
 
     def __len__(self) -> int:

@@ -71,27 +71,31 @@ class NavigableLocation:
         return Candidate(self.view_index, self.heading, self.elevation, self.viewpoint_id)
 
 
+def _directions(graph: ScanGraph, at: int) -> list[tuple[int, str, float, float, int, float]]:
+    """The neighbours of `at` as (index, id, absolute heading, elevation, view, edge length),
+    sorted by id: everything about them but the agent's heading, computed once per viewpoint.
+    """
+    cached = graph._directions.get(at)
+    if cached is None:
+        here = graph.viewpoints[at].position
+        cached = []
+        for j, distance in graph.adjacency[at]:
+            vp = graph.viewpoints[j]
+            abs_heading, elevation = heading_elevation(here, vp.position)
+            cached.append((j, vp.id, abs_heading, elevation, closest_view(abs_heading, elevation), distance))
+        cached.sort(key=lambda d: d[1])
+        graph._directions[at] = cached
+    return cached
+
+
 def navigable(graph: ScanGraph, at: int, agent_heading: float) -> list[NavigableLocation]:
     """Every neighbour of viewpoint `at` (sorted by viewpoint id), relative to the agent's
     absolute heading (radians).
     """
-    here = graph.viewpoints[at].position
-    out = []
-    for j, distance in graph.adjacency[at]:
-        vp = graph.viewpoints[j]
-        abs_heading, elevation = heading_elevation(here, vp.position)
-        out.append(
-            NavigableLocation(
-                index=j,
-                viewpoint_id=vp.id,
-                view_index=closest_view(abs_heading, elevation),
-                heading=normalize_angle(abs_heading - agent_heading),
-                elevation=elevation,
-                distance=distance,
-            )
-        )
-    out.sort(key=lambda c: c.viewpoint_id)
-    return out
+    return [
+        NavigableLocation(j, vp, view, normalize_angle(abs_heading - agent_heading), elevation, distance)
+        for j, vp, abs_heading, elevation, view, distance in _directions(graph, at)
+    ]
 
 
 @dataclass
