@@ -126,6 +126,12 @@ class FeatureTsv:
             self._map.close()
             self._map = None
 
+    def __enter__(self) -> FeatureTsv:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
 
 def tsv_line(
     scan: str, viewpoint: str, features: np.ndarray, image_w: int = 640, image_h: int = 480, vfov: float = 60
