@@ -1,8 +1,10 @@
 #!/usr/bin/env bash
 # Steps/s of `python -m grvln replay --by-reference` against `vln-client replay --by-reference`
 # on one server, both at 16 concurrent episodes over the benchmark's val_unseen split, in
-# alternating rounds; prints each round, the medians and their ratio, and each client's CPU
-# seconds per 1000 steps (user + sys of the client process alone).
+# rounds (which client goes first alternates); prints each round, the medians, the ratio of the
+# medians and the median of the per-round ratios (a pair of runs shares the machine's state,
+# which on a shared VM drifts by 1.5x between rounds), and each client's CPU seconds per 1000
+# steps (user + sys of the client process alone).
 #
 #   clients/python/bench/replay_throughput.sh [ROUNDS] [EPISODES]     (defaults 5 and 900)
 #
@@ -43,8 +45,13 @@ measure() {
 "$BIN/vln-client" replay --server "http://$ADDR" "${COMMON[@]}" >/dev/null # warm-up
 RUST=() PY=() RUST_CPU=() PY_CPU=()
 for r in $(seq 1 "$ROUNDS"); do
-  read -r rs rc rsr < <(measure "$BIN/vln-client" replay --server "http://$ADDR" "${COMMON[@]}")
-  read -r ps pc psr < <(measure "$PYTHON" -m grvln replay --server "$ADDR" "${COMMON[@]}")
+  if ((r % 2)); then
+    read -r rs rc rsr < <(measure "$BIN/vln-client" replay --server "http://$ADDR" "${COMMON[@]}")
+    read -r ps pc psr < <(measure "$PYTHON" -m grvln replay --server "$ADDR" "${COMMON[@]}")
+  else
+    read -r ps pc psr < <(measure "$PYTHON" -m grvln replay --server "$ADDR" "${COMMON[@]}")
+    read -r rs rc rsr < <(measure "$BIN/vln-client" replay --server "http://$ADDR" "${COMMON[@]}")
+  fi
   [[ "$rsr" == "$psr" ]] || { echo "SR differs: vln-client $rsr, grvln $psr" >&2; exit 1; }
   echo "round $r: vln-client $rs steps/s ($rc CPU s/1000 steps), grvln $ps steps/s ($pc CPU s/1000 steps), SR $rsr"
   RUST+=("$rs") PY+=("$ps") RUST_CPU+=("$rc") PY_CPU+=("$pc")
@@ -53,6 +60,8 @@ done
 import statistics, sys
 rust, py, rc, pc = ([float(x) for x in a.split()] for a in sys.argv[1:5])
 mr, mp = statistics.median(rust), statistics.median(py)
-print(f"median: vln-client {mr:.1f} steps/s, grvln {mp:.1f} steps/s, ratio {mp / mr:.3f}")
+ratios = [p / r for p, r in zip(py, rust)]
+print(f"median: vln-client {mr:.1f} steps/s, grvln {mp:.1f} steps/s, ratio of the medians {mp / mr:.3f}")
+print(f"per-round ratios {' '.join(f'{x:.3f}' for x in ratios)}; median {statistics.median(ratios):.3f}")
 print(f"median client CPU per 1000 steps: vln-client {statistics.median(rc):.3f} s, grvln {statistics.median(pc):.3f} s")
 PY

@@ -91,6 +91,10 @@ class Connection:
             ("grpc.initial_reconnect_backoff_ms", 100),
             ("grpc.min_reconnect_backoff_ms", 100),
             ("grpc.max_reconnect_backoff_ms", 2000),
+            # The client retries by itself, with step numbers (grvln._retry); grpc's own retry
+            # machinery would only buffer every request for nothing (about 10% of the
+            # client's CPU per call, measured).
+            ("grpc.enable_retries", 0),
         ]
         if tls_domain:
             options.append(("grpc.ssl_target_name_override", tls_domain))

@@ -38,11 +38,13 @@ class EpisodeState:
         self.retries = 0
         self.ended = False
         self._ended_steps = 0
+        self._metadata: Optional[tuple[tuple[str, str], ...]] = None
         if started is not None:
             self._started(started)
 
     def _started(self, r: pb.StartEpisodeResponse) -> None:
         self.id = r.episode_id or self.id
+        self._metadata = None
         self.token_ids = list(r.token_ids)
         self.tokens = list(r.tokens)
         self.truncated = r.truncated

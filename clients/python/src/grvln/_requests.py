@@ -149,16 +149,18 @@ def step_request(
         raise InvalidArgument("features: required (36 x D floats) unless viewpoint=(scan, viewpoint_id) is given")
     if features is not None and viewpoint is not None:
         raise InvalidArgument("features and viewpoint: give one of the two, not both")
-    obs = pb.Observation()
+    request = pb.StepRequest(episode_id=episode_id, return_attention=bool(return_attention), step=number)
+    obs = request.observation  # filled in place: a message passed to a constructor is copied
     if features is not None:
         assert feature_size is not None  # the caller fetched it
         obs.MergeFromString(features_field(features, feature_size))
     else:
-        obs.viewpoint.CopyFrom(viewpoint_proto(viewpoint))
+        ref = viewpoint_proto(viewpoint)
+        obs.viewpoint.scan, obs.viewpoint.viewpoint_id = ref.scan, ref.viewpoint_id
     obs.heading = _finite("heading", heading)
     obs.elevation = _finite("elevation", elevation)
     add_candidates(obs.candidates, candidates)
-    return pb.StepRequest(episode_id=episode_id, observation=obs, return_attention=bool(return_attention), step=number)
+    return request
 
 
 def start_request(

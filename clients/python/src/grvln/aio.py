@@ -141,6 +141,12 @@ class Episode(EpisodeState):
         self._nav = nav
         self.retries = retries
 
+    def _md(self) -> tuple[tuple[str, str], ...]:
+        """The calls' metadata, made once per episode id."""
+        if self._metadata is None:
+            self._metadata = self._nav._conn.metadata(self.id)
+        return self._metadata
+
     async def step(
         self,
         features: Any = None,
@@ -170,7 +176,7 @@ class Episode(EpisodeState):
         attempts = Attempts(nav.retry)
         while True:
             try:
-                reply = await nav._stub.Step(request, timeout=nav.timeout, metadata=nav._conn.metadata(self.id))
+                reply = await nav._stub.Step(request, timeout=nav.timeout, metadata=self._md())
                 break
             except grpc.RpcError as e:
                 what = attempts.after_step_error(e, self.resume_token)
@@ -202,7 +208,7 @@ class Episode(EpisodeState):
         attempts = Attempts(nav.retry)
         while True:
             try:
-                reply = await nav._stub.EndEpisode(request, timeout=nav.timeout, metadata=nav._conn.metadata(self.id))
+                reply = await nav._stub.EndEpisode(request, timeout=nav.timeout, metadata=self._md())
                 steps = reply.steps
                 break
             except grpc.RpcError as e:

@@ -150,6 +150,12 @@ class Episode(EpisodeState):
         self._nav = nav
         self.retries = retries
 
+    def _md(self) -> tuple[tuple[str, str], ...]:
+        """The calls' metadata, made once per episode id."""
+        if self._metadata is None:
+            self._metadata = self._nav._conn.metadata(self.id)
+        return self._metadata
+
     def step(
         self,
         features: Any = None,
@@ -185,7 +191,7 @@ class Episode(EpisodeState):
         attempts = Attempts(nav.retry)
         while True:
             try:
-                reply = nav._stub.Step(request, timeout=nav.timeout, metadata=nav._conn.metadata(self.id))
+                reply = nav._stub.Step(request, timeout=nav.timeout, metadata=self._md())
                 break
             except grpc.RpcError as e:
                 what = attempts.after_step_error(e, self.resume_token)
@@ -218,7 +224,7 @@ class Episode(EpisodeState):
         attempts = Attempts(nav.retry)
         while True:
             try:
-                steps = nav._stub.EndEpisode(request, timeout=nav.timeout, metadata=nav._conn.metadata(self.id)).steps
+                steps = nav._stub.EndEpisode(request, timeout=nav.timeout, metadata=self._md()).steps
                 break
             except grpc.RpcError as e:
                 # A try before reached the server and only its reply was lost.

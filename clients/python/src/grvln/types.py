@@ -55,7 +55,7 @@ class StepResult:
     def from_proto(cls, reply: pb.StepResponse, attention: bool) -> StepResult:
         """Builds the result from a StepResponse."""
         return cls(
-            probabilities=np.asarray(reply.probabilities, dtype=np.float32),
+            probabilities=np.fromiter(reply.probabilities, dtype=np.float32, count=len(reply.probabilities)),
             action=int(reply.action),
             stop=bool(reply.stop),
             action_viewpoint_id=reply.action_viewpoint_id,
