@@ -1,5 +1,9 @@
 """The asyncio client: the same API as :mod:`grvln.client` on ``grpc.aio``.
 
+Each method is the awaitable twin of the sync one; what both decide (input checks, retry,
+resume, error mapping) lives once, in ``grvln._requests``, ``grvln._retry`` and
+``grvln.errors``, so only the waiting differs.
+
 For many episodes from one process::
 
     async with grvln.aio.Navigator("127.0.0.1:50051") as nav:
