@@ -86,3 +86,27 @@ def test_a_lost_replica_resumes_from_the_token(start_server, val_unseen, benchma
     assert [r.step for r in got] == list(range(1, len(clean) + 1))
     for x, y in zip(clean, got):
         np.testing.assert_array_equal(x.probabilities, y.probabilities)
+
+
+def test_resume_episode_continues_on_another_replica(server, start_server, val_unseen, benchmark_dir):
+    (episode, *_), conn = _episodes(val_unseen, 1)
+    other = start_server(
+        "--features", str(benchmark_dir / "features.f16.store"), "--resume-secret", "a-test-resume-secret-of-32-bytes"
+    )
+    with grvln.Navigator(server.target) as nav:
+        with nav.start_episode(episode.instruction) as ep:
+            clean = _walk(ep, Walker(conn, episode), 4)
+        assert len(clean) == 4, "the test wants an episode of at least 4 steps"
+        walker = Walker(conn, episode)
+        ep = nav.start_episode(episode.instruction)
+        first = _walk(ep, walker, 2)
+        token = first[-1].resume_token
+        assert token and token == ep.resume_token
+    with grvln.Navigator(other.target) as nav2:
+        resumed = nav2.resume_episode(token)
+        assert resumed.id == ep.id and resumed.resumed_steps == 2 and resumed.steps == 2
+        rest = _walk(resumed, walker, len(clean) - 2)
+        assert [r.step for r in rest] == list(range(3, len(clean) + 1))
+        for x, y in zip(clean[2:], rest):
+            np.testing.assert_array_equal(x.probabilities, y.probabilities)
+        assert resumed.end() == len(clean)
