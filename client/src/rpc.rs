@@ -414,6 +414,16 @@ pub fn is_retryable(status: &tonic::Status) -> bool {
         ) && std::error::Error::source(status).is_some())
 }
 
+/// True when a NOT_FOUND says that the replica (and its session store) never knew the episode
+/// (`vln-episode-state: unknown`), as opposed to an episode that ended or was evicted.
+pub fn episode_unknown(status: &tonic::Status) -> bool {
+    status
+        .metadata()
+        .get(vln_api::EPISODE_STATE_KEY)
+        .and_then(|v| v.to_str().ok())
+        == Some("unknown")
+}
+
 /// The action the client takes: the server's, or with `ignore_stop` the most probable move
 /// when the server said STOP (index `candidates`) and there is a move to make.
 fn chosen_action(reply: &StepResponse, candidates: usize, ignore_stop: bool) -> usize {
@@ -605,10 +615,12 @@ async fn run_unary(
                         failed = true;
                     }
                     // The replica that held the episode is gone and no other has it: go on
-                    // from the last resume token.
+                    // from the last resume token. After a failed try, or when the replica
+                    // answering says it never knew the episode (its replica and its store
+                    // record were lost between two steps), never when it says it ended.
                     Err(s)
                         if s.code() == Code::NotFound
-                            && failed
+                            && (failed || episode_unknown(&s))
                             && !resumed
                             && !token.is_empty() =>
                     {
@@ -898,6 +910,22 @@ mod tests {
         let odd = client_episode_id(&format!("has space{}", "x".repeat(200)));
         assert!(odd.chars().all(|c| c.is_ascii_graphic()), "{odd}");
         assert!(odd.len() <= 128, "{}", odd.len());
+    }
+
+    #[test]
+    fn only_a_not_found_that_says_unknown_is_an_unknown_episode() {
+        let with = |state: &'static str| {
+            let mut s = tonic::Status::not_found("episode \"e\" not found");
+            s.metadata_mut().insert(
+                vln_api::EPISODE_STATE_KEY,
+                tonic::metadata::MetadataValue::from_static(state),
+            );
+            s
+        };
+        assert!(episode_unknown(&with("unknown")));
+        assert!(!episode_unknown(&with("ended")));
+        assert!(!episode_unknown(&with("evicted")));
+        assert!(!episode_unknown(&tonic::Status::not_found("no metadata")));
     }
 
     #[test]

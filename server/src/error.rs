@@ -21,6 +21,8 @@ pub enum ServiceError {
         episode_id: String,
         /// Why (unknown, ended, evicted because idle, ...).
         reason: String,
+        /// The same for clients to act on (the `vln-episode-state` metadata of the status).
+        gone: Gone,
     },
     /// An observation names a viewpoint that the server's feature store does not hold.
     #[error(
@@ -78,6 +80,31 @@ pub enum ServiceError {
     /// The model failed on inputs that passed validation: a bug, not the caller's fault.
     #[error("internal error: {0}")]
     Internal(String),
+}
+
+/// What a replica knows of an episode it cannot find, sent with the NOT_FOUND as the
+/// `vln-episode-state` metadata ([`vln_api::EPISODE_STATE_KEY`]) so that a client holding a
+/// resume token knows whether continuing the episode is right.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Gone {
+    /// Neither this replica nor its session store knows the episode: never started, or its
+    /// replica and its record were both lost. A resume token may continue it.
+    Unknown,
+    /// It was ended: EndEpisode or a closed stream, here or on another replica.
+    Ended,
+    /// It was evicted: idle TTL, lifetime, shutdown, a stale copy dropped.
+    Evicted,
+}
+
+impl Gone {
+    /// The metadata value.
+    pub fn label(self) -> &'static str {
+        match self {
+            Self::Unknown => "unknown",
+            Self::Ended => "ended",
+            Self::Evicted => "evicted",
+        }
+    }
 }
 
 impl ServiceError {

@@ -18,7 +18,7 @@ use vln_api::StepResponse;
 
 use crate::backend::{Backend, Instruction};
 use crate::batcher::Batcher;
-use crate::error::{Result, ServiceError};
+use crate::error::{Gone, Result, ServiceError};
 use crate::metrics;
 use crate::record::{now_unix_ms, SessionRecord};
 use crate::remote::{RemoteStore, StepWrite, StoreError};
@@ -167,6 +167,7 @@ impl Failover {
                 Err(ServiceError::EpisodeNotFound {
                     episode_id,
                     reason: "it was ended on another replica".into(),
+                    gone: Gone::Ended,
                 })
             }
             Mirrored::Stale => {
@@ -376,6 +377,7 @@ impl Failover {
                     age_ms as f64 / 1e3,
                     self.sessions.limits().max_lifetime.as_secs_f64()
                 ),
+                gone: Gone::Evicted,
             });
         }
         Ok(())

@@ -18,7 +18,7 @@ use std::time::{Duration, Instant};
 
 use rand::Rng;
 
-use crate::error::{Result, ServiceError};
+use crate::error::{Gone, Result, ServiceError};
 use crate::metrics;
 
 /// Longest client-chosen episode id, bytes.
@@ -70,6 +70,14 @@ impl EndReason {
             Self::Lifetime => "max_lifetime",
             Self::Shutdown => "shutdown",
             Self::Stale => "stale",
+        }
+    }
+
+    /// What a NOT_FOUND says of an episode that ended this way.
+    fn gone(self) -> Gone {
+        match self {
+            Self::Ended | Self::StreamClosed => Gone::Ended,
+            Self::Idle | Self::Lifetime | Self::Shutdown | Self::Stale => Gone::Evicted,
         }
     }
 
@@ -125,13 +133,17 @@ impl<I> Inner<I> {
     }
 
     fn not_found(&self, id: &str) -> ServiceError {
-        let reason = match self.ended.get(id) {
-            Some(r) => r.explain().to_string(),
-            None => "no such episode was started (or it ended long ago)".to_string(),
+        let (reason, gone) = match self.ended.get(id) {
+            Some(r) => (r.explain().to_string(), r.gone()),
+            None => (
+                "no such episode was started (or it ended long ago)".to_string(),
+                Gone::Unknown,
+            ),
         };
         ServiceError::EpisodeNotFound {
             episode_id: id.to_string(),
             reason,
+            gone,
         }
     }
 }
@@ -1038,6 +1050,29 @@ mod tests {
             err.contains("step 2 was already answered, but its reply is not kept here"),
             "{err}"
         );
+    }
+
+    #[test]
+    fn a_missing_episode_says_whether_it_ended_was_evicted_or_is_unknown() {
+        let s = store();
+        s.insert(Some("done".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        s.insert(Some("idle".into()), Arc::new("x"), vec![], 0)
+            .unwrap();
+        s.end("done", EndReason::Ended).unwrap();
+        s.reap(Instant::now() + Duration::from_secs(11));
+        for (id, expected) in [
+            ("done", Gone::Ended),
+            ("idle", Gone::Evicted),
+            ("never", Gone::Unknown),
+        ] {
+            match s.checkout(id).err() {
+                Some(ServiceError::EpisodeNotFound { gone, .. }) => {
+                    assert_eq!(gone, expected, "{id}")
+                }
+                other => panic!("{id}: {other:?}"),
+            }
+        }
     }
 
     #[test]

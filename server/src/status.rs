@@ -23,7 +23,14 @@ pub fn code(error: &ServiceError) -> Code {
 
 impl From<ServiceError> for Status {
     fn from(error: ServiceError) -> Self {
-        Status::new(code(&error), error.to_string())
+        let mut status = Status::new(code(&error), error.to_string());
+        if let ServiceError::EpisodeNotFound { gone, .. } = &error {
+            status.metadata_mut().insert(
+                vln_api::EPISODE_STATE_KEY,
+                tonic::metadata::MetadataValue::from_static(gone.label()),
+            );
+        }
+        status
     }
 }
 
@@ -53,6 +60,27 @@ pub fn code_label(code: Code) -> &'static str {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::error::Gone;
+
+    #[test]
+    fn a_not_found_episode_says_what_the_replica_knows_of_it() {
+        for (gone, label) in [
+            (Gone::Unknown, "unknown"),
+            (Gone::Ended, "ended"),
+            (Gone::Evicted, "evicted"),
+        ] {
+            let status = Status::from(ServiceError::EpisodeNotFound {
+                episode_id: "e".into(),
+                reason: "why".into(),
+                gone,
+            });
+            assert_eq!(status.code(), Code::NotFound);
+            let value = status.metadata().get(vln_api::EPISODE_STATE_KEY);
+            assert_eq!(value.and_then(|v| v.to_str().ok()), Some(label));
+        }
+        let other = Status::from(ServiceError::invalid("observation", "required"));
+        assert!(other.metadata().get(vln_api::EPISODE_STATE_KEY).is_none());
+    }
 
     #[test]
     fn every_kind_has_the_documented_code() {
@@ -65,6 +93,7 @@ mod tests {
                 ServiceError::EpisodeNotFound {
                     episode_id: "e".into(),
                     reason: "unknown".into(),
+                    gone: Gone::Unknown,
                 },
                 Code::NotFound,
             ),

@@ -110,3 +110,92 @@ def test_resume_episode_continues_on_another_replica(server, start_server, val_u
         for x, y in zip(clean[2:], rest):
             np.testing.assert_array_equal(x.probabilities, y.probabilities)
         assert resumed.end() == len(clean)
+
+
+def _redis(tmp_path):
+    """A redis-server of the test's own on a free port (no persistence); skipped without
+    one, failed under CI (which installs it)."""
+    import os
+    import shutil
+    import socket
+    import subprocess
+
+    import pytest
+
+    exe = shutil.which("redis-server") or next(iter(p for p in ["/usr/bin/redis-server"] if os.path.exists(p)), None)
+    if exe is None:
+        message = "needs redis-server (apt-get install redis-server)"
+        if os.environ.get("CI"):
+            pytest.fail(message)
+        pytest.skip(message)
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen(
+        [exe, "--bind", "127.0.0.1", "--port", str(port), "--save", "", "--appendonly", "no", "--dir", str(tmp_path)],
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    for _ in range(100):
+        try:
+            with socket.create_connection(("127.0.0.1", port), timeout=0.2):
+                return proc, port
+        except OSError:
+            time.sleep(0.05)
+    proc.kill()
+    raise RuntimeError("redis-server did not start")
+
+
+def _flushall(port: int) -> None:
+    import socket
+
+    with socket.create_connection(("127.0.0.1", port), timeout=2) as s:
+        s.sendall(b"*1\r\n$8\r\nFLUSHALL\r\n")
+        assert s.recv(16).startswith(b"+OK")
+
+
+def test_a_wiped_store_loses_no_episode_when_the_servers_have_a_resume_secret(
+    start_server, val_unseen, benchmark_dir, tmp_path
+):
+    import pytest
+
+    episodes, conn = _episodes(val_unseen, 3)
+    redis, port = _redis(tmp_path)
+    try:
+        flags = [
+            "--features",
+            str(benchmark_dir / "features.f16.store"),
+            "--session-store",
+            f"redis://127.0.0.1:{port}",
+        ]
+        secret = ["--resume-secret", "a-third-resume-secret-0123456789"]
+        a = start_server(*flags, *secret)
+        with grvln.Navigator(a.target) as nav:
+            clean = []
+            for e in episodes:
+                with nav.start_episode(e.instruction) as ep:
+                    clean.append(_walk(ep, Walker(conn, e), 5))
+        assert all(len(c) >= 3 for c in clean)
+        for tokens in (secret, []):
+            a = start_server(*flags, *tokens)
+            with grvln.Navigator(a.target) as nav:
+                walks = [(nav.start_episode(e.instruction), Walker(conn, e)) for e in episodes]
+                first = [_walk(ep, w, 2) for ep, w in walks]
+                _flushall(port)  # the store loses every record ...
+                a.kill()  # ... and the replica that held the episodes is lost between two steps
+                start_server(*flags, *tokens, listen=a.addr)
+                if not tokens:
+                    # Nothing is left to continue from: the replacement never knew the episode.
+                    ep, w = walks[0]
+                    with pytest.raises(grvln.NotFound, match="no such episode"):
+                        _walk(ep, w, 1)
+                    continue
+                for (ep, w), done, expected in zip(walks, first, clean):
+                    got = done + _walk(ep, w, len(expected) - 2)
+                    assert [r.step for r in got] == list(range(1, len(expected) + 1))
+                    for x, y in zip(got, expected):
+                        np.testing.assert_array_equal(x.probabilities, y.probabilities)
+                    assert ep.end() == len(expected)
+    finally:
+        redis.kill()
+        redis.wait()

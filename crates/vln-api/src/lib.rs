@@ -31,3 +31,9 @@ pub const SERVICE_NAME: &str = "vln.v1.Navigator";
 
 /// The request header that may carry the episode id (for proxies that route on it).
 pub const EPISODE_ID_HEADER: &str = "x-episode-id";
+
+/// The metadata key of a NOT_FOUND for an episode: what the replica knows of it, `unknown`
+/// (neither it nor its session store has the episode: a client holding a resume token may
+/// continue it), `ended` (EndEpisode or a closed stream, here or on another replica) or
+/// `evicted` (idle TTL, lifetime, shutdown).
+pub const EPISODE_STATE_KEY: &str = "vln-episode-state";

@@ -54,6 +54,25 @@ def is_retryable(error: grpc.RpcError) -> bool:
     return False
 
 
+#: The metadata key of a NOT_FOUND that says what the replica knows of the episode:
+#: "unknown", "ended" or "evicted" (server/README.md, "Status codes").
+EPISODE_STATE_KEY = "vln-episode-state"
+
+
+def episode_state(error: grpc.RpcError) -> str:
+    """The ``vln-episode-state`` a NOT_FOUND carries ("" when it has none)."""
+    for getter in ("trailing_metadata", "initial_metadata"):
+        md = getattr(error, getter, None)
+        try:
+            pairs = md() if callable(md) else None
+        except Exception:  # a status made on this side has no metadata
+            pairs = None
+        for key, value in pairs or ():
+            if key == EPISODE_STATE_KEY:
+                return value if isinstance(value, str) else value.decode()
+    return ""
+
+
 class Next(enum.Enum):
     """What a failed call leads to."""
 
@@ -75,11 +94,13 @@ class Attempts:
 
     def after_step_error(self, error: grpc.RpcError, token: bytes) -> Next:
         """A Step failed: retry it (the server was unreachable), resume the episode from its
-        token (it is gone after such a failure: its replica was lost) or give up.
+        token (it is gone after such a failure, or the replica answering never knew it: its
+        replica and store record were lost; never when it says the episode ended) or give up.
         """
         if is_retryable(error) and self.attempt < self.policy.retries:
             return Next.RETRY
-        if error.code() == grpc.StatusCode.NOT_FOUND and self.failed and not self.resumed and token:
+        lost = self.failed or episode_state(error) == "unknown"
+        if error.code() == grpc.StatusCode.NOT_FOUND and lost and not self.resumed and token:
             return Next.RESUME
         return Next.RAISE
 
