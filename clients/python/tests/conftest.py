@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import os
-import shutil
 import signal
 import subprocess
 import tempfile
@@ -176,7 +175,3 @@ def run_vln_client(*args: str, timeout: float = 600) -> subprocess.CompletedProc
     if out.returncode != 0:
         raise AssertionError(f"vln-client {' '.join(args)} failed:\n{out.stderr}")
     return out
-
-
-def have(cmd: str) -> bool:
-    return shutil.which(cmd) is not None

@@ -15,9 +15,9 @@ from typing import Optional
 
 from . import __version__, aio
 from .errors import NavigatorError
-from .r2r.episodes import parse_r2r, scans_of
+from .r2r.episodes import check_paths, load_r2r, scans_of
 from .r2r.features import FeatureTsv
-from .r2r.graph import Connectivity, read_text
+from .r2r.graph import Connectivity
 from .replay import replay, write_submission
 
 
@@ -51,10 +51,10 @@ def _parser() -> argparse.ArgumentParser:
 
 
 async def _replay(args: argparse.Namespace) -> int:
-    text = read_text(args.episodes)
+    episodes = load_r2r(args.episodes)
     # Only the graphs of the scans the episodes walk in, then the episodes checked against them.
-    connectivity = Connectivity.load_dir(args.connectivity, scans_of(parse_r2r(text, args.episodes)))
-    episodes = parse_r2r(text, args.episodes, connectivity)
+    connectivity = Connectivity.load_dir(args.connectivity, scans_of(episodes))
+    check_paths(episodes, connectivity, args.episodes)
     if args.limit is not None:
         episodes = episodes[: args.limit]
     features: Optional[FeatureTsv] = None

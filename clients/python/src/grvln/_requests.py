@@ -121,15 +121,15 @@ def features_field(features: Any, feature_size: int) -> bytes:
     return b"\x0a" + _varint(len(data)) + data
 
 
-def viewpoint_proto(viewpoint: Any) -> pb.ViewpointRef:
-    """`viewpoint=(scan, viewpoint_id)` as a ViewpointRef."""
+def checked_viewpoint(viewpoint: Any) -> tuple[str, str]:
+    """`viewpoint=(scan, viewpoint_id)`, checked: two non-empty strings."""
     if (
         not isinstance(viewpoint, (tuple, list))
         or len(viewpoint) != 2
         or not all(isinstance(v, str) and v for v in viewpoint)
     ):
         raise InvalidArgument(f"viewpoint: expected (scan, viewpoint_id), two non-empty strings, got {viewpoint!r}")
-    return pb.ViewpointRef(scan=viewpoint[0], viewpoint_id=viewpoint[1])
+    return viewpoint[0], viewpoint[1]
 
 
 def step_request(
@@ -155,8 +155,7 @@ def step_request(
         assert feature_size is not None  # the caller fetched it
         obs.MergeFromString(features_field(features, feature_size))
     else:
-        ref = viewpoint_proto(viewpoint)
-        obs.viewpoint.scan, obs.viewpoint.viewpoint_id = ref.scan, ref.viewpoint_id
+        obs.viewpoint.scan, obs.viewpoint.viewpoint_id = checked_viewpoint(viewpoint)
     obs.heading = _finite("heading", heading)
     obs.elevation = _finite("elevation", elevation)
     add_candidates(obs.candidates, candidates)

@@ -67,11 +67,9 @@ class Navigator:
         self._stub = pb_grpc.NavigatorStub(channel)
         self._info: Optional[ModelInfo] = None
 
-    def _call(
-        self, method: Any, request: Any, what: str, episode_id: str = "", attempts: Optional[Attempts] = None
-    ) -> Any:
+    def _call(self, method: Any, request: Any, what: str, episode_id: str = "") -> Any:
         """One call, retried while the server cannot be reached."""
-        attempts = attempts or Attempts(self.retry)
+        attempts = Attempts(self.retry)
         while True:
             try:
                 return method(request, timeout=self.timeout, metadata=self._conn.metadata(episode_id))

@@ -2,7 +2,7 @@
 small simulator with vln-client's candidate geometry, and the R2R metrics.
 """
 
-from .episodes import R2rEpisode, load_r2r, parse_r2r, scans_of
+from .episodes import R2rEpisode, check_paths, load_r2r, parse_r2r, scans_of
 from .features import FeatureTsv, tsv_line
 from .graph import Connectivity, ScanGraph, Viewpoint, heading_elevation, normalize_angle
 from .metrics import METRICS, EpisodeScore, Summary, dtw, ndtw, score_episode, score_trajectories
@@ -20,6 +20,7 @@ __all__ = [
     "Summary",
     "Viewpoint",
     "Walker",
+    "check_paths",
     "closest_view",
     "dtw",
     "heading_elevation",

@@ -63,18 +63,6 @@ def parse_r2r(text: str, name: str = "R2R file", connectivity: Optional[Connecti
             raise bad(f"heading {heading} is not finite")
         if not instructions:
             raise bad("no instructions")
-        if connectivity is not None:
-            if scan not in connectivity:
-                raise bad(f"scan {scan!r} is not loaded")
-            g = connectivity[scan]
-            prev = None
-            for vp in path:
-                v = g.index_of(vp)
-                if v is None:
-                    raise bad(f"viewpoint {vp!r} is not an included viewpoint of scan {scan!r}")
-                if prev is not None and prev != v and not g.has_edge(prev, v):
-                    raise bad(f"viewpoints {g.viewpoints[prev].id!r} and {vp!r} are not connected")
-                prev = v
         distance = e.get("distance")
         for k, instruction in enumerate(instructions):
             episodes.append(
@@ -88,7 +76,35 @@ def parse_r2r(text: str, name: str = "R2R file", connectivity: Optional[Connecti
                     distance=None if distance is None else float(distance),
                 )
             )
+    if connectivity is not None:
+        check_paths(episodes, connectivity, name)
     return episodes
+
+
+def check_paths(episodes: list[R2rEpisode], connectivity: Connectivity, name: str = "R2R file") -> None:
+    """Checks every path against the graphs as vln-env does: scan loaded, viewpoints
+    included, consecutive ones joined by an edge (once per path, not per instruction).
+    """
+    checked: set[int] = set()
+    for e in episodes:
+        if e.path_id in checked:
+            continue
+        checked.add(e.path_id)
+
+        def bad(msg: str, path_id: int = e.path_id) -> ValueError:
+            return ValueError(f"{name}: path_id {path_id}: {msg}")
+
+        if e.scan not in connectivity:
+            raise bad(f"scan {e.scan!r} is not loaded")
+        g = connectivity[e.scan]
+        prev = None
+        for vp in e.path:
+            v = g.index_of(vp)
+            if v is None:
+                raise bad(f"viewpoint {vp!r} is not an included viewpoint of scan {e.scan!r}")
+            if prev is not None and prev != v and not g.has_edge(prev, v):
+                raise bad(f"viewpoints {g.viewpoints[prev].id!r} and {vp!r} are not connected")
+            prev = v
 
 
 def load_r2r(path: PathLike, connectivity: Optional[Connectivity] = None) -> list[R2rEpisode]:
