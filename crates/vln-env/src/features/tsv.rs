@@ -214,20 +214,20 @@ pub fn export_tsv(store: &super::FeatureStore, out: &Path, scans: &[String]) -> 
     } else {
         Box::new(std::io::BufWriter::new(file))
     };
-    let keys: Vec<(String, String)> = store
-        .keys()
-        .filter(|(s, _)| scans.is_empty() || scans.iter().any(|w| w == s))
-        .map(|(s, v)| (s.to_string(), v.to_string()))
-        .collect();
     let write = |e: std::io::Error| EnvError::io(out, e);
-    for (scan, viewpoint) in &keys {
+    let mut lines = 0;
+    for (scan, viewpoint) in store.keys() {
+        if !scans.is_empty() && !scans.iter().any(|w| w == scan) {
+            continue;
+        }
         let features = store.view_features(scan, viewpoint)?;
         sink.write_all(tsv_line(scan, viewpoint, &features).as_bytes())
             .map_err(write)?;
+        lines += 1;
     }
     sink.flush().map_err(write)?;
     drop(sink);
-    Ok(keys.len())
+    Ok(lines)
 }
 
 #[cfg(test)]
